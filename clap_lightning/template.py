@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-# (positive phrase, negative phrase, unit) per dimension, in the appendix's order x, y, z, roll, pitch, yaw.
+# (positive phrase, negative phrase, unit) per dimension, in the action's order x, y, z, roll, pitch, yaw.
 _PHRASES = (
     ("move forward", "move back", "cm"),
     ("move left", "move right", "cm"),
@@ -16,6 +16,14 @@ _PHRASES = (
     ("tilt back", "tilt forward", "degrees"),
     ("rotate counterclockwise", "rotate clockwise", "degrees"),
 )
+PHRASE_ORDERS: dict[str, tuple[int, ...]] = {
+    "xyz": (0, 1, 2, 3, 4, 5),
+    "xzy": (0, 2, 1, 3, 4, 5),
+}
+"""Order of the phrases: ``xyz`` as the paper's appendix lists them, ``xzy`` as its Table 1 output and LAP's code."""
+TEMPLATE_UNITS = ("physical", "raw")
+"""``physical``: the dataset's declared units (true cm and degrees); ``raw``: the paper's formula on the raw action
+values (100 × value cm, value rad in degrees: 20× larger centimetres on LIBERO's normalized actions)."""
 
 
 @dataclass(frozen=True)
@@ -52,22 +60,41 @@ def round_half_away(x: float, step: float = 1.0) -> int:
     return int(math.copysign(math.floor(q + 0.5 + 1e-9) * step, x))
 
 
-def describe_chunk(chunk: np.ndarray, units: ActionUnits = ActionUnits()) -> str:
+def check_template_options(order: str, template_units: str) -> None:
+    """Raise naming the option and its choices when a template option is unknown."""
+    if order not in PHRASE_ORDERS:
+        raise ValueError(f"template_order={order!r} is not one of {', '.join(PHRASE_ORDERS)}")
+    if template_units not in TEMPLATE_UNITS:
+        raise ValueError(f"template_units={template_units!r} is not one of {', '.join(TEMPLATE_UNITS)}")
+
+
+def describe_chunk(
+    chunk: np.ndarray,
+    units: ActionUnits = ActionUnits(),
+    order: str = "xyz",
+    template_units: str = "physical",
+) -> str:
     """The paper's template for one (h, 7) chunk of delta actions in dataset units.
 
     Sums each dimension over the chunk, converts to cm (rounded) and degrees (rounded to the nearest 10),
-    phrases each non-zero component by its sign and appends the gripper phrase of the last step.
+    phrases each non-zero component by its sign in ``order`` and appends the gripper phrase of the last step.
+    ``template_units="raw"`` ignores the declared metres / radians per unit (the gripper convention still holds).
     """
+    check_template_options(order, template_units)
     chunk = np.asarray(chunk, dtype=np.float64)
     if chunk.ndim != 2 or chunk.shape[1] != 7:
         raise ValueError(f"the language-action template needs an (h, 7) chunk, got shape {chunk.shape}")
     total = chunk[:, :6].sum(axis=0)
-    values = [round_half_away(100.0 * units.meters_per_unit * v) for v in total[:3]]
-    values += [round_half_away(math.degrees(units.radians_per_unit * v), 10) for v in total[3:6]]
+    meters, radians = (
+        (units.meters_per_unit, units.radians_per_unit) if template_units == "physical" else (1.0, 1.0)
+    )
+    values = [round_half_away(100.0 * meters * v) for v in total[:3]]
+    values += [round_half_away(math.degrees(radians * v), 10) for v in total[3:6]]
     phrases = [
-        f"{positive if value > 0 else negative} {abs(value)} {unit}"
-        for value, (positive, negative, unit) in zip(values, _PHRASES, strict=True)
-        if value != 0
+        f"{positive if values[i] > 0 else negative} {abs(values[i])} {unit}"
+        for i in PHRASE_ORDERS[order]
+        for positive, negative, unit in [_PHRASES[i]]
+        if values[i] != 0
     ]
     phrases.append("open gripper" if units.is_open(float(chunk[-1, 6])) else "close gripper")
     return ", ".join(phrases)

@@ -65,6 +65,22 @@ def test_clap_text_is_think_template_then_integers(processor, ids):
     assert completion.text == f"{describe_chunk(chunk)}\n</think>\n\n{numbers}<|im_end|>"
 
 
+def test_clap_template_options_reach_the_text_and_the_checkpoint_spec(processor, ids):
+    from clap_lightning.plugins import instantiate, spec
+
+    chunk, bins = sample_chunk()
+    representation = ClapRepresentation(template_order="xzy", template_units="raw")
+    completion = representation.completion(processor.tokenizer, ids, bins, chunk, ActionUnits(), rng=None)
+    assert completion.text.startswith(describe_chunk(chunk, ActionUnits(), "xzy", "raw") + "\n</think>")
+    saved = spec(representation)
+    assert saved["init_args"]["template_order"] == "xzy" and saved["init_args"]["template_units"] == "raw"
+    rebuilt = instantiate(saved)
+    assert rebuilt.reasoning(chunk, ActionUnits()) == representation.reasoning(chunk, ActionUnits())
+    assert spec(ClapRepresentation())["init_args"]["template_order"] == "xyz"  # the default is unchanged
+    with pytest.raises(ValueError, match="template_units='cm'"):
+        ClapRepresentation(template_units="cm")
+
+
 def test_masking_replaces_whole_integers_in_the_numeric_tail_only(processor, ids):
     chunk, bins = sample_chunk(1)
     representation = ClapRepresentation(mask_p_max=0.4, unmasked_prob=0.0)

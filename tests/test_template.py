@@ -68,3 +68,25 @@ def test_gripper_comes_from_the_last_step_and_the_declared_convention():
 def test_rejects_wrong_shape():
     with pytest.raises(ValueError, match=r"\(h, 7\)"):
         describe_chunk(np.zeros((8, 6)))
+
+
+def test_phrase_order_option_writes_x_z_y_like_the_papers_table():
+    c = chunk(x=0.075, y=0.05, z=-0.05, gripper=1.0)
+    assert describe_chunk(c) == "move forward 3 cm, move left 2 cm, move down 2 cm, close gripper"
+    assert (
+        describe_chunk(c, order="xzy") == "move forward 3 cm, move down 2 cm, move left 2 cm, close gripper"
+    )
+    with pytest.raises(ValueError, match="template_order='zyx' is not one of xyz, xzy"):
+        describe_chunk(c, order="zyx")
+
+
+def test_raw_units_option_applies_the_formula_to_the_action_values():
+    # 8 × 0.075 = 0.6 action units: 3 cm in LIBERO's declared units, 60 "cm" raw (20× larger);
+    # yaw 8 × 0.0875 = 0.7 units: 0.35 rad = 20° declared, 0.7 rad = 40° raw.
+    c = chunk(x=0.075, yaw=0.0875, gripper=-1.0)
+    assert describe_chunk(c) == "move forward 3 cm, rotate counterclockwise 20 degrees, open gripper"
+    assert describe_chunk(c, template_units="raw") == (
+        "move forward 60 cm, rotate counterclockwise 40 degrees, open gripper"
+    )
+    with pytest.raises(ValueError, match="template_units='metric' is not one of physical, raw"):
+        describe_chunk(c, template_units="metric")

@@ -7,7 +7,7 @@ import numpy as np
 from clap_lightning.plugins import records_init_args
 from clap_lightning.representations.base import Completion, Representation, TokenIds
 from clap_lightning.representations.vla0 import _check
-from clap_lightning.template import ActionUnits, describe_chunk
+from clap_lightning.template import ActionUnits, check_template_options, describe_chunk
 
 
 @records_init_args
@@ -26,6 +26,10 @@ class ClapRepresentation(Representation):
             paper's masked variant uses 0.4).
         unmasked_prob: action masking: probability that a sample is left unmasked (the paper: 0.4).
         max_think_tokens: generation: the description is cut (``</think>`` forced) after this many tokens.
+        template_order: phrase order of the description: ``xyz`` (the paper's appendix) or ``xzy`` (its Table 1
+            output and LAP's code).
+        template_units: ``physical`` (the data's declared units: true cm and degrees) or ``raw`` (the paper's
+            formula on the raw action values; on LIBERO 20× larger centimetres and 2× larger degrees).
     """
 
     enable_thinking = True
@@ -38,8 +42,11 @@ class ClapRepresentation(Representation):
         mask_p_max: float = 0.0,
         unmasked_prob: float = 0.4,
         max_think_tokens: int = 96,
+        template_order: str = "xyz",
+        template_units: str = "physical",
     ) -> None:
         _check(horizon, action_dim, num_bins, mask_p_max, unmasked_prob)
+        check_template_options(template_order, template_units)
         if action_dim != 7:
             raise ValueError(
                 f"the CLAP template describes 7-D actions (xyz, rpy, gripper), got action_dim={action_dim}"
@@ -52,6 +59,7 @@ class ClapRepresentation(Representation):
             unmasked_prob,
             max_think_tokens,
         )
+        self.template_order, self.template_units = template_order, template_units
 
     def system_prompt(self) -> str:
         # The paper's Table 1 text.
@@ -63,7 +71,7 @@ class ClapRepresentation(Representation):
         )
 
     def reasoning(self, chunk: np.ndarray, units: ActionUnits) -> str:
-        return describe_chunk(chunk, units)
+        return describe_chunk(chunk, units, self.template_order, self.template_units)
 
     def completion(self, tokenizer, ids: TokenIds, bins, chunk, units, rng) -> Completion:
         if ids.think_end is None:
