@@ -6,6 +6,7 @@ rank runs its own shard of the episodes (rank r takes episodes r, r + W, ...) an
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import os
 import tempfile
@@ -42,7 +43,9 @@ class LiberoRolloutCallback(Callback):
         action_horizon: chunk steps executed open-loop per policy query.
         replan_steps: override of ``action_horizon``.
         camera_size: camera resolution (square).
-        hard_reset: rebuild the MuJoCo model on every reset.
+        hard_reset: rebuild the MuJoCo model on every reset (same physics and first frames as the fast reset).
+        instruction: the instruction convention (``task_language`` or ``bddl``); None takes the one the
+            training data declares (the module's metadata), ``task_language`` when it declares none.
         worker_timeout_s: a worker silent this long while working is killed and its episode retried once.
         env_factory: advanced / tests: ``(suite, task_id, protocol) -> env`` instead of the LIBERO env.
     """
@@ -63,6 +66,7 @@ class LiberoRolloutCallback(Callback):
         replan_steps: int | None = None,
         camera_size: int = 256,
         hard_reset: bool = False,
+        instruction: str | None = None,
         worker_timeout_s: float = 600.0,
         env_factory: EnvFactory | None = None,
     ):
@@ -82,7 +86,9 @@ class LiberoRolloutCallback(Callback):
             replan_steps=replan_steps,
             camera_size=camera_size,
             hard_reset=hard_reset,
+            instruction=instruction or "task_language",
         )
+        self.instruction = instruction
         self.worker_timeout_s = worker_timeout_s
         self.env_factory = env_factory or libero_env
         self.last_results: list[EpisodeResult] = []
@@ -103,10 +109,12 @@ class LiberoRolloutCallback(Callback):
         try:
             from clap_lightning.sim.workers import run_episodes
 
+            policy = pl_module.as_policy()
+            self._set_instruction(policy)
             self.last_results = run_episodes(
                 keys,
                 self.protocol,
-                policy=pl_module.as_policy(),
+                policy=policy,
                 num_workers=self.num_workers,
                 env_factory=self.env_factory,
                 record_video=bool(video_keys),
@@ -116,6 +124,15 @@ class LiberoRolloutCallback(Callback):
         finally:
             pl_module.train(was_training)
         self._log(trainer, pl_module, all_keys)
+
+    def _set_instruction(self, policy) -> None:
+        """Prompt like the training data: its declared convention unless one was given (then it must agree)."""
+        from clap_lightning.sim.evaluate import check_instruction_convention
+
+        trained = getattr(getattr(policy, "metadata", None), "instruction", None)
+        if self.instruction is None and trained is not None:
+            self.protocol = dataclasses.replace(self.protocol, instruction=trained)
+        check_instruction_convention(policy, self.protocol)
 
     def _video_keys(self, keys: list[tuple[str, int, int]]) -> set:
         chosen, tasks = set(), set()

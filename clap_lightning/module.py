@@ -71,15 +71,21 @@ def metadata_to_dict(metadata: DataMetadata) -> dict:
         "units": asdict(metadata.units),
         "image": image,
         "horizon": metadata.horizon,
+        "instruction": metadata.instruction,
     }
 
 
 def metadata_from_dict(data: dict) -> DataMetadata:
+    image = dict(data["image"])
+    # Checkpoints from before orientation moved into the sources: whatever the flag said, the model was
+    # trained on upright frames (the flag turned LIBERO's upside-down ones upright), which is what sources give now.
+    image.pop("rotate_180", None)
     return DataMetadata(
         ActionStats.from_dict(data["stats"]),
         ActionUnits(**data["units"]),
-        ImagePreprocessing(**data["image"]),
+        ImagePreprocessing(**image),
         int(data["horizon"]),
+        data.get("instruction"),
     )
 
 
@@ -128,6 +134,7 @@ class VLAModule(L.LightningModule):
         self.train_token_acc = MeanMetric()
         self.val_loss, self.val_token_acc = MeanMetric(), MeanMetric()
         self.val_l1, self.val_parse_failure = MeanMetric(), MeanMetric()
+        self.val_vision_gap = MeanMetric()
 
     # -- data wiring ---------------------------------------------------------------------------------
     def setup(self, stage: str) -> None:
@@ -175,9 +182,18 @@ class VLAModule(L.LightningModule):
         return Policy(self.backbone, self.representation, self._require_metadata())
 
     # -- training ------------------------------------------------------------------------------------
-    def forward_loss(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """(loss, per-supervised-token correctness, per-supervised-token action flag)."""
+    def forward_loss(
+        self, batch: dict, image_order: list[int] | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None:
+        """(loss, per-supervised-token correctness, per-supervised-token action flag).
+
+        With ``image_order`` row ``i`` sees the image of row ``image_order[i]`` (None when the backbone cannot
+        exchange its rows' images)."""
         inputs = {k: batch[k] for k in _MODEL_INPUTS if k in batch}
+        if image_order is not None:
+            inputs = self.backbone.permute_images(inputs, image_order)
+            if inputs is None:
+                return None
         hidden = self.backbone.hidden_states(**inputs)
         labels = batch["labels"][:, 1:]
         supervised = labels != IGNORE_INDEX
@@ -232,6 +248,7 @@ class VLAModule(L.LightningModule):
             self.val_token_acc.update(correct[is_action])
         self.log("val/loss", self.val_loss, prog_bar=True, batch_size=size)
         self.log("val/action_token_acc", self.val_token_acc, batch_size=size)
+        self._vision_gap(batch, loss, size)
         if batch_idx < self.val_generate_batches:
             prompt = {k[len("prompt_") :]: v for k, v in batch.items() if k.startswith("prompt_")}
             vision = {k: batch[k] for k in ("pixel_values", "image_grid_thw") if k in batch}
@@ -241,6 +258,20 @@ class VLAModule(L.LightningModule):
             self.val_parse_failure.update(torch.tensor([float(p.failed) for p in parsed]))
             self.log("val/action_l1", self.val_l1, batch_size=size)
             self.log("val/parse_failure_rate", self.val_parse_failure, batch_size=size)
+
+    def _vision_gap(self, batch: dict, loss: torch.Tensor, size: int) -> None:
+        """``val/vision_gap``: the loss with every row given another row's image, minus the true loss.
+
+        About 0 means the model ignores what it sees: it writes the same actions whatever the cameras show,
+        which teacher-forced token accuracy does not reveal but a closed-loop rollout does.
+        """
+        if size < 2:
+            return
+        shuffled = self.forward_loss(batch, image_order=[(i + 1) % size for i in range(size)])
+        if shuffled is None:
+            return
+        self.val_vision_gap.update(shuffled[0] - loss, weight=size)
+        self.log("val/vision_gap", self.val_vision_gap, prog_bar=True, batch_size=size)
 
     def configure_optimizers(self):
         params = [p for p in self.parameters() if p.requires_grad]

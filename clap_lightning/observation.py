@@ -12,8 +12,8 @@ import torch
 class Observation:
     """One step of robot input, as the camera drivers or the simulator deliver it.
 
-    Images are H×W×3 uint8 in the source's own orientation (LIBERO's raw frames are upside down; the
-    preprocessing rotates them, exactly as it rotates the frames stored in LIBERO demonstration files).
+    Images are H×W×3 uint8 and upright: orientation is the source's business (the LIBERO env wrapper and the
+    HDF5 reader rotate LIBERO's upside-down frames; the LeRobot copies are stored upright), never the model's.
     """
 
     agentview: np.ndarray
@@ -22,14 +22,28 @@ class Observation:
     state: np.ndarray | None = None
 
 
+TILINGS = ("squashed_halves", "side_by_side")
+"""How the two cameras share the model's image."""
+
+
+def upright(frame: np.ndarray) -> np.ndarray:
+    """A frame (or B frames) rotated by 180°: LIBERO's raw OpenGL frames are upside down."""
+    frame = np.asarray(frame)
+    return np.ascontiguousarray(frame[..., ::-1, ::-1, :])
+
+
 @dataclass
 class ImagePreprocessing:
     """How the two camera frames become the single square image the VLM sees.
 
+    Frames arrive upright (see `Observation`); nothing here flips them.
+
     Args:
-        image_size: side of the tiled output image (two cameras side by side, each ``image_size/2`` wide).
+        image_size: height of the output image; ``squashed_halves`` tiling makes it square (each camera
+            ``image_size/2`` wide), ``side_by_side`` makes it ``image_size`` × ``2 * image_size``.
         crop_scale: side fraction of each camera frame kept by the crop (random in training, centred otherwise).
-        rotate_180: rotate both frames by 180° first (LIBERO's raw frames and HDF5 files are upside down).
+        tiling: ``squashed_halves`` (both cameras squeezed into one square image) or ``side_by_side`` (VLA-0:
+            two ``image_size``-square crops next to each other).
         brightness: colour-jitter brightness factor in training.
         contrast: colour-jitter contrast factor in training.
         saturation: colour-jitter saturation factor in training.
@@ -38,7 +52,7 @@ class ImagePreprocessing:
 
     image_size: int = 224
     crop_scale: float = 0.875
-    rotate_180: bool = True
+    tiling: str = "squashed_halves"
     brightness: float = 0.2
     contrast: float = 0.2
     saturation: float = 0.2
@@ -52,13 +66,15 @@ class ImagePreprocessing:
             )
         if not 0.0 < self.crop_scale <= 1.0:
             raise ValueError(f"crop_scale must be in (0, 1], got {self.crop_scale}")
+        if self.tiling not in TILINGS:
+            raise ValueError(f"tiling={self.tiling!r} is not one of {', '.join(TILINGS)}")
 
     def __call__(self, agentview: np.ndarray, wrist: np.ndarray, train: bool = False) -> torch.Tensor:
-        """Preprocess one observation's frames (H×W×3 uint8 each) to a 3×S×S uint8 tensor."""
+        """Preprocess one observation's upright frames (H×W×3 uint8 each) to a 3×S×S (or 3×S×2S) uint8 tensor."""
         return self.batch(agentview[None], wrist[None], train=train)[0]
 
     def batch(self, agentview: np.ndarray, wrist: np.ndarray, train: bool = False) -> torch.Tensor:
-        """Preprocess B frames per camera (B×H×W×3 uint8) to B×3×S×S uint8."""
+        """Preprocess B upright frames per camera (B×H×W×3 uint8) to B×3×S×S uint8 (B×3×S×2S side by side)."""
         tiles = [self._camera(frames, train) for frames in (agentview, wrist)]
         image = torch.cat(tiles, dim=-1)
         if train and any((self.brightness, self.contrast, self.saturation, self.hue)):
@@ -75,13 +91,12 @@ class ImagePreprocessing:
                 f"camera frames must be B×H×W×3 uint8, got shape {frames.shape} dtype {frames.dtype}"
             )
         x = torch.from_numpy(np.ascontiguousarray(frames)).permute(0, 3, 1, 2).float() / 255.0
-        if self.rotate_180:
-            x = torch.flip(x, dims=(-2, -1))
         h, w = x.shape[-2:]
         crop = (max(1, round(h * self.crop_scale)), max(1, round(w * self.crop_scale)))
         if crop != (h, w):
             x = (RandomCrop(crop, p=1.0) if train else CenterCrop(crop, p=1.0))(x)
-        size = (self.image_size, self.image_size // 2)
+        width = self.image_size // 2 if self.tiling == "squashed_halves" else self.image_size
+        size = (self.image_size, width)
         return resize(x, size, interpolation="bilinear", antialias=True)
 
     def _color_jitter(self):

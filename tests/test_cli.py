@@ -63,8 +63,10 @@ def read_metrics(tmp_path: Path) -> list[dict]:
 def test_seeded_fit_logs_exact_losses_and_its_checkpoint_acts(tmp_path):
     data = tmp_path / "data"
     data.mkdir()
+    # named so that LIBERO's task.language (the default instruction convention) is the problem_info text
     write_libero_hdf5(
-        data / "KITCHEN_SCENE1_put_the_bowl_demo.hdf5", [random_episode(6, s) for s in range(3)]
+        data / "KITCHEN_SCENE1_put_the_black_bowl_on_the_plate_demo.hdf5",
+        [random_episode(6, s) for s in range(3)],
     )
     config = write_config(tmp_path, str(data))
     main(["fit", "--config", str(config)])

@@ -16,16 +16,78 @@ from clap_lightning.observation import ImagePreprocessing
 from tests.conftest import random_episode, write_libero_hdf5
 
 
-def test_instruction_from_problem_info_or_file_name(tmp_path, libero_file):
+def test_instruction_conventions_task_language_by_default_or_problem_info(tmp_path, libero_file):
+    # task_language: LIBERO's task.language, from the task's BDDL file name, else the file's own name
     source = LiberoHdf5Source([libero_file])
+    assert source.instruction_convention == "task_language"
     assert [e.instruction for e in source.episodes()] == ["put the black bowl on the plate"] * 3
+    named = write_libero_hdf5(
+        tmp_path / "KITCHEN_SCENE3_turn_on_the_stove_demo.hdf5",
+        [random_episode(3, 0)],
+        instruction="Turn the  stove on",
+    )
+    assert LiberoHdf5Source([named]).episodes()[0].instruction == "turn on the stove"
+    assert LiberoHdf5Source([named], instruction="bddl").episodes()[0].instruction == "Turn the stove on"
+    with h5py.File(named, "a") as f:  # LIBERO's files (and the recorder's) name the BDDL file they came from
+        f["data"].attrs["bddl_file_name"] = (
+            "bddl_files/libero_spatial/pick_up_the_black_bowl_on_the_plate.bddl"
+        )
+    assert LiberoHdf5Source([named]).episodes()[0].instruction == "pick up the black bowl on the plate"
+    with h5py.File(
+        named, "a"
+    ) as f:  # LIBERO-PRO suites that perturb the instruction: only the BDDL text is right
+        f["data"].attrs["bddl_file_name"] = "bddl_files/libero_goal_lan/KITCHEN_SCENE3_turn_on_the_stove.bddl"
+    assert LiberoHdf5Source([named]).episodes()[0].instruction == "Turn the stove on"
     bare = write_libero_hdf5(
         tmp_path / "LIVING_ROOM_SCENE2_pick_up_the_ketchup_demo.hdf5",
         [random_episode(3, 0)],
         problem_info=False,
     )
-    assert LiberoHdf5Source([bare]).episodes()[0].instruction == "pick up the ketchup"
+    assert LiberoHdf5Source([bare], instruction="bddl").episodes()[0].instruction == "pick up the ketchup"
     assert instruction_from_filename("KITCHEN_SCENE10_turn_on_the_stove_demo.hdf5") == "turn on the stove"
+    with pytest.raises(
+        ValueError, match="LiberoHdf5Source.instruction='problem' is not an instruction convention"
+    ):
+        LiberoHdf5Source([bare], instruction="problem")
+
+
+def test_task_language_rule_matches_libero_names():
+    from clap_lightning.instruction import task_instruction, task_language
+
+    assert task_language("KITCHEN_SCENE10_close_the_top_drawer_of_the_cabinet.bddl") == (
+        "close the top drawer of the cabinet"
+    )
+    assert task_language(
+        "LIVING_ROOM_SCENE2_put_both_the_alphabet_soup_and_the_tomato_sauce_in_the_basket"
+    ) == ("put both the alphabet soup and the tomato sauce in the basket")
+    assert (
+        task_language("pick_up_the_black_bowl_on_the_plate_demo.hdf5")
+        == "pick up the black bowl on the plate"
+    )
+    bddl = "Pick the akita black bowl on the plate"
+    for suite, expected in [
+        ("libero_spatial", "pick up the black bowl on the plate"),
+        ("libero_spatial_swap", "pick up the black bowl on the plate"),
+        ("libero_spatial_object", "pick up the black bowl on the plate"),
+        ("libero_spatial_lan", bddl),
+        ("libero_10_task", bddl),
+        (None, "pick up the black bowl on the plate"),
+    ]:
+        assert task_instruction(suite, "pick_up_the_black_bowl_on_the_plate.bddl", bddl) == expected, suite
+    assert task_instruction("libero_spatial", "x.bddl", bddl, "bddl") == bddl
+
+
+def test_hdf5_frames_come_out_upright(tmp_path):
+    """LIBERO's files store OpenGL (upside-down) frames; the reader rotates them, an ``opencv`` file is read as is."""
+    path = write_libero_hdf5(tmp_path / "KITCHEN_SCENE1_x_demo.hdf5", [random_episode(2, 0)], size=8)
+    with h5py.File(path, "r") as f:
+        stored = f["data/demo_0/obs/agentview_rgb"][1], f["data/demo_0/obs/eye_in_hand_rgb"][1]
+    agentview, wrist = LiberoHdf5Source([path]).frames(0, 1)
+    np.testing.assert_array_equal(agentview, stored[0][::-1, ::-1])
+    np.testing.assert_array_equal(wrist, stored[1][::-1, ::-1])
+    with h5py.File(path, "a") as f:
+        f["data"].attrs["macros_image_convention"] = "opencv"
+    np.testing.assert_array_equal(LiberoHdf5Source([path]).frames(0, 1)[0], stored[0])
 
 
 def test_chunks_pad_the_episode_end_with_its_last_action():
@@ -99,15 +161,15 @@ def test_stats_file_and_out_of_range_validation_data(tmp_path, libero_file):
         ).action_stats()
 
 
-def test_preprocessing_rotates_crops_and_tiles_both_cameras():
+def test_preprocessing_crops_and_tiles_both_cameras_without_flipping():
     prep = ImagePreprocessing(image_size=8, crop_scale=1.0, brightness=0, contrast=0, saturation=0, hue=0)
     agent = np.zeros((1, 8, 8, 3), np.uint8)
-    agent[0, 0, 0] = 255  # top-left pixel: after the 180° rotation it is bottom-right
+    agent[0, 0, 0] = 255  # top-left pixel stays top-left: orientation is the source's business
     wrist = np.full((1, 8, 8, 3), 100, np.uint8)
     out = prep.batch(agent, wrist, train=False)[0]
     assert out.shape == (3, 8, 8)
     left, right = out[:, :, :4], out[:, :, 4:]
-    assert left[:, -1, -1].float().mean() > 0 and left[:, 0, 0].sum() == 0
+    assert left[:, 0, 0].float().mean() > 0 and left[:, -1, -1].sum() == 0
     assert (right == 100).all()
     # Evaluation preprocessing is deterministic; training augmentation is not.
     frames = np.random.default_rng(0).integers(0, 255, (2, 64, 64, 3), dtype=np.uint8)
@@ -117,3 +179,17 @@ def test_preprocessing_rotates_crops_and_tiles_both_cameras():
     assert not torch.equal(prep.batch(frames, frames, train=True), prep.batch(frames, frames, train=True))
     with pytest.raises(ValueError, match="uint8"):
         prep.batch(frames.astype(np.float32), frames)
+
+
+def test_side_by_side_tiling_keeps_two_square_crops():
+    """VLA-0's tiling: each camera's crop at image_size × image_size, next to each other."""
+    frames = np.random.default_rng(0).integers(0, 255, (1, 64, 64, 3), dtype=np.uint8)
+    wrist = np.zeros_like(frames)
+    side = ImagePreprocessing(image_size=32, tiling="side_by_side").batch(frames, wrist)[0]
+    squashed = ImagePreprocessing(image_size=32).batch(frames, wrist)[0]
+    assert side.shape == (3, 32, 64) and squashed.shape == (3, 32, 32)
+    single = ImagePreprocessing(image_size=32, tiling="side_by_side")._camera(frames, train=False)
+    assert torch.equal(side[:, :, :32], (single[0].clamp(0, 1) * 255).round().to(torch.uint8))
+    assert (side[:, :, 32:] == 0).all()
+    with pytest.raises(ValueError, match="tiling='stacked' is not one of squashed_halves, side_by_side"):
+        ImagePreprocessing(tiling="stacked")

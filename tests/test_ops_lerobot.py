@@ -235,7 +235,7 @@ def test_trains_through_the_datamodule_with_workers(tmp_path, tiny_backbone):
     data = ActionChunkDataModule(
         LeRobotSource(str(root)),
         horizon=8,
-        image=ImagePreprocessing(image_size=32, rotate_180=False),
+        image=ImagePreprocessing(image_size=32),
         batch_size=4,
         num_workers=2,
     )

@@ -177,7 +177,7 @@ def test_example_configs_instantiate(tiny_model_dir, tmp_path):
         ],
         run=False,
     )
-    assert cli.datamodule.image.rotate_180 is False  # LeRobot LIBERO copies are stored rotated already
+    assert cli.datamodule.source.rotate_180 is False  # LeRobot LIBERO copies are stored upright already
     assert len(cli.datamodule.source.episodes()) == 10
     assert any(type(c).__name__ == "RichProgressBar" for c in cli.trainer.callbacks)
     data_dir = tmp_path / "h5"

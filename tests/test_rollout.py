@@ -301,3 +301,86 @@ def test_callback_shards_by_rank(monkeypatch):
     )
     callback.on_train_epoch_end(trainer, module)
     assert seen["keys"] == [("libero_goal", 0, 1), ("libero_goal", 1, 0), ("libero_goal", 1, 2)]
+
+
+def test_evaluate_refuses_a_checkpoint_trained_on_another_instruction_convention(tmp_path):
+    from types import SimpleNamespace
+
+    def trained_with(convention):
+        def factory():
+            policy = FakeChunkPolicy()
+            policy.metadata = SimpleNamespace(instruction=convention)
+            return policy
+
+        return factory
+
+    common = dict(suites=["libero_goal"], task_ids=[0], episodes_per_task=1, num_workers=0, progress=False)
+    with pytest.raises(
+        ValueError,
+        match="trained on instructions following the 'bddl' convention but the "
+        "evaluation prompts with 'task_language'; pass --instruction bddl",
+    ):
+        evaluate(
+            output=str(tmp_path / "a.json"),
+            env_factory=fake_env_factory(),
+            policy_factory=trained_with("bddl"),
+            **common,
+        )
+    data = evaluate(
+        output=str(tmp_path / "b.json"),
+        instruction="bddl",
+        env_factory=fake_env_factory(),
+        policy_factory=trained_with("bddl"),
+        **common,
+    )
+    fingerprint = data["fingerprint"]
+    assert fingerprint["instruction"] == "bddl" and fingerprint["protocol"]["instruction"] == "bddl"
+    assert fingerprint["frames"].startswith("upright") and "rotate_180" not in fingerprint["protocol"]
+    with pytest.raises(ValueError, match="different protocol"):  # a file is resumed only under its convention
+        evaluate(
+            output=str(tmp_path / "b.json"),
+            env_factory=fake_env_factory(),
+            policy_factory=trained_with("task_language"),
+            **common,
+        )
+    with pytest.raises(ValueError, match="instruction='BDDL' is not an instruction convention"):
+        RolloutProtocol(instruction="BDDL")
+
+
+def test_callback_prompts_with_the_training_datas_convention():
+    from types import SimpleNamespace
+
+    callback = LiberoRolloutCallback(suites=["libero_goal"], task_ids=[0], num_workers=0)
+    callback._set_instruction(SimpleNamespace(metadata=SimpleNamespace(instruction="bddl")))
+    assert callback.protocol.instruction == "bddl"
+    pinned = LiberoRolloutCallback(
+        suites=["libero_goal"], task_ids=[0], num_workers=0, instruction="task_language"
+    )
+    with pytest.raises(ValueError, match="'bddl' convention"):
+        pinned._set_instruction(SimpleNamespace(metadata=SimpleNamespace(instruction="bddl")))
+
+
+def test_checkpoint_metadata_records_instruction_and_tiling_and_reads_old_orientation_flags():
+    from clap_lightning.actions import ActionStats
+    from clap_lightning.data.datamodule import DataMetadata
+    from clap_lightning.module import metadata_from_dict, metadata_to_dict
+    from clap_lightning.observation import ImagePreprocessing
+    from clap_lightning.template import ActionUnits
+
+    metadata = DataMetadata(
+        ActionStats((-1.0,) * 7, (1.0,) * 7),
+        ActionUnits(),
+        ImagePreprocessing(tiling="side_by_side"),
+        8,
+        "task_language",
+    )
+    saved = metadata_to_dict(metadata)
+    assert saved["instruction"] == "task_language" and saved["image"]["tiling"] == "side_by_side"
+    assert metadata_from_dict(json.loads(json.dumps(saved))) == metadata
+    # a checkpoint from before orientation moved into the sources: either flag meant upright model inputs
+    for old_flag in (True, False):
+        old = {**saved, "image": {**saved["image"], "rotate_180": old_flag}}
+        old.pop("instruction")
+        old["image"].pop("tiling")
+        loaded = metadata_from_dict(old)
+        assert loaded.image == ImagePreprocessing() and loaded.instruction is None

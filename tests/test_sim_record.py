@@ -117,3 +117,39 @@ def test_render_off_keeps_physics_and_frames():
             env.reset(50)
     finally:
         env.close()
+
+
+def test_same_state_gives_the_same_model_input_through_the_file_and_through_the_env(recorded_demo):
+    """recorder → HDF5 → dataset and env → policy: bit-identical upright model inputs and the same instruction."""
+    import torch
+
+    from clap_lightning.data import LiberoHdf5Source
+    from clap_lightning.data.dataset import ChunkDataset
+    from clap_lightning.observation import ImagePreprocessing
+
+    path, _ = recorded_demo
+    source = LiberoHdf5Source([path])
+    image = ImagePreprocessing()
+    dataset = ChunkDataset(source, [0], 8, image, train=False)
+    with h5py.File(path, "r") as f:
+        actions = f["data/demo_0/actions"][:3]
+        raw_stored = f["data/demo_0/obs/agentview_rgb"][3]
+    env = LiberoEnv("libero_spatial", 0, camera_size=64)
+    try:
+        raw = env.reset(0, render=False)
+        for i in range(10):  # the recorder's protocol: 10 unrecorded wait steps, then the demo's actions
+            raw, _, _, _ = env.step(WAIT_ACTION, render=i == 9)
+        observation = env.to_observation(raw)
+        assert torch.equal(image(observation.agentview, observation.wrist), dataset[0]["image"])
+        for action in actions:
+            raw, _, _, _ = env.step(action, render=True)
+        observation = env.to_observation(raw)
+        assert torch.equal(image(observation.agentview, observation.wrist), dataset[3]["image"])
+        # the frames the policy gets are upright (LIBERO's raw ones rotated), as the file's are after reading
+        np.testing.assert_array_equal(observation.agentview, raw["agentview_image"][::-1, ::-1])
+        np.testing.assert_array_equal(
+            raw["agentview_image"], raw_stored
+        )  # the file keeps LIBERO's raw frames
+        assert dataset[0]["instruction"] == env.instruction == source.episodes()[0].instruction
+    finally:
+        env.close()

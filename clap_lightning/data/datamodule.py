@@ -23,12 +23,14 @@ log = logging.getLogger(__name__)
 
 @dataclass(frozen=True)
 class DataMetadata:
-    """What a policy needs from its training data to act: statistics, units, image preprocessing, horizon."""
+    """What a policy needs from its training data to act: statistics, units, image preprocessing, horizon,
+    and the instruction convention of its texts (``task_language`` / ``bddl``; None when not declared)."""
 
     stats: ActionStats
     units: ActionUnits
     image: ImagePreprocessing
     horizon: int
+    instruction: str | None = None
 
 
 class ActionChunkDataModule(L.LightningDataModule):
@@ -84,7 +86,15 @@ class ActionChunkDataModule(L.LightningDataModule):
 
     # -- metadata -------------------------------------------------------------------------------------
     def metadata(self) -> DataMetadata:
-        return DataMetadata(self.action_stats(), self.source.units, self.image, self.horizon)
+        convention = getattr(self.source, "instruction_convention", None)
+        if self.val_source is not None:
+            other = getattr(self.val_source, "instruction_convention", None)
+            if other != convention:
+                raise ValueError(
+                    f"data.source follows the instruction convention {convention!r} but data.val_source "
+                    f"follows {other!r}; set both sources' instruction option to the same value"
+                )
+        return DataMetadata(self.action_stats(), self.source.units, self.image, self.horizon, convention)
 
     def action_stats(self) -> ActionStats:
         if self._stats is None:

@@ -16,6 +16,8 @@ import numpy as np
 
 from clap_lightning.actions import ActionStats
 from clap_lightning.data.source import EpisodeInfo, EpisodeSource
+from clap_lightning.instruction import TASK_LANGUAGE, check_convention
+from clap_lightning.observation import upright
 from clap_lightning.plugins import records_init_args
 from clap_lightning.template import ActionUnits
 
@@ -40,9 +42,9 @@ class LeRobotSource(EpisodeSource):
     ``meta/tasks.jsonl``) and v3.0 (many episodes per file, ``meta/episodes/*/*.parquet``,
     ``meta/tasks.parquet``). The instruction of an episode is the task of its first frame.
 
-    Orientation: the LeRobot copies of LIBERO (``physical-intelligence/libero``, ``HuggingFaceVLA/libero``)
-    store frames already rotated by 180° — set ``data.image.rotate_180: false`` with them (see
-    ``configs/examples/lerobot_libero.yaml``); LIBERO's own HDF5 files need ``true``.
+    Orientation: frames must come out upright, as from every source. The LeRobot copies of LIBERO
+    (``physical-intelligence/libero``, ``HuggingFaceVLA/libero``) are stored upright already; a dataset
+    recorded from raw (upside-down) OpenGL frames needs ``rotate_180: true``.
 
     Args:
         root: the dataset folder (the one holding ``meta/``).
@@ -53,6 +55,9 @@ class LeRobotSource(EpisodeSource):
         stats_from: ``data`` computes action min/max from the episodes; ``meta`` uses ``meta/stats.json``
             (an error if the file or its action entry is missing).
         video_tolerance_s: largest distance between a requested timestamp and the decoded video frame.
+        rotate_180: the dataset stores upside-down frames: rotate them on read.
+        instruction: the convention its task texts follow (the LIBERO copies carry ``task.language``:
+            ``task_language``; ``bddl`` for BDDL texts); recorded in the checkpoint, checked by ``evaluate``.
     """
 
     def __init__(
@@ -64,7 +69,11 @@ class LeRobotSource(EpisodeSource):
         episodes: list[int] | None = None,
         stats_from: str = "data",
         video_tolerance_s: float | None = None,
+        rotate_180: bool = False,
+        instruction: str = TASK_LANGUAGE,
     ) -> None:
+        self.instruction_convention = check_convention(instruction, "LeRobotSource.instruction")
+        self.rotate_180 = rotate_180
         if len(camera_keys) != 2:
             raise ValueError(
                 f"LeRobotSource.camera_keys needs two keys (third-person, wrist), got {camera_keys}"
@@ -292,9 +301,9 @@ class LeRobotSource(EpisodeSource):
 
     def frames(self, episode: int, step: int) -> tuple[np.ndarray, np.ndarray]:
         self.episodes()
-        return self._frame(episode, step, self.camera_keys[0]), self._frame(
-            episode, step, self.camera_keys[1]
-        )
+        frames = (self._frame(episode, step, key) for key in self.camera_keys)
+        agentview, wrist = (upright(f) for f in frames) if self.rotate_180 else frames
+        return agentview, wrist
 
     def _frame(self, episode: int, step: int, key: str) -> np.ndarray:
         record = self._records[episode]

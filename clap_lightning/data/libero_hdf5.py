@@ -9,17 +9,23 @@ from pathlib import Path
 import numpy as np
 
 from clap_lightning.data.source import EpisodeInfo, EpisodeSource
+from clap_lightning.instruction import TASK_LANGUAGE, check_convention, task_instruction, task_language
+from clap_lightning.observation import upright
 from clap_lightning.plugins import records_init_args
 from clap_lightning.template import ActionUnits
 
-_SCENE_PREFIX = re.compile(r"^((KITCHEN|LIVING_ROOM|STUDY)_SCENE\d+_)")
+_BDDL_LANGUAGE = re.compile(r"\(:language\s+([^)]*)\)")
 
 
 def instruction_from_filename(path: str | Path) -> str:
-    """LIBERO names files after the task: ``KITCHEN_SCENE3_turn_on_the_stove_demo.hdf5`` → "turn on the stove"."""
-    stem = Path(path).stem
-    stem = stem[: -len("_demo")] if stem.endswith("_demo") else stem
-    return _SCENE_PREFIX.sub("", stem).replace("_", " ").strip()
+    """LIBERO names files after the task: ``KITCHEN_SCENE3_turn_on_the_stove_demo.hdf5`` → "turn on the stove"
+    (the task's ``task.language``)."""
+    return task_language(Path(path).name)
+
+
+def _attr(data, key: str) -> str | None:
+    value = data.attrs.get(key)
+    return value.decode() if isinstance(value, bytes) else (None if value is None else str(value))
 
 
 def _demo_sort_key(name: str) -> tuple[int, str]:
@@ -31,11 +37,19 @@ def _demo_sort_key(name: str) -> tuple[int, str]:
 class LiberoHdf5Source(EpisodeSource):
     """Episodes from LIBERO-format HDF5 files (the original LIBERO datasets or files recorded here).
 
+    Frames come out upright: files in LIBERO's OpenGL convention (``macros_image_convention`` ``opengl``, or
+    absent) store them upside down and are rotated by 180° on read; ``opencv`` files are read as stored.
+
     Args:
         files: HDF5 files or folders of them (folders are searched for ``*.hdf5`` recursively).
         agentview_key: observation key of the third-person camera.
         wrist_key: observation key of the wrist camera.
         units: physical meaning of the actions (LIBERO: 0.05 m and 0.5 rad per unit; gripper -1 open, +1 close).
+        instruction: ``task_language``: LIBERO's ``task.language`` (from the task's BDDL file name, else the
+            file name ``<task>_demo.hdf5``), as the standard evaluation scripts and the LeRobot / RLDS copies
+            prompt, and the file's ``problem_info`` text for LIBERO-PRO suites that perturb the instruction
+            (``_lan``, ``_task``); ``bddl``: the ``problem_info`` (BDDL) text the file stores. Recorded in the
+            checkpoint; ``evaluate`` must use the same.
     """
 
     def __init__(
@@ -44,7 +58,9 @@ class LiberoHdf5Source(EpisodeSource):
         agentview_key: str = "agentview_rgb",
         wrist_key: str = "eye_in_hand_rgb",
         units: ActionUnits = ActionUnits(),  # noqa: B008 - frozen config value, shown by --help
+        instruction: str = TASK_LANGUAGE,
     ) -> None:
+        self.instruction_convention = check_convention(instruction, "LiberoHdf5Source.instruction")
         if isinstance(files, (str, Path)):
             files = [str(files)]
         if not files:
@@ -55,6 +71,7 @@ class LiberoHdf5Source(EpisodeSource):
         self._episodes: list[EpisodeInfo] | None = None
         self._actions: list[np.ndarray] = []
         self._handles: dict[str, object] = {}
+        self._flip: dict[str, bool] = {}
 
     def resolved_files(self) -> list[Path]:
         paths: list[Path] = []
@@ -92,6 +109,12 @@ class LiberoHdf5Source(EpisodeSource):
                     raise ValueError(f"{path}: no 'data' group; expected LIBERO's data/demo_N/... layout")
                 data = handle["data"]
                 instruction = self._instruction(data, path)
+                convention = (_attr(data, "macros_image_convention") or "opengl").lower()
+                if convention not in ("opengl", "opencv"):
+                    raise ValueError(
+                        f"{path}: data.attrs['macros_image_convention']={convention!r}; expected 'opengl' or 'opencv'"
+                    )
+                self._flip[str(path)] = convention == "opengl"
                 demos = sorted(data.keys(), key=_demo_sort_key)
                 if not demos:
                     raise ValueError(f"{path}: the 'data' group has no demonstrations")
@@ -127,19 +150,28 @@ class LiberoHdf5Source(EpisodeSource):
             raise ValueError(f"episodes have different action dimensions {sorted(dims)} in {self.files}")
         self._index, self._episodes, self._actions = index, episodes, actions
 
-    @staticmethod
-    def _instruction(data, path: Path) -> str:
-        info = data.attrs.get("problem_info")
+    def _instruction(self, data, path: Path) -> str:
+        bddl_text = None
+        info = _attr(data, "problem_info")
         if info is not None:
             try:
-                text = json.loads(info if isinstance(info, str) else info.decode()).get(
-                    "language_instruction"
-                )
+                bddl_text = json.loads(info).get("language_instruction")
             except (ValueError, AttributeError) as error:
                 raise ValueError(f"{path}: data.attrs['problem_info'] is not valid JSON ({error})") from error
-            if text:
-                return " ".join(str(text).split())
-        return instruction_from_filename(path)
+        if not bddl_text and (match := _BDDL_LANGUAGE.search(_attr(data, "bddl_file_content") or "")):
+            bddl_text = match.group(1)
+        bddl_file = _attr(data, "bddl_file_name")
+        suite = Path(bddl_file).parent.name if bddl_file else None
+        recording = _attr(data, "recording")
+        if recording:
+            try:
+                suite = json.loads(recording).get("suite", suite)
+            except ValueError:
+                pass
+        task_name = Path(bddl_file).name if bddl_file else path.name
+        return task_instruction(
+            suite, task_name, bddl_text or task_language(task_name), self.instruction_convention
+        )
 
     def actions(self, episode: int) -> np.ndarray:
         self.episodes()
@@ -154,7 +186,10 @@ class LiberoHdf5Source(EpisodeSource):
         if handle is None:  # opened lazily in each DataLoader worker
             handle = self._handles[path] = h5py.File(path, "r")
         obs = handle["data"][demo]["obs"]
-        return np.asarray(obs[self.agentview_key][step]), np.asarray(obs[self.wrist_key][step])
+        agentview, wrist = np.asarray(obs[self.agentview_key][step]), np.asarray(obs[self.wrist_key][step])
+        if self._flip[path]:
+            return upright(agentview), upright(wrist)
+        return agentview, wrist
 
     def __getstate__(self) -> dict:
         state = dict(self.__dict__)

@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from clap_lightning.data.libero_hdf5 import LiberoHdf5Source
+from clap_lightning.instruction import TASK_LANGUAGE
 from clap_lightning.plugins import records_init_args
 from clap_lightning.template import ActionUnits
 
@@ -24,6 +25,8 @@ class SimulatorDemoSource(LiberoHdf5Source):
         camera_size: camera frame height and width.
         max_steps: step limit of an expert episode.
         seed: env seed.
+        instruction: ``task_language`` (LIBERO's ``task.language``, as the standard evaluation prompts) or
+            ``bddl`` (the ``problem_info`` text the files store); see `LiberoHdf5Source`.
     """
 
     def __init__(
@@ -35,6 +38,7 @@ class SimulatorDemoSource(LiberoHdf5Source):
         camera_size: int = 128,
         max_steps: int = 300,
         seed: int = 7,
+        instruction: str = TASK_LANGUAGE,
     ) -> None:
         self.root, self.suite, self.task_ids, self.init_states = (
             root,
@@ -43,7 +47,13 @@ class SimulatorDemoSource(LiberoHdf5Source):
             list(init_states),
         )
         self.camera_size, self.max_steps, self.seed = camera_size, max_steps, seed
-        super().__init__([str(Path(root) / suite)], units=ActionUnits())
+        super().__init__([str(Path(root) / suite)], units=ActionUnits(), instruction=instruction)
+
+    def check(self) -> None:
+        """Validate the suite, task ids and init states (no env is built; the recording happens in training)."""
+        from clap_lightning.sim.record import _task_info
+
+        _task_info(self.suite, self.task_ids, self.init_states)
 
     def resolved_files(self) -> list[Path]:
         if getattr(self, "_recorded", None) is None:

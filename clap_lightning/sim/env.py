@@ -14,7 +14,8 @@ from typing import Any
 
 import numpy as np
 
-from clap_lightning.observation import Observation
+from clap_lightning.instruction import TASK_LANGUAGE, check_convention, task_instruction
+from clap_lightning.observation import Observation, upright
 
 BASE_SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10", "libero_90")
 """The five original LIBERO suites."""
@@ -183,19 +184,28 @@ def _task_and_init_states(suite: str, task_id: int):
 class LiberoEnv:
     """One task of a LIBERO / LIBERO-PRO suite behind the standard evaluation protocol.
 
-    Wraps LIBERO's ``OffScreenRenderEnv`` (seeded once, like openpi / VLA-0). Rendering dominates the cost, so
-    camera frames are rendered only when asked: the camera sensors stay on robosuite's sampling schedule (so the
-    physics and the frames of the rendered steps are exactly those of an env rendering every step) but skip the
-    render call when ``render=False``.
+    Wraps LIBERO's ``OffScreenRenderEnv``. Rendering dominates the cost, so camera frames are rendered only when
+    asked: the camera sensors stay on robosuite's sampling schedule (so the physics and the frames of the rendered
+    steps are exactly those of an env rendering every step) but skip the render call when ``render=False``.
+    Raw observations keep LIBERO's upside-down frames (what the recorder stores, as LIBERO's own files do);
+    :meth:`to_observation` hands the policy upright ones, as the standard scripts do.
+
+    Episode identity: the standard scripts seed the env once and run episodes ``0, 1, ...`` in order, so episode
+    ``i`` gets the fixture placement of the ``i``-th reset of the seeded stream (the seed moves the fixtures on
+    every reset, and init states fix only the joints). ``reset(i)`` starts from exactly that stream position
+    (replaying the earlier resets without rendering the first time it is asked for), so episode ``i`` starts
+    from the same scene whether it runs first or last, in any worker, retried or resumed. The stream is
+    private: LIBERO seeds numpy's global RNG, which is saved and restored around every reset.
 
     Args:
         suite: benchmark suite name (see :func:`suite_names`).
         task_id: task index within the suite.
         camera_size: height and width of both camera frames.
-        seed: env seed; it moves the fixtures on every reset, so it is part of the protocol. Like openpi /
-            VLA-0 the env is seeded once, so episode ``i``'s fixture placement depends on the resets before it
-            (``num_resets``); unlike them the stream is private (LIBERO seeds numpy's global RNG).
-        hard_reset: rebuild the MuJoCo model on every reset (LIBERO's default; ≈ 4.5 s instead of ≈ 0.8 s).
+        seed: env seed; part of the protocol (it places the fixtures).
+        hard_reset: rebuild the MuJoCo model on every reset (LIBERO's default; ≈ 5.5 s instead of ≈ 0.3 s). The
+            fast reset gives the same poses, joint states and first frames (``tests/test_sim_protocol.py``).
+        instruction: ``task_language`` (the standard scripts' ``task.language``; the BDDL text for LIBERO-PRO
+            suites that perturb the instruction) or ``bddl`` (the BDDL text, ``env.language_instruction``).
         renderer: ``MUJOCO_GL`` backend; None chooses one (see :func:`select_renderer`).
     """
 
@@ -206,8 +216,10 @@ class LiberoEnv:
         camera_size: int = 256,
         seed: int = 7,
         hard_reset: bool = False,
+        instruction: str = TASK_LANGUAGE,
         renderer: str | None = None,
     ) -> None:
+        check_convention(instruction, "instruction")
         self.renderer = select_renderer(renderer)
         mujoco_version_warning()
         task, init_states = _task_and_init_states(suite, task_id)
@@ -230,17 +242,18 @@ class LiberoEnv:
             "hard_reset": hard_reset,
         }
         self.env = OffScreenRenderEnv(**self.env_kwargs)
-        # LIBERO's env.seed is np.random.seed: the global RNG places the fixtures on every reset. Keep a private
-        # copy of that stream so the caller's own np.random use neither changes episodes nor is reseeded by them.
         self.reseed(seed)
-        # For PRO suites task.language is the unperturbed one; the env reads the BDDL file's instruction.
-        self.instruction: str = self.env.language_instruction
+        self.instruction_convention = instruction
+        self.bddl_instruction: str = self.env.language_instruction
+        """The BDDL file's ``(:language ...)`` text (what LIBERO's HDF5 files store in ``problem_info``)."""
+        self.instruction: str = task_instruction(suite, task.bddl_file, self.bddl_instruction, instruction)
+        """What the policy is prompted with, under the instruction convention."""
         self._render = True
         self._blank = np.zeros((camera_size, camera_size, 3), dtype=np.uint8)
         self._gate_cameras()
 
     def reseed(self, seed: int | None = None) -> None:
-        """Restart the env's seeded stream: the next reset places the fixtures like the first one after construction.
+        """Seed the env's placement stream again (``reset(i)`` then gives the ``i``-th placement of the new seed).
 
         Args:
             seed: new seed; None keeps ``self.seed``.
@@ -248,9 +261,35 @@ class LiberoEnv:
         self.seed = self.seed if seed is None else seed
         caller = np.random.get_state()
         self.env.seed(self.seed)
-        self._rng_state = np.random.get_state()
+        # _stream[k]: the global RNG state a sequential run is in after k resets (LIBERO's env.seed is
+        # np.random.seed, and each reset draws the placements from it).
+        self._stream = [np.random.get_state()]
         np.random.set_state(caller)
         self.num_resets = 0
+
+    def _reset_at(self, index: int) -> None:
+        """``env.reset()`` as the ``index``-th reset (0-based) of the seeded sequential run."""
+        caller = np.random.get_state()
+        try:
+            inner = self.robosuite_env
+            hard = inner.hard_reset
+            try:
+                # Replay the resets a sequential run makes before this one. Only their draws matter (the reset
+                # that follows sets the scene), and a fast reset draws what a hard one does, so replay fast.
+                inner.hard_reset = False
+                while len(self._stream) <= index:
+                    np.random.set_state(self._stream[-1])
+                    self.env.reset()
+                    self._stream.append(np.random.get_state())
+            finally:
+                inner.hard_reset = hard
+            np.random.set_state(self._stream[index])
+            self.env.reset()
+            if len(self._stream) == index + 1:
+                self._stream.append(np.random.get_state())
+        finally:
+            np.random.set_state(caller)
+        self.num_resets = index + 1
 
     @property
     def robosuite_env(self):
@@ -281,21 +320,15 @@ class LiberoEnv:
         return raw_obs
 
     def reset(self, episode: int, render: bool = True) -> dict:
-        """Reset and set init state ``episode``; return the raw observation (camera frames when ``render``)."""
+        """Reset as the sequential run's ``episode``-th reset and set init state ``episode``; return the raw
+        observation (camera frames when ``render``). ``num_resets`` is then ``episode + 1``."""
         if not 0 <= episode < self.num_init_states:
             raise ValueError(
                 f"episode {episode} is out of range for {self.suite!r} task {self.task_id} "
                 f"({self.num_init_states} init states)"
             )
         self._render = False
-        caller = np.random.get_state()
-        np.random.set_state(self._rng_state)
-        try:
-            self.env.reset()
-        finally:
-            self._rng_state = np.random.get_state()
-            np.random.set_state(caller)
-        self.num_resets += 1
+        self._reset_at(episode)
         # robosuite's gripper integrates its command in `current_action`, which only a hard reset (a new model)
         # clears; without this the previous episode's grip would leak into this one.
         for robot in self.robosuite_env.robots:
@@ -326,13 +359,14 @@ class LiberoEnv:
         }
 
     def to_observation(self, raw_obs: dict) -> Observation:
-        """The policy input for a raw observation: raw (unrotated) frames, instruction and the 8-D state."""
+        """The policy input for a raw observation: upright frames (LIBERO's raw ones rotated by 180°, as the
+        standard scripts and the LeRobot / RLDS copies have them), the instruction and the 8-D state."""
         missing = [f"{c}_image" for c in CAMERAS if f"{c}_image" not in raw_obs]
         if missing:
             raise KeyError(f"raw observation has no camera frames {missing}: step or reset with render=True")
         return Observation(
-            agentview=raw_obs["agentview_image"],
-            wrist=raw_obs["robot0_eye_in_hand_image"],
+            agentview=upright(raw_obs["agentview_image"]),
+            wrist=upright(raw_obs["robot0_eye_in_hand_image"]),
             instruction=self.instruction,
             state=robot_state(raw_obs),
         )
@@ -348,6 +382,8 @@ class LiberoEnv:
             "camera_size": self.camera_size,
             "seed": self.seed,
             "hard_reset": self.hard_reset,
+            "instruction": self.instruction_convention,
+            "frames": "upright (raw frames rotated 180°)",
             "versions": package_versions(),
         }
 

@@ -90,10 +90,35 @@ def protocol_fingerprint(protocol: RolloutProtocol, suites: list[str], renderer:
         "step_limits": {suite: protocol.step_limit(suite) for suite in suites},
         "versions": package_versions(),
         "renderer": renderer,
-        "rotation": "raw (upside-down) frames to the policy; rotated 180° by its preprocessing"
-        if protocol.rotate_180
-        else "raw (upside-down) frames to the policy; no rotation",
+        "instruction": protocol.instruction,
+        "frames": "upright: the env wrapper rotates LIBERO's raw frames by 180°, the policy never flips",
+        "episode_placement": "episode i: init state i and the i-th reset of the seeded stream (sequential run)",
     }
+
+
+def check_instruction_convention(policy, protocol: RolloutProtocol) -> None:
+    """Refuse a policy whose training data followed another instruction convention than ``protocol``.
+
+    A policy without ``metadata.instruction`` (a test double, a checkpoint from before it was recorded) passes
+    with a warning when it has metadata at all.
+    """
+    import warnings
+
+    metadata = getattr(policy, "metadata", None)
+    if metadata is None:
+        return
+    trained = getattr(metadata, "instruction", None)
+    if trained is None:
+        warnings.warn(
+            f"the checkpoint does not record the instruction convention it was trained with; evaluating with "
+            f"--instruction {protocol.instruction}",
+            stacklevel=2,
+        )
+    elif trained != protocol.instruction:
+        raise ValueError(
+            f"the checkpoint was trained on instructions following the {trained!r} convention but the evaluation "
+            f"prompts with {protocol.instruction!r}; pass --instruction {trained} (or retrain)"
+        )
 
 
 class ResultsFile:
@@ -115,7 +140,7 @@ class ResultsFile:
             ) from error
         stored_fp, current_fp = data.get("fingerprint", {}), self.header["fingerprint"]
         checks = {"policy": (data.get("policy"), self.header["policy"])}
-        for name in ("protocol", "versions", "renderer", "rotation"):
+        for name in ("protocol", "versions", "renderer", "instruction", "frames", "episode_placement"):
             checks[name] = (stored_fp.get(name), current_fp.get(name))
         # suites may be added on resume; the limits of the suites in both must agree
         shared = set(stored_fp.get("step_limits", {})) & set(current_fp["step_limits"])
@@ -168,7 +193,7 @@ def evaluate(
     replan_steps: int | None = None,
     camera_size: int = 256,
     hard_reset: bool = False,
-    rotate_180: bool = True,
+    instruction: str = "task_language",
     record_video: bool = False,
     overwrite: bool = False,
     device: str | None = None,
@@ -178,7 +203,8 @@ def evaluate(
 ) -> dict:
     """Evaluate a checkpoint (or the scripted expert) closed-loop on LIBERO / LIBERO-PRO suites.
 
-    Episode ``i`` of every task starts from init state ``i``. Results go to ``output`` after every episode;
+    Episode ``i`` of every task starts from init state ``i`` and the fixture placement the standard sequential
+    run gives it, whichever worker runs it and in whatever order. Results go to ``output`` after every episode;
     running again with the same ``output`` resumes (finished episodes are skipped).
 
     Args:
@@ -196,9 +222,10 @@ def evaluate(
         action_horizon: chunk steps executed open-loop per policy query.
         replan_steps: override of ``action_horizon`` (e.g. 5 as openpi).
         camera_size: camera resolution (square).
-        hard_reset: rebuild the MuJoCo model on every reset.
-        rotate_180: the policy's preprocessing rotates the raw (upside-down) frames by 180°; checked against
-            the checkpoint and recorded in the fingerprint.
+        hard_reset: rebuild the MuJoCo model on every reset (same physics and first frames as the fast reset).
+        instruction: ``task_language`` (the standard scripts' ``task.language``; the perturbed BDDL text for
+            LIBERO-PRO ``_lan`` / ``_task`` suites) or ``bddl`` (the BDDL text); must be the convention the
+            checkpoint was trained with (checked) and is recorded in the fingerprint.
         record_video: render every step (slow); videos are not stored in the results file.
         overwrite: discard an existing ``output`` instead of resuming it.
         device: torch device for the model; None picks CUDA when available.
@@ -229,7 +256,7 @@ def evaluate(
         replan_steps=replan_steps,
         camera_size=camera_size,
         hard_reset=hard_reset,
-        rotate_180=rotate_180,
+        instruction=instruction,
     )
     keys = episode_keys(list(suites), task_ids, episodes_per_task)
     renderer = None
@@ -262,12 +289,7 @@ def evaluate(
 
                 device = "cuda" if torch.cuda.is_available() else None
             chunk_policy = Policy.from_checkpoint(checkpoint, device=device)
-        image = getattr(getattr(chunk_policy, "metadata", None), "image", None)
-        if image is not None and getattr(image, "rotate_180", rotate_180) != rotate_180:
-            raise ValueError(
-                f"the checkpoint's image preprocessing has rotate_180={image.rotate_180} but the evaluation "
-                f"protocol says rotate_180={rotate_180}; pass --rotate_180 {str(image.rotate_180).lower()}"
-            )
+        check_instruction_convention(chunk_policy, protocol)
         horizon = getattr(chunk_policy, "horizon", None)
         if horizon is not None and horizon < protocol.steps_per_query:
             raise ValueError(

@@ -9,6 +9,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 
+from clap_lightning.instruction import TASK_LANGUAGE, check_convention
 from clap_lightning.sim.env import BASE_SUITES, NUM_WAIT_STEPS, WAIT_ACTION, suite_names
 
 TASKS_PER_SUITE: dict[str, int] = {
@@ -62,7 +63,9 @@ def num_tasks(suite: str) -> int:
 
 @dataclass
 class RolloutProtocol:
-    """How one closed-loop episode is run and judged. Episode ``i`` of a task starts from init state ``i``.
+    """How one closed-loop episode is run and judged. Episode ``i`` of a task starts from init state ``i`` and
+    the ``i``-th fixture placement of the seeded stream (as in the standard sequential run), with upright
+    frames handed to the policy.
 
     Args:
         seed: env seed (``env.seed``); it moves objects even with fixed init states, so it is protocol.
@@ -74,9 +77,11 @@ class RolloutProtocol:
             queried again (CLAP executes all 8).
         replan_steps: overrides ``action_horizon`` (e.g. 5 as in openpi); ``None`` uses ``action_horizon``.
         camera_size: square resolution of both camera frames.
-        hard_reset: rebuild the MuJoCo model on every reset (slow, ≈ 4.5 s) instead of reusing it (≈ 0.8 s).
-        rotate_180: frames are handed to the policy raw (upside down); the policy's preprocessing rotates
-            them by 180° when this is true. Recorded so results state which convention was evaluated.
+        hard_reset: rebuild the MuJoCo model on every reset (slow, ≈ 4.5 s) instead of reusing it (≈ 0.3 s);
+            both give the same physics and first frames (``tests/test_sim_protocol.py``).
+        instruction: the text the policy is prompted with: ``task_language`` (the standard scripts'
+            ``task.language``; the perturbed BDDL text for the LIBERO-PRO ``_lan`` / ``_task`` suites) or ``bddl``
+            (the BDDL file's text everywhere). Must match the checkpoint's training data.
     """
 
     seed: int = 7
@@ -87,7 +92,7 @@ class RolloutProtocol:
     replan_steps: int | None = None
     camera_size: int = 256
     hard_reset: bool = False
-    rotate_180: bool = True
+    instruction: str = TASK_LANGUAGE
 
     def __post_init__(self) -> None:
         if self.num_wait_steps < 0:
@@ -102,6 +107,7 @@ class RolloutProtocol:
             raise ValueError(f"replan_steps must be >= 1 or None, got {self.replan_steps}")
         if self.camera_size < 8:
             raise ValueError(f"camera_size must be >= 8, got {self.camera_size}")
+        check_convention(self.instruction, "instruction")
         self.wait_action = [float(a) for a in self.wait_action]
 
     @property

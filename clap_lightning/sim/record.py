@@ -148,7 +148,7 @@ def _write(path: str, env: LiberoEnv, demos: list[tuple[int, dict]], config: dic
     problem_info = {
         "problem_name": inner.parsed_problem["problem_name"],
         "domain_name": getattr(env.env, "domain_name", None),
-        "language_instruction": env.instruction,
+        "language_instruction": env.bddl_instruction,
     }
     with h5py.File(tmp, "w") as f:
         data = f.create_group("data")

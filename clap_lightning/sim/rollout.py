@@ -66,7 +66,7 @@ class Query:
     """One policy query of a running episode."""
 
     observation: Observation | None
-    """Camera frames (raw orientation), instruction and state; ``None`` when the policy needs no images."""
+    """Upright camera frames, instruction and state; ``None`` when the policy needs no images."""
     raw_obs: dict
     """The env's raw observation (object poses etc., for privileged policies)."""
     step: int
@@ -89,7 +89,7 @@ class EpisodeResult:
     seconds: float = 0.0
     attempts: int = 1
     video: np.ndarray | None = field(default=None, repr=False)
-    """T×H×W×3 uint8 agentview frames (rotated upright) when a video was requested."""
+    """T×H×W×3 uint8 agentview frames (upright) when a video was requested."""
 
     @property
     def key(self) -> tuple[str, int, int]:
@@ -147,7 +147,7 @@ def episode_loop(
         raw = env.reset(episode, render=record_video or (needs_images and wait == 0))
         result.instruction = env.instruction
         if record_video:
-            frames.append(_upright(env.to_observation(raw).agentview))
+            frames.append(env.to_observation(raw).agentview)
         queue: list[np.ndarray] = []
         while t < total:
             if t < wait:
@@ -166,7 +166,7 @@ def episode_loop(
             raw, _, done, _ = env.step(action, render=record_video or (needs_images and next_is_query))
             t += 1
             if record_video:
-                frames.append(_upright(env.to_observation(raw).agentview))
+                frames.append(env.to_observation(raw).agentview)
             if on_step is not None:
                 on_step(t)
             if done:
@@ -189,10 +189,6 @@ def episode_loop(
     if record_video and frames:
         result.video = np.stack(frames)
     return result
-
-
-def _upright(frame: np.ndarray) -> np.ndarray:
-    return np.ascontiguousarray(np.asarray(frame)[::-1, ::-1])
 
 
 def drive(loop: EpisodeLoop, act: Callable[[Query], np.ndarray]) -> EpisodeResult:
@@ -258,7 +254,12 @@ def libero_env(suite: str, task_id: int, protocol: RolloutProtocol) -> EnvLike:
     from clap_lightning.sim.env import LiberoEnv
 
     return LiberoEnv(
-        suite, task_id, camera_size=protocol.camera_size, seed=protocol.seed, hard_reset=protocol.hard_reset
+        suite,
+        task_id,
+        camera_size=protocol.camera_size,
+        seed=protocol.seed,
+        hard_reset=protocol.hard_reset,
+        instruction=protocol.instruction,
     )
 
 

@@ -1,10 +1,12 @@
 # CLAP on a LeRobot-format LIBERO copy (e.g. HuggingFaceVLA/libero, format v2.1 or v3.0; download it with
 # `huggingface-cli download --repo-type dataset <repo> --local-dir data/lerobot/libero` where you have network):
 #   python -m clap_lightning fit --config configs/examples/lerobot_libero.yaml
-# Orientation: the LeRobot LIBERO copies are stored already rotated by 180 degrees, so rotate_180 is false
-# here (LIBERO's own HDF5 files and raw simulator frames need true). Check one frame before a long run:
-# the table must be at the bottom of the image. The openpi copy names its keys image / wrist_image /
-# actions instead: set camera_keys and action_key accordingly. Check its gripper sign convention too
+# Orientation belongs to the source: the LeRobot LIBERO copies are stored upright (rotate_180: false), as
+# the LIBERO HDF5 reader and the simulator wrapper deliver their frames, so `evaluate` shows this checkpoint
+# upright frames too. Check one frame before a long run: the table must be at the bottom of the image.
+# Instructions: these copies carry LIBERO's task.language text (instruction: task_language, what
+# `evaluate` prompts with by default). The openpi copy names its keys image / wrist_image / actions instead:
+# set camera_keys and action_key accordingly. Check its gripper sign convention too
 # (ActionUnits.gripper_open / gripper_close).
 seed_everything: 0
 model:
@@ -31,8 +33,8 @@ data:
       camera_keys: [observation.images.image, observation.images.wrist_image]
       action_key: action
       stats_from: data
-  image:
-    rotate_180: false
+      rotate_180: false
+      instruction: task_language
   val_episodes: 8
   horizon: 8
   batch_size: 16

@@ -1,0 +1,154 @@
+"""The evaluation protocol against the standard sequential run in the real simulator: episode identity (any
+order, any worker, resumed), hard vs fast reset, the instruction each task is prompted with."""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+import torch
+
+pytestmark = pytest.mark.sim
+pytest.importorskip("libero.libero")
+
+from clap_lightning.sim.env import NUM_WAIT_STEPS, WAIT_ACTION, LiberoEnv  # noqa: E402
+from clap_lightning.sim.evaluate import evaluate  # noqa: E402
+
+torch.set_num_threads(1)
+SIZE = 64
+
+
+def _scene(robosuite_env) -> dict:
+    """Object and fixture poses, joint state and an agentview render of the current state."""
+    sim = robosuite_env.sim
+    return {
+        "body_pos": sim.model.body_pos.copy(),
+        "body_quat": sim.model.body_quat.copy(),
+        "qpos": sim.data.qpos.copy(),
+        "qvel": sim.data.qvel.copy(),
+        "frame": sim.render(camera_name="agentview", width=SIZE, height=SIZE).copy(),
+    }
+
+
+def _standard_sequential_run(suite: str, task_id: int, episodes: int) -> list[dict]:
+    """The loop of the standard scripts: one env (LIBERO's hard reset), seeded once with 7, then for each episode
+    reset, set init state i and 10 wait steps (cameras off, the scene is rendered once at the end)."""
+    from libero.libero import benchmark, get_libero_path
+    from libero.libero.envs import OffScreenRenderEnv
+
+    bench = benchmark.get_benchmark_dict()[suite]()
+    task, states = bench.get_task(task_id), bench.get_task_init_states(task_id)
+    env = OffScreenRenderEnv(
+        bddl_file_name=os.path.join(get_libero_path("bddl_files"), task.problem_folder, task.bddl_file),
+        camera_heights=SIZE,
+        camera_widths=SIZE,
+        use_camera_obs=False,
+    )
+    try:
+        env.seed(7)
+        scenes = []
+        for i in range(episodes):
+            env.reset()
+            env.set_init_state(states[i])
+            for _ in range(NUM_WAIT_STEPS):
+                env.step(WAIT_ACTION)
+            scenes.append(_scene(env.env))
+        return scenes
+    finally:
+        env.close()
+
+
+def _episode_scene(env: LiberoEnv, episode: int) -> dict:
+    env.reset(episode, render=False)
+    for _ in range(NUM_WAIT_STEPS):
+        env.step(WAIT_ACTION, render=False)
+    return _scene(env.robosuite_env)
+
+
+def _assert_same_scene(got: dict, want: dict, what: str) -> None:
+    for key in want:
+        np.testing.assert_array_equal(got[key], want[key], err_msg=f"{what}: {key} differs")
+
+
+@pytest.mark.parametrize("suite, task_id", [("libero_goal", 0), ("libero_10", 2)])
+def test_episode_i_matches_the_sequential_run_in_any_order_with_fast_and_hard_reset(suite, task_id):
+    reference = _standard_sequential_run(suite, task_id, 4)
+    assert not np.array_equal(reference[3]["body_pos"], reference[0]["body_pos"]) or not np.array_equal(
+        reference[3]["frame"], reference[0]["frame"]
+    )
+    fast = LiberoEnv(suite, task_id, camera_size=SIZE, hard_reset=False)
+    try:
+        for episode in (3, 1, 0, 3):  # last first, then backwards, then again
+            _assert_same_scene(
+                _episode_scene(fast, episode), reference[episode], f"fast reset, episode {episode}"
+            )
+        assert fast.num_resets == 4
+    finally:
+        fast.close()
+    hard = LiberoEnv(suite, task_id, camera_size=SIZE, hard_reset=True)
+    try:
+        for episode in (2, 0):
+            _assert_same_scene(
+                _episode_scene(hard, episode), reference[episode], f"hard reset, episode {episode}"
+            )
+    finally:
+        hard.close()
+
+
+def test_instruction_convention_of_the_env():
+    from libero.libero import benchmark
+
+    task = benchmark.get_benchmark_dict()["libero_spatial"]().get_task(0)
+    env = LiberoEnv("libero_spatial", 0, camera_size=SIZE)
+    try:
+        assert env.instruction == task.language and env.instruction != env.bddl_instruction
+        assert env.fingerprint()["instruction"] == "task_language"
+    finally:
+        env.close()
+    bddl = LiberoEnv("libero_spatial", 0, camera_size=SIZE, instruction="bddl")
+    try:
+        assert bddl.instruction == " ".join(bddl.env.language_instruction.split())
+    finally:
+        bddl.close()
+
+
+class FirstFramePolicy:
+    """Never moves; remembers each episode's first frame (one query per episode with max_steps=1)."""
+
+    horizon = 8
+
+    def __init__(self):
+        self.frames = []
+
+    def act(self, observations):
+        self.frames.extend(o.agentview.copy() for o in observations)
+        return np.tile(np.array(WAIT_ACTION), (len(observations), self.horizon, 1))
+
+
+def _first_frames(tmp_path, name: str, episodes: int, num_workers: int, output=None) -> list[bytes]:
+    policy = FirstFramePolicy()
+    evaluate(
+        policy_factory=lambda: policy,
+        output=str(output or tmp_path / f"{name}.json"),
+        suites=["libero_goal"],
+        task_ids=[0],
+        episodes_per_task=episodes,
+        num_workers=num_workers,
+        max_steps=1,
+        camera_size=SIZE,
+        progress=False,
+    )
+    return sorted(frame.tobytes() for frame in policy.frames)
+
+
+def test_workers_and_resumed_runs_give_each_episode_its_sequential_scene(tmp_path):
+    sequential = _first_frames(tmp_path, "sequential", 4, num_workers=0)
+    assert len(set(sequential)) == 4
+    assert _first_frames(tmp_path, "workers", 4, num_workers=2) == sequential
+    resumed = tmp_path / "resumed.json"
+    first = _first_frames(tmp_path, "resumed", 2, num_workers=0, output=resumed)
+    rest = _first_frames(
+        tmp_path, "resumed", 4, num_workers=1, output=resumed
+    )  # episodes 2, 3 on a fresh env
+    assert sorted(first + rest) == sequential
