@@ -24,12 +24,35 @@ class ClapLightningCLI(LightningCLI):
     def add_arguments_to_parser(self, parser) -> None:
         parser.set_defaults({"trainer.log_every_n_steps": 10})
 
+    def before_instantiate_classes(self) -> None:
+        # Bad data must fail before the model is built: a hub download of the backbone takes minutes.
+        check_data_sources(self.config[self.subcommand] if self.subcommand else self.config)
+
     def before_fit(self) -> None:
         from clap_lightning.resume import check_ckpt_path
 
         check_ckpt_path(self.config[self.subcommand].get("ckpt_path"), self.trainer)
 
     before_validate = before_test = before_predict = before_fit
+
+
+def check_data_sources(config) -> None:
+    """Build ``data.source`` and ``data.val_source`` alone from the parsed config and run their ``check()``
+    (files exist, keys present), raising what they raise."""
+    from jsonargparse import ArgumentParser
+
+    from clap_lightning.data.source import EpisodeSource
+
+    data = config.get("data")
+    for key in ("source", "val_source"):
+        source = data.get(key) if data is not None else None
+        if source is None:
+            continue
+        parser = ArgumentParser(exit_on_error=False)
+        parser.add_argument(f"--{key}", type=EpisodeSource)
+        value = source.as_dict() if hasattr(source, "as_dict") else source
+        built = parser.instantiate_classes(parser.parse_object({key: value}))
+        built[key].check()
 
 
 def build_cli(args: list[str] | None = None, run: bool = True) -> ClapLightningCLI:

@@ -1,6 +1,9 @@
 # Qwen3.5-2B, VLA-0 (bare integers), the paper's recipe: full fine-tune, AdamW lr 5e-6 constant,
 # weight decay 1e-10, batch 16 per GPU (8 GPUs with DDP = 128), 17,000 steps (one epoch of the four
-# LIBERO suites), bf16. Data: LIBERO HDF5 folders (see README: "Data").
+# LIBERO suites), bf16, on ALL demonstrations (validation off: give data.val_source for a separate set).
+# Data: LIBERO HDF5 folders (see README: "Data"); prompts follow LIBERO's task.language (instruction:
+# task_language), as the standard evaluation does. At the epoch end a LIBERO rollout of a few tasks runs;
+# the comparable 4-suite × 50-episode run is `evaluate` (README: "Comparable numbers").
 #   python -m clap_lightning fit --config configs/qwen3_5-2b-vla0.yaml
 seed_everything: 0
 model:
@@ -30,7 +33,8 @@ data:
         - data/libero/libero_object
         - data/libero/libero_goal
         - data/libero/libero_10
-  val_episodes: 8
+      instruction: task_language
+  val_episodes: 0
   horizon: 8
   batch_size: 16
   num_workers: 8
@@ -57,3 +61,11 @@ trainer:
     - class_path: lightning.pytorch.callbacks.LearningRateMonitor
       init_args:
         logging_interval: step
+    - class_path: callbacks.LiberoRolloutCallback
+      init_args:
+        suites: [libero_spatial, libero_object, libero_goal, libero_10]
+        task_ids: [0, 5]
+        episodes_per_task: 2
+        every_n_epochs: 1
+        num_workers: 4
+        camera_size: 256

@@ -41,6 +41,11 @@ class EpisodeSource(ABC):
     def frames(self, episode: int, step: int) -> tuple[np.ndarray, np.ndarray]:
         """(agentview, wrist) H×W×3 uint8 frames of one step, in the source's raw orientation."""
 
+    def check(self) -> None:
+        """Validate the data cheaply enough to run before any model is built or downloaded (the CLI does):
+        raise naming the missing file, folder or key. The default validates every episode."""
+        self.episodes()
+
     def fingerprint(self) -> str:
         """A string that changes when the data changes (used to validate cached statistics)."""
         return ";".join(f"{e.name}:{e.length}" for e in self.episodes())
