@@ -43,7 +43,9 @@ class LiberoRolloutCallback(Callback):
         action_horizon: chunk steps executed open-loop per policy query.
         replan_steps: override of ``action_horizon``.
         camera_size: camera resolution (square).
-        hard_reset: rebuild the MuJoCo model on every reset (same physics and first frames as the fast reset).
+        hard_reset: rebuild the MuJoCo model on every reset (the protocol's default, ≈ 5.5 s each); false (the
+            default here, a training-time signal) reuses it: same placements and first frames, physics equal
+            up to the contact solver's last bits.
         instruction: the instruction convention (``task_language`` or ``bddl``); None takes the one the
             training data declares (the module's metadata), ``task_language`` when it declares none.
         worker_timeout_s: a worker silent this long while working is killed and its episode retried once.
@@ -176,9 +178,12 @@ class LiberoRolloutCallback(Callback):
             for suite in self.suites
             if counts[f"rollout/success/{suite}"]
         )
+        # The vision gap beside the success: a blind model (gap ≈ 0) explains a 0 % success at once.
+        gap = trainer.callback_metrics.get("val/vision_gap")
+        seen = f", val/vision_gap {float(gap):.3f}" if gap is not None else ""
         rank_zero_info(
             f"rollout at epoch {trainer.current_epoch}: success {metrics['rollout/success']:.0%} over "
-            f"{int(counts['rollout/success'])} episodes ({per_suite})"
+            f"{int(counts['rollout/success'])} episodes ({per_suite}){seen}"
         )
         if trainer.is_global_zero:
             self._log_wandb(trainer, metrics, counts, tasks)

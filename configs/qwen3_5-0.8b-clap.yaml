@@ -69,3 +69,4 @@ trainer:
         every_n_epochs: 1
         num_workers: 4
         camera_size: 256
+        hard_reset: true

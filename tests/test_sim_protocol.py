@@ -1,5 +1,5 @@
 """The evaluation protocol against the standard sequential run in the real simulator: episode identity (any
-order, any worker, resumed), hard vs fast reset, the instruction each task is prompted with."""
+order, any worker, resumed), the hard reset as the default, the instruction each task is prompted with."""
 
 from __future__ import annotations
 
@@ -72,28 +72,45 @@ def _assert_same_scene(got: dict, want: dict, what: str) -> None:
 
 
 @pytest.mark.parametrize("suite, task_id", [("libero_goal", 0), ("libero_10", 2)])
-def test_episode_i_matches_the_sequential_run_in_any_order_with_fast_and_hard_reset(suite, task_id):
+def test_episode_i_matches_the_sequential_run_in_any_order(suite, task_id):
+    """The protocol's hard reset reproduces the standard run bit for bit, whichever episode runs first."""
     reference = _standard_sequential_run(suite, task_id, 4)
-    assert not np.array_equal(reference[3]["body_pos"], reference[0]["body_pos"]) or not np.array_equal(
-        reference[3]["frame"], reference[0]["frame"]
-    )
-    fast = LiberoEnv(suite, task_id, camera_size=SIZE, hard_reset=False)
-    try:
-        for episode in (3, 1, 0, 3):  # last first, then backwards, then again
-            _assert_same_scene(
-                _episode_scene(fast, episode), reference[episode], f"fast reset, episode {episode}"
-            )
-        assert fast.num_resets == 4
-    finally:
-        fast.close()
+    assert not np.array_equal(reference[3]["body_pos"], reference[0]["body_pos"])  # the stream moves fixtures
     hard = LiberoEnv(suite, task_id, camera_size=SIZE, hard_reset=True)
     try:
-        for episode in (2, 0):
+        for episode in (3, 1, 0):  # last first, then backwards
             _assert_same_scene(
                 _episode_scene(hard, episode), reference[episode], f"hard reset, episode {episode}"
             )
+        assert hard.num_resets == 1
     finally:
         hard.close()
+    fast = LiberoEnv(suite, task_id, camera_size=SIZE, hard_reset=False)
+    try:
+        for episode in (2, 0, 2):
+            _assert_same_scene(
+                _episode_scene(fast, episode), reference[episode], f"fast reset, episode {episode}"
+            )
+    finally:
+        fast.close()
+
+
+def test_fast_reset_differs_from_the_hard_one_in_the_last_bits_on_libero_object():
+    """Why the protocol defaults to the hard reset: same placements and first frames, but the contact solver's
+    warm start carries over the fast reset, and the joint state drifts apart in its last bits."""
+    hard = LiberoEnv("libero_object", 5, camera_size=SIZE, hard_reset=True)
+    fast = LiberoEnv("libero_object", 5, camera_size=SIZE, hard_reset=False)
+    try:
+        a, b = _episode_scene(hard, 0), _episode_scene(fast, 0)
+    finally:
+        hard.close()
+        fast.close()
+    for key in ("body_pos", "body_quat", "frame"):
+        np.testing.assert_array_equal(a[key], b[key], err_msg=key)
+    np.testing.assert_allclose(a["qpos"], b["qpos"], rtol=0, atol=1e-12)
+    assert not np.array_equal(a["qpos"], b["qpos"]) or not np.array_equal(a["qvel"], b["qvel"]), (
+        "the fast reset now matches bit for bit here: it could become the default again"
+    )
 
 
 def test_instruction_convention_of_the_env():

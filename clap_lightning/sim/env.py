@@ -202,8 +202,9 @@ class LiberoEnv:
         task_id: task index within the suite.
         camera_size: height and width of both camera frames.
         seed: env seed; part of the protocol (it places the fixtures).
-        hard_reset: rebuild the MuJoCo model on every reset (LIBERO's default; ≈ 5.5 s instead of ≈ 0.3 s). The
-            fast reset gives the same poses, joint states and first frames (``tests/test_sim_protocol.py``).
+        hard_reset: rebuild the MuJoCo model on every reset (LIBERO's and the evaluation protocol's default;
+            ≈ 5.5 s instead of ≈ 0.3 s). The fast reset gives the same placements and first frames, but the
+            contact solver's warm start may differ in its last bits (``tests/test_sim_protocol.py``).
         instruction: ``task_language`` (the standard scripts' ``task.language``; the BDDL text for LIBERO-PRO
             suites that perturb the instruction) or ``bddl`` (the BDDL text, ``env.language_instruction``).
         renderer: ``MUJOCO_GL`` backend; None chooses one (see :func:`select_renderer`).

@@ -192,7 +192,7 @@ def evaluate(
     action_horizon: int = 8,
     replan_steps: int | None = None,
     camera_size: int = 256,
-    hard_reset: bool = False,
+    hard_reset: bool = True,
     instruction: str = "task_language",
     record_video: bool = False,
     overwrite: bool = False,
@@ -222,7 +222,8 @@ def evaluate(
         action_horizon: chunk steps executed open-loop per policy query.
         replan_steps: override of ``action_horizon`` (e.g. 5 as openpi).
         camera_size: camera resolution (square).
-        hard_reset: rebuild the MuJoCo model on every reset (same physics and first frames as the fast reset).
+        hard_reset: rebuild the MuJoCo model on every reset (LIBERO's default, ≈ 5.5 s); false reuses it (≈ 0.3 s:
+            same placements and first frames, physics equal only up to the solver's last bits).
         instruction: ``task_language`` (the standard scripts' ``task.language``; the perturbed BDDL text for
             LIBERO-PRO ``_lan`` / ``_task`` suites) or ``bddl`` (the BDDL text); must be the convention the
             checkpoint was trained with (checked) and is recorded in the fingerprint.

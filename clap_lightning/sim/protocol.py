@@ -77,8 +77,10 @@ class RolloutProtocol:
             queried again (CLAP executes all 8).
         replan_steps: overrides ``action_horizon`` (e.g. 5 as in openpi); ``None`` uses ``action_horizon``.
         camera_size: square resolution of both camera frames.
-        hard_reset: rebuild the MuJoCo model on every reset (slow, ≈ 4.5 s) instead of reusing it (≈ 0.3 s);
-            both give the same physics and first frames (``tests/test_sim_protocol.py``).
+        hard_reset: rebuild the MuJoCo model on every reset (LIBERO's default and the standard scripts', ≈ 5.5 s)
+            instead of reusing it (≈ 0.3 s). The fast reset gives the same placements and first frames, but the
+            contact solver's warm start differs in its last bits on some tasks (libero_object task 5: qpos 2e-16
+            apart after the wait steps), so it is not the protocol default.
         instruction: the text the policy is prompted with: ``task_language`` (the standard scripts'
             ``task.language``; the perturbed BDDL text for the LIBERO-PRO ``_lan`` / ``_task`` suites) or ``bddl``
             (the BDDL file's text everywhere). Must match the checkpoint's training data.
@@ -91,7 +93,7 @@ class RolloutProtocol:
     action_horizon: int = 8
     replan_steps: int | None = None
     camera_size: int = 256
-    hard_reset: bool = False
+    hard_reset: bool = True
     instruction: str = TASK_LANGUAGE
 
     def __post_init__(self) -> None:
