@@ -51,6 +51,7 @@ def test_paper_configs_train_on_all_demos_and_roll_out_at_epoch_ends(
     assert rollout.suites == ["libero_spatial", "libero_object", "libero_goal", "libero_10"]
     assert 0 < len(rollout.task_ids) <= 3 and rollout.every_n_epochs == 1
     assert rollout.protocol.instruction == "task_language" and rollout.protocol.seed == 7
+    assert rollout.protocol.hard_reset is True  # the paper configs roll out under the standard reset
 
 
 def test_every_paper_config_declares_the_protocol_fields():
