@@ -31,6 +31,12 @@ class Backbone(nn.Module, ABC):
     def output_embeddings(self) -> nn.Module:
         """The LM head mapping hidden states to vocabulary logits."""
 
+    def permute_images(self, inputs: dict, order: list[int]) -> dict | None:
+        """Processor inputs whose row ``i`` sees the image of row ``order[i]`` (text unchanged), or None when the
+        images cannot be exchanged (e.g. rows with different image sizes). Used to measure how much the model
+        relies on what it sees (``val/vision_gap``)."""
+        return None
+
     def generate(self, **kwargs) -> torch.Tensor:
         return self.model.generate(**kwargs)
 

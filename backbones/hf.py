@@ -130,6 +130,18 @@ class HFBackbone(Backbone):
     def output_embeddings(self) -> nn.Module:
         return self.base_model.get_output_embeddings()
 
+    def permute_images(self, inputs: dict, order: list[int]) -> dict | None:
+        # Qwen-VL processors flatten every image's patches into one `pixel_values` tensor, in row order, with
+        # one (t, h, w) grid per image: rows exchange images when all grids are equal.
+        grids = inputs.get("image_grid_thw")
+        if grids is None or "pixel_values" not in inputs or len(grids) != len(order):
+            return None
+        if not bool((grids == grids[0]).all()):
+            return None
+        pixels = inputs["pixel_values"]
+        per_image = pixels.reshape(len(order), -1, *pixels.shape[1:])
+        return {**inputs, "pixel_values": per_image[list(order)].reshape(pixels.shape)}
+
 
 def _vision_tower(model: nn.Module) -> nn.Module | None:
     inner = getattr(model, "model", model)

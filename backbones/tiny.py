@@ -8,13 +8,15 @@ from clap_lightning.plugins import records_init_args
 
 @records_init_args
 class TinyBackbone(HFBackbone):
-    """A tiny Qwen-architecture VLM (≈ 1 M parameters), built into a local cache on first use.
+    """A tiny randomly initialised Qwen-architecture VLM, built into a local cache on first use.
 
     The model classes, tokenizer behaviour and chat template are the real architecture's, so everything
     that works on it works on the hub checkpoints; only the sizes and the (random) weights differ.
 
     Args:
         architecture: ``qwen3_5`` (the default backbones' architecture), ``qwen3_vl`` or ``qwen2_5_vl``.
+        size: ``micro`` (≈ 1 M parameters; fast, for unit tests, but its vision tower is too small to tell
+            camera frames apart) or ``small`` (a vision tower that learns to see on a CPU: the quickstart's).
         vocab_size: embedding rows (e.g. 248320 to measure memory at Qwen3.5's real vocabulary size).
         dtype: weight dtype.
         lora: LoRA settings; None trains all weights.
@@ -26,6 +28,7 @@ class TinyBackbone(HFBackbone):
     def __init__(
         self,
         architecture: str = "qwen3_5",
+        size: str = "micro",
         vocab_size: int | None = None,
         dtype: str = "float32",
         lora: LoraSettings | None = None,
@@ -36,7 +39,7 @@ class TinyBackbone(HFBackbone):
         from clap_lightning.tiny import tiny_model_path
 
         super().__init__(
-            tiny_model_path(architecture, vocab_size),
+            tiny_model_path(architecture, vocab_size, size),
             dtype=dtype,
             lora=lora,
             gradient_checkpointing=gradient_checkpointing,

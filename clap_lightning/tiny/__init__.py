@@ -22,6 +22,7 @@ def make_tiny_model(
     output: str,
     architecture: str = "qwen3_5",
     vocab_size: int | None = None,
+    size: str = "micro",
     seed: int = 0,
     overwrite: bool = False,
 ) -> str:
@@ -41,6 +42,9 @@ def make_tiny_model(
         The output folder.
     """
     _check_architecture(architecture)
+    from clap_lightning.tiny.configs import tiny_size
+
+    tiny_size(size)  # an unknown size fails before anything is written
     out = Path(output)
     if out.exists() and any(out.iterdir()):
         if not overwrite:
@@ -56,7 +60,7 @@ def make_tiny_model(
     from clap_lightning.tiny.tokenizer import train_tokenizer
 
     tokenizer = train_tokenizer(architecture, seed=seed)
-    config = model_config_for(architecture, tokenizer, vocab_size)
+    config = model_config_for(architecture, tokenizer, vocab_size, size)
     with torch.random.fork_rng(devices=[]):  # seed the weights without touching the caller's generator
         torch.manual_seed(seed)
         model = AutoModelForImageTextToText.from_config(config, dtype=torch.float32)
@@ -72,13 +76,15 @@ def make_tiny_model(
     register_processors()
     chat_template = (_TEMPLATES / f"{architecture}.jinja").read_text()
     processor = processor_class_for(architecture)(
-        image_processor=image_processor_for(architecture), tokenizer=tokenizer, chat_template=chat_template
+        image_processor=image_processor_for(architecture, size),
+        tokenizer=tokenizer,
+        chat_template=chat_template,
     )
     processor.save_pretrained(out)
     return str(out)
 
 
-def tiny_model_path(architecture: str = "qwen3_5", vocab_size: int | None = None) -> str:
+def tiny_model_path(architecture: str = "qwen3_5", vocab_size: int | None = None, size: str = "micro") -> str:
     """Return the cached tiny checkpoint folder for an architecture, building it on first use.
 
     The cache is `$CLAP_LIGHTNING_CACHE` or `~/.cache/clap_lightning`. Concurrent callers (pytest workers, DDP
@@ -88,10 +94,20 @@ def tiny_model_path(architecture: str = "qwen3_5", vocab_size: int | None = None
     Args:
         architecture: As in `make_tiny_model`.
         vocab_size: As in `make_tiny_model`.
+        size: As in `make_tiny_model`.
     """
     _check_architecture(architecture)
+    from clap_lightning.tiny.configs import tiny_size
+
+    tiny_size(size)
     root = Path(os.environ.get("CLAP_LIGHTNING_CACHE") or Path.home() / ".cache" / "clap_lightning")
-    name = f"tiny-{architecture}" + (f"-vocab{vocab_size}" if vocab_size else "") + f"-v{BUILDER_VERSION}"
+    # The micro size keeps the folder name it had before sizes existed, so existing caches stay valid.
+    suffix = "" if size == "micro" else f"-{size}"
+    name = (
+        f"tiny-{architecture}{suffix}"
+        + (f"-vocab{vocab_size}" if vocab_size else "")
+        + f"-v{BUILDER_VERSION}"
+    )
     final = root / name
     if (final / "config.json").is_file():
         return str(final)
@@ -99,7 +115,9 @@ def tiny_model_path(architecture: str = "qwen3_5", vocab_size: int | None = None
     staging = Path(tempfile.mkdtemp(prefix=f".{name}-", dir=root))
     staging.chmod(0o755)  # mkdtemp makes it private; the cache is meant to be shared
     try:
-        make_tiny_model(str(staging), architecture=architecture, vocab_size=vocab_size, overwrite=True)
+        make_tiny_model(
+            str(staging), architecture=architecture, vocab_size=vocab_size, size=size, overwrite=True
+        )
         for file in staging.iterdir():
             file.chmod(0o644)  # safetensors writes its file private too
         try:

@@ -1,20 +1,66 @@
-"""Sizes of the tiny models per architecture: small enough to build, train and generate in seconds on one CPU."""
+"""Sizes of the tiny models per architecture: small enough to build, train and generate on one CPU."""
 
 from __future__ import annotations
 
-# Shared text-tower sizes: 4 heads of 32 (2 KV heads), hidden 128.
-HIDDEN = 128
+from dataclasses import asdict, dataclass
+
 HEAD_DIM = 32
 
 
-def model_config_for(architecture: str, tokenizer, vocab_size: int | None = None):
+@dataclass(frozen=True)
+class TinySize:
+    """The sizes of one tiny model (text tower heads are 32 wide; KV heads are half the query heads).
+
+    Args:
+        hidden: text hidden size.
+        layers: text layers (for qwen3_5 every 4th is full attention, the others gated DeltaNet).
+        vision_hidden: vision tower width.
+        vision_depth: vision tower blocks.
+        vision_heads: vision attention heads.
+        layer_pattern: text layer types for qwen3_5, ``L`` gated DeltaNet (linear attention) and ``F`` full
+            attention, repeated over ``layers`` (Qwen3.5's checkpoints: ``LLLF``).
+        min_image_side: the image processor enlarges smaller images to this many pixels square (Qwen3.5's
+            checkpoints: 256, so 64 image tokens); smaller gives fewer image tokens.
+    """
+
+    hidden: int
+    layers: int
+    vision_hidden: int
+    vision_depth: int
+    vision_heads: int
+    layer_pattern: str = "LLLF"
+    min_image_side: int = 256
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+SIZES: dict[str, TinySize] = {
+    # ≈ 1 M parameters: the unit tests' model; fast, but too small a vision tower to tell frames apart.
+    "micro": TinySize(hidden=128, layers=4, vision_hidden=32, vision_depth=2, vision_heads=2),
+    # The smallest that learns to act from its cameras on a CPU (see the README's learning benchmark).
+    "small": TinySize(hidden=128, layers=4, vision_hidden=128, vision_depth=2, vision_heads=4),
+}
+"""Named tiny sizes (``TinyBackbone(size=...)``)."""
+
+
+def tiny_size(size: str) -> TinySize:
+    if size not in SIZES:
+        raise ValueError(f"{size!r} is not a tiny model size; choose one of {', '.join(SIZES)}")
+    return SIZES[size]
+
+
+def model_config_for(architecture: str, tokenizer, vocab_size: int | None = None, size: str = "micro"):
     """Return the transformers config of the tiny model for `architecture`, wired to `tokenizer`'s token ids.
 
     Args:
         architecture: "qwen3_5", "qwen3_vl" or "qwen2_5_vl".
         tokenizer: The tiny tokenizer (for the special-token ids and the vocabulary size).
         vocab_size: Rows of embedding / lm_head; defaults to `len(tokenizer)` rounded up to a multiple of 64.
+        size: a name in `SIZES`.
     """
+    dims = tiny_size(size)
+    hidden, heads = dims.hidden, dims.hidden // HEAD_DIM
     n_tokens = len(tokenizer)
     if vocab_size is None:
         vocab_size = -(-n_tokens // 64) * 64
@@ -31,11 +77,11 @@ def model_config_for(architecture: str, tokenizer, vocab_size: int | None = None
     )
     text = dict(
         vocab_size=vocab_size,
-        hidden_size=HIDDEN,
-        intermediate_size=2 * HIDDEN,
-        num_hidden_layers=4,
-        num_attention_heads=4,
-        num_key_value_heads=2,
+        hidden_size=hidden,
+        intermediate_size=2 * hidden,
+        num_hidden_layers=dims.layers,
+        num_attention_heads=heads,
+        num_key_value_heads=max(1, heads // 2),
         head_dim=HEAD_DIM,
         max_position_embeddings=4096,
         eos_token_id=ids["<|im_end|>"],
@@ -44,26 +90,31 @@ def model_config_for(architecture: str, tokenizer, vocab_size: int | None = None
         tie_word_embeddings=False,
     )
     vision = dict(
-        depth=2,
-        hidden_size=32,
-        intermediate_size=64,
-        num_heads=2,
+        depth=dims.vision_depth,
+        hidden_size=dims.vision_hidden,
+        intermediate_size=2 * dims.vision_hidden,
+        num_heads=dims.vision_heads,
         patch_size=16,
         spatial_merge_size=2,
         temporal_patch_size=2,
-        out_hidden_size=HIDDEN,
+        out_hidden_size=hidden,
     )
     if architecture == "qwen3_5":
         from transformers import Qwen3_5Config
 
         # Partial rotary: 32 * 0.25 = 8 rotary dims = 4 frequencies split over (t, h, w) by mrope_section.
         text.update(
-            layer_types=["linear_attention"] * 3 + ["full_attention"],
+            layer_types=[
+                "full_attention"
+                if dims.layer_pattern[i % len(dims.layer_pattern)] == "F"
+                else "linear_attention"
+                for i in range(dims.layers)
+            ],
             linear_conv_kernel_dim=4,
             linear_key_head_dim=HEAD_DIM,
             linear_value_head_dim=HEAD_DIM,
-            linear_num_key_heads=2,
-            linear_num_value_heads=4,
+            linear_num_key_heads=max(1, heads // 2),
+            linear_num_value_heads=heads,
             rope_parameters=dict(
                 rope_type="default",
                 rope_theta=10_000_000.0,
@@ -82,7 +133,7 @@ def model_config_for(architecture: str, tokenizer, vocab_size: int | None = None
                 rope_type="default", rope_theta=5_000_000.0, mrope_section=[6, 5, 5], mrope_interleaved=True
             )
         )
-        vision.update(num_position_embeddings=64, deepstack_visual_indexes=[1])
+        vision.update(num_position_embeddings=64, deepstack_visual_indexes=[dims.vision_depth - 1])
         return Qwen3VLConfig(text_config=text, vision_config=vision, tie_word_embeddings=False, **token_ids)
     if architecture == "qwen2_5_vl":
         from transformers import Qwen2_5_VLConfig
@@ -91,19 +142,21 @@ def model_config_for(architecture: str, tokenizer, vocab_size: int | None = None
         text.update(
             rope_parameters=dict(rope_type="default", rope_theta=1_000_000.0, mrope_section=[4, 6, 6])
         )
-        vision.update(patch_size=14, window_size=112, fullatt_block_indexes=[1])
+        vision.update(patch_size=14, window_size=112, fullatt_block_indexes=[dims.vision_depth - 1])
         return Qwen2_5_VLConfig(
             text_config=text, vision_config=vision, tie_word_embeddings=False, **token_ids
         )
     raise ValueError(f"{architecture!r} is not a supported tiny architecture")
 
 
-def image_processor_for(architecture: str):
+def image_processor_for(architecture: str, size: str = "micro"):
     """Return the torchvision-free image processor with the real checkpoints' settings for `architecture`.
 
     Args:
         architecture: "qwen3_5", "qwen3_vl" or "qwen2_5_vl".
+        size: a name in `SIZES` (its ``min_image_side``; Qwen2.5-VL keeps its own minimum).
     """
+    side = tiny_size(size).min_image_side
     from transformers.models.qwen2_vl.image_processing_pil_qwen2_vl import Qwen2VLImageProcessorPil
 
     if architecture == "qwen2_5_vl":
@@ -122,5 +175,5 @@ def image_processor_for(architecture: str):
         temporal_patch_size=2,
         image_mean=[0.5, 0.5, 0.5],
         image_std=[0.5, 0.5, 0.5],
-        size={"shortest_edge": 65536, "longest_edge": 16777216},
+        size={"shortest_edge": side * side, "longest_edge": 16777216},
     )
