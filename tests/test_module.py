@@ -32,32 +32,47 @@ class InMemorySource(EpisodeSource):
         return self.data[episode]["agentview"][step], self.data[episode]["wrist"][step]
 
 
-def make_episodes(count: int = 2, steps: int = 8, size: int = 32, seed: int = 0) -> list[dict]:
+def make_episodes(
+    count: int = 2, steps: int = 8, size: int = 32, seed: int = 0, same_instruction: bool = False
+) -> list[dict]:
     """Episodes that each hold one distinctive action (a steady motion), with their own images and instruction."""
     rng = np.random.default_rng(seed)
     instructions = ["put the black bowl on the plate", "open the top drawer of the cabinet"]
+    if same_instruction:
+        instructions = instructions[:1]
+    corners = [(0, 0), (size // 2, size // 2), (0, size // 2), (size // 2, 0)]
     episodes = []
     for i in range(count):
         action = rng.uniform(-0.8, 0.8, 7).astype(np.float32)
         action[6] = 1.0 if i % 2 == 0 else -1.0
+        agentview = rng.integers(0, 255, (steps, size, size, 3), dtype=np.uint8)
+        wrist = rng.integers(0, 255, (steps, size, size, 3), dtype=np.uint8)
+        if same_instruction:  # what tells the episodes apart: where a bright square stands in a grey scene
+            agentview[:], wrist[:] = 60, 60
+            y, x = corners[i % len(corners)]
+            agentview[:, y : y + size // 2, x : x + size // 2] = 230
+            wrist[:, y : y + size // 2, x : x + size // 2] = (230, 40, 40)
         episodes.append(
             {
                 "actions": np.repeat(action[None], steps, axis=0),
-                "agentview": rng.integers(0, 255, (steps, size, size, 3), dtype=np.uint8),
-                "wrist": rng.integers(0, 255, (steps, size, size, 3), dtype=np.uint8),
-                "instruction": instructions[i % 2],
+                "agentview": agentview,
+                "wrist": wrist,
+                "instruction": instructions[i % len(instructions)],
             }
         )
     return episodes
 
 
-def build(representation, seed: int = 0, lr: float = 1e-3):
+def build(
+    representation, seed: int = 0, lr: float = 1e-3, size: str = "micro", same_instruction: bool = False
+):
     torch.manual_seed(seed)
-    episodes = make_episodes()
+    episodes = make_episodes(same_instruction=same_instruction)
     source = InMemorySource(episodes)
     stats = ActionStats((-1.0,) * 7, (1.0,) * 7)  # LIBERO's action range
     metadata = DataMetadata(stats, source.units, ImagePreprocessing(), representation.horizon)
-    module = VLAModule(TinyBackbone(), representation, optimizer=lambda p: torch.optim.AdamW(p, lr=lr))
+    backbone = TinyBackbone(size=size)
+    module = VLAModule(backbone, representation, optimizer=lambda p: torch.optim.AdamW(p, lr=lr))
     module.metadata = metadata
     dataset = ChunkDataset(source, [0, 1], representation.horizon, metadata.image, train=False)
     samples = [dataset[0], dataset[8]]  # step 0 of each episode
@@ -102,6 +117,26 @@ def test_overfit_reproduces_actions_through_generate_parse_denormalize(represent
         )
         if representation.enable_thinking:
             assert parsed[i].reasoning == describe_chunk(target, ActionUnits())
+
+
+def test_the_small_tiny_model_tells_apart_samples_that_differ_only_in_their_images():
+    """One instruction, two images, two chunks: only what the model sees can decide which chunk to write."""
+    module, episodes, samples = build(ClapRepresentation(), lr=1e-3, size="small", same_instruction=True)
+    assert samples[0]["instruction"] == samples[1]["instruction"]
+    batch = module.collator(train=False)(samples)
+    module.eval()
+    with torch.no_grad():
+        blind_gap = (module.forward_loss(batch, image_order=[1, 0])[0] - module.forward_loss(batch)[0]).item()
+    overfit(module, samples, steps=100)
+    module.eval()
+    with torch.no_grad():
+        gap = (module.forward_loss(batch, image_order=[1, 0])[0] - module.forward_loss(batch)[0]).item()
+    assert abs(blind_gap) < 0.05 < gap  # untrained: the images change nothing; trained: swapping them hurts
+    policy = module.as_policy()
+    chunks, parsed, texts = policy.act_with_details(observations(episodes))
+    for i, sample in enumerate(samples):
+        assert parsed[i].status == "ok", texts[i]
+        np.testing.assert_allclose(chunks[i], sample["actions"].numpy(), atol=2 / 1000 + 1e-6)
 
 
 def test_loss_uses_only_supervised_positions_and_matches_full_logits():

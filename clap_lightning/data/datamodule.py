@@ -53,6 +53,9 @@ class ActionChunkDataModule(L.LightningDataModule):
         val_max_samples: cap on validation samples (spread evenly over the held-out steps); None for all.
         seed: seed of the training order and augmentation; with it the training batches depend only on
             (seed, epoch, position), so ``fit --ckpt_path last`` resumes mid-epoch exactly.
+        train_stride: train on every n-th step of each episode, from its first (1: every step). With the
+            action horizon it gives exactly the observations a chunked policy is queried with when it replays a
+            demonstration (the quickstart: memorise three demos, then act from their init states).
     """
 
     def __init__(
@@ -68,8 +71,11 @@ class ActionChunkDataModule(L.LightningDataModule):
         cache_stats: bool = True,
         val_max_samples: int | None = 256,
         seed: int = 0,
+        train_stride: int = 1,
     ) -> None:
         super().__init__()
+        if train_stride < 1:
+            raise ValueError(f"data.train_stride must be positive, got {train_stride}")
         if horizon < 1:
             raise ValueError(f"data.horizon must be positive, got {horizon}")
         if batch_size < 1:
@@ -79,7 +85,7 @@ class ActionChunkDataModule(L.LightningDataModule):
         self.source, self.val_source, self.val_episodes = source, val_source, val_episodes
         self.horizon, self.image, self.batch_size, self.num_workers = horizon, image, batch_size, num_workers
         self.stats_file, self.cache_stats, self.val_max_samples = stats_file, cache_stats, val_max_samples
-        self.seed = seed
+        self.seed, self.train_stride = seed, train_stride
         self.collate_fns: dict[str, object] = {}
         self._stats: ActionStats | None = None
         self._splits: tuple[list[int], list[int]] | None = None
@@ -165,7 +171,9 @@ class ActionChunkDataModule(L.LightningDataModule):
     def _dataset(self, train: bool) -> ChunkDataset:
         train_ids, val_ids = self.splits()
         if train:
-            return ChunkDataset(self.source, train_ids, self.horizon, self.image, train=True)
+            return ChunkDataset(
+                self.source, train_ids, self.horizon, self.image, train=True, stride=self.train_stride
+            )
         if self.val_source is not None:
             source, ids = self.val_source, list(range(len(self.val_source.episodes())))
         else:

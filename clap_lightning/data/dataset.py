@@ -19,7 +19,7 @@ def chunk_at(actions: np.ndarray, step: int, horizon: int) -> np.ndarray:
 
 
 class ChunkDataset(Dataset):
-    """Every step of the selected episodes as a training sample.
+    """Every ``stride``-th step of the selected episodes (from step 0) as a sample.
 
     Args:
         source: where the episodes come from.
@@ -27,14 +27,21 @@ class ChunkDataset(Dataset):
         horizon: actions per chunk.
         image: the shared image preprocessing.
         train: random crop and colour jitter (otherwise the centre crop).
+        stride: steps between two samples of an episode (1: every step).
     """
 
     def __init__(
-        self, source: EpisodeSource, episodes: list[int], horizon: int, image: ImagePreprocessing, train: bool
+        self,
+        source: EpisodeSource,
+        episodes: list[int],
+        horizon: int,
+        image: ImagePreprocessing,
+        train: bool,
+        stride: int = 1,
     ) -> None:
         self.source, self.horizon, self.image, self.train = source, horizon, image, train
         infos = source.episodes()
-        self.index = [(e, t) for e in episodes for t in range(infos[e].length)]
+        self.index = [(e, t) for e in episodes for t in range(0, infos[e].length, stride)]
         self.instructions = {e: infos[e].instruction for e in episodes}
         self.names = {e: infos[e].name for e in episodes}
 

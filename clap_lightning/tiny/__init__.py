@@ -101,8 +101,9 @@ def tiny_model_path(architecture: str = "qwen3_5", vocab_size: int | None = None
 
     tiny_size(size)
     root = Path(os.environ.get("CLAP_LIGHTNING_CACHE") or Path.home() / ".cache" / "clap_lightning")
-    # The micro size keeps the folder name it had before sizes existed, so existing caches stay valid.
-    suffix = "" if size == "micro" else f"-{size}"
+    # The micro size keeps the folder name it had before sizes existed, so existing caches stay valid; other sizes
+    # carry a digest of their dimensions, so that changing a size's definition builds a new folder.
+    suffix = "" if size == "micro" else f"-{size}-{_digest(tiny_size(size).to_dict())}"
     name = (
         f"tiny-{architecture}{suffix}"
         + (f"-vocab{vocab_size}" if vocab_size else "")
@@ -129,6 +130,13 @@ def tiny_model_path(architecture: str = "qwen3_5", vocab_size: int | None = None
     finally:
         shutil.rmtree(staging, ignore_errors=True)
     return str(final)
+
+
+def _digest(value: dict) -> str:
+    import hashlib
+    import json
+
+    return hashlib.sha256(json.dumps(value, sort_keys=True).encode()).hexdigest()[:8]
 
 
 def _check_architecture(architecture: str) -> None:

@@ -39,7 +39,17 @@ SIZES: dict[str, TinySize] = {
     # ≈ 1 M parameters: the unit tests' model; fast, but too small a vision tower to tell frames apart.
     "micro": TinySize(hidden=128, layers=4, vision_hidden=32, vision_depth=2, vision_heads=2),
     # The smallest that learns to act from its cameras on a CPU (see the README's learning benchmark).
-    "small": TinySize(hidden=128, layers=4, vision_hidden=128, vision_depth=2, vision_heads=4),
+    # One gated-DeltaNet layer then full attention (the hybrid cache stays exercised; DeltaNet's CPU reference
+    # kernel costs ≈ 0.7 s per layer and batch of 8 here, full attention a fraction), 16 image tokens at 128 px.
+    "small": TinySize(
+        hidden=128,
+        layers=4,
+        vision_hidden=128,
+        vision_depth=2,
+        vision_heads=4,
+        layer_pattern="LFFF",
+        min_image_side=128,
+    ),
 }
 """Named tiny sizes (``TinyBackbone(size=...)``)."""
 
