@@ -27,6 +27,7 @@ class SimulatorDemoSource(LiberoHdf5Source):
         seed: env seed.
         instruction: ``task_language`` (LIBERO's ``task.language``, as the standard evaluation prompts) or
             ``bddl`` (the ``problem_info`` text the files store); see `LiberoHdf5Source`.
+        action_noise: DART noise on the executed translation (see ``record_demos``); 0 records the expert as is.
     """
 
     def __init__(
@@ -39,6 +40,7 @@ class SimulatorDemoSource(LiberoHdf5Source):
         max_steps: int = 300,
         seed: int = 7,
         instruction: str = TASK_LANGUAGE,
+        action_noise: float = 0.0,
     ) -> None:
         self.root, self.suite, self.task_ids, self.init_states = (
             root,
@@ -47,6 +49,7 @@ class SimulatorDemoSource(LiberoHdf5Source):
             list(init_states),
         )
         self.camera_size, self.max_steps, self.seed = camera_size, max_steps, seed
+        self.action_noise = action_noise
         super().__init__([str(Path(root) / suite)], units=ActionUnits(), instruction=instruction)
 
     def check(self) -> None:
@@ -71,5 +74,6 @@ class SimulatorDemoSource(LiberoHdf5Source):
             camera_size=self.camera_size,
             max_steps=self.max_steps,
             seed=self.seed,
+            action_noise=self.action_noise,
         )
         return [Path(p) for p in paths]

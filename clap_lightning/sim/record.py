@@ -81,7 +81,14 @@ def _task_info(suite: str, task_ids: list[int], init_states: list[int]) -> list:
     return tasks
 
 
-def record_episode(env: LiberoEnv, expert: ScriptedExpert, episode: int, max_steps: int) -> tuple[dict, bool]:
+def record_episode(
+    env: LiberoEnv,
+    expert: ScriptedExpert,
+    episode: int,
+    max_steps: int,
+    action_noise: float = 0.0,
+    rng: np.random.Generator | None = None,
+) -> tuple[dict, bool]:
     """Run one protocol episode with the expert, rendering every recorded step; return its arrays and success.
 
     The protocol: reset, set init state ``episode``, :data:`NUM_WAIT_STEPS` unrecorded wait steps, then up to
@@ -107,6 +114,12 @@ def record_episode(env: LiberoEnv, expert: ScriptedExpert, episode: int, max_ste
     done = False
     for _ in range(max_steps):
         action = expert.act(obs)
+        executed = action
+        if action_noise > 0:
+            # DART-style: the env executes a perturbed action, the file stores the expert's own, so the demo
+            # visits states just off the nominal path and labels them with the expert's correction.
+            executed = action.copy()
+            executed[:3] = np.clip(executed[:3] + rng.normal(0.0, action_noise, 3), -1.0, 1.0)
         steps["agentview_rgb"].append(obs["agentview_image"])
         steps["eye_in_hand_rgb"].append(obs["robot0_eye_in_hand_image"])
         steps["gripper_states"].append(obs["robot0_gripper_qpos"])
@@ -119,7 +132,7 @@ def record_episode(env: LiberoEnv, expert: ScriptedExpert, episode: int, max_ste
         )
         steps["states"].append(env.env.get_sim_state())
         steps["actions"].append(action)
-        obs, _, done, _ = env.step(action, render=True)
+        obs, _, done, _ = env.step(executed, render=True)
         if done:
             break
     arrays = {key: np.stack(values) for key, values in steps.items()}
@@ -201,6 +214,7 @@ def record_demos(
     camera_size: int = 128,
     max_steps: int = 300,
     seed: int = 7,
+    action_noise: float = 0.0,
     overwrite: bool = False,
 ) -> list[str]:
     """Record scripted-expert demonstrations in LIBERO, one LIBERO-format HDF5 file per task.
@@ -217,6 +231,9 @@ def record_demos(
         camera_size: height and width of both camera frames.
         max_steps: step limit of an expert episode (after the wait steps).
         seed: env seed (part of the protocol: it moves the fixtures).
+        action_noise: std (action units) of Gaussian noise added to the executed translation, never to the
+            stored actions (DART): demos then cover states just off the expert's path, labelled with its
+            corrections; an init state listed twice gives two different noisy demos.
         overwrite: record again even when a matching file exists.
 
     Returns:
@@ -231,6 +248,8 @@ def record_demos(
     for task_id, task in zip(task_ids, tasks, strict=True):
         path = os.path.join(output, suite, f"{task.name}_demo.hdf5")
         config = _recording_config(suite, task_id, task.name, list(init_states), camera_size, max_steps, seed)
+        if action_noise > 0:  # only then, so that files recorded before the option existed stay valid
+            config["action_noise"] = action_noise
         if not overwrite and cached_config(path) == config:
             print(f"[record] {suite} task {task_id}: reusing {path}", flush=True)
             paths.append(path)
@@ -239,10 +258,11 @@ def record_demos(
         try:
             expert = ScriptedExpert()
             demos = []
+            rng = np.random.default_rng([seed, task_id])
             for episode in init_states:
                 start = time.time()
                 try:
-                    arrays, success = record_episode(env, expert, episode, max_steps)
+                    arrays, success = record_episode(env, expert, episode, max_steps, action_noise, rng)
                 except Exception as error:  # an episode that crashes counts as a failure, like in evaluation
                     print(f"[record] {suite} task {task_id} episode {episode}: error {error!r}", flush=True)
                     continue

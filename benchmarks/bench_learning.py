@@ -1,0 +1,128 @@
+"""Learning benchmark: does a policy trained here generalise? Success on init states it never saw, against the
+number of demonstrations and of training steps.
+
+For each N the scripted expert records N demos of one libero_spatial task from init states ``held_out`` ..
+``held_out + N - 1``; the small tiny Qwen3.5 is trained from scratch with CLAP
+(``configs/quickstart.yaml`` + ``configs/examples/learning_benchmark.yaml``) and each saved checkpoint is
+evaluated closed-loop through ``evaluate`` on the held-out init states ``0 .. held_out - 1``::
+
+    python benchmarks/bench_learning.py --demos '[10, 20]' --steps '[1000, 2000]' --held_out 10
+
+prints one table (success with its 95 % Wilson interval, training minutes) and writes it as JSON.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from math import gcd
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+CONFIGS = [ROOT / "configs" / "quickstart.yaml", ROOT / "configs" / "examples" / "learning_benchmark.yaml"]
+
+
+def bench_learning(
+    demos: list[int] = [10, 20],  # noqa: B006 - shown by --help; never mutated
+    steps: list[int] = [1000, 2000],  # noqa: B006
+    held_out: int = 10,
+    task_id: int = 0,
+    output: str = "runs/bench_learning",
+    camera_size: int = 128,
+    num_workers: int = 1,
+) -> list[dict]:
+    """Train on N demos for each N, evaluate every ``steps`` checkpoint on held-out init states.
+
+    Args:
+        demos: numbers of training demos (init states ``held_out`` .. ``held_out + N - 1``).
+        steps: training steps at which the model is evaluated (the run trains to the largest).
+        held_out: evaluation episodes: init states ``0 .. held_out - 1``, never trained on.
+        task_id: libero_spatial task.
+        output: folder of demos, runs and the results JSON.
+        camera_size: camera resolution of the recordings and the rollouts.
+        num_workers: simulator workers of the evaluation.
+
+    Returns:
+        One row per (demos, steps).
+    """
+    from clap_lightning.lightning_cli import build_cli
+    from clap_lightning.sim.evaluate import evaluate, wilson_interval
+    from clap_lightning.sim.record import record_demos
+
+    if not demos or not steps or held_out < 1:
+        raise ValueError("demos and steps need at least one entry each and held_out must be >= 1")
+    out = Path(output)
+    every = 0
+    for s in steps:
+        every = gcd(every, s)
+    rows = []
+    for n in demos:
+        init_states = list(range(held_out, held_out + n))
+        root = out / f"demos_{n}"
+        start = time.perf_counter()
+        record_demos(str(root), "libero_spatial", [task_id], init_states, camera_size=camera_size)
+        record_s = time.perf_counter() - start
+        run = out / f"run_{n}"
+        args = ["fit", *(a for c in CONFIGS for a in ("--config", str(c)))]
+        args += [
+            f"--data.source.init_args.root={root}",
+            f"--data.source.init_args.task_ids=[{task_id}]",
+            f"--data.source.init_args.init_states={json.dumps(init_states)}",
+            f"--data.source.init_args.camera_size={camera_size}",
+            f"--trainer.max_steps={max(steps)}",
+            f"--trainer.default_root_dir={run}",
+            "--trainer.enable_progress_bar=false",
+            f"--trainer.callbacks.dirpath={run / 'checkpoints'}",
+            f"--trainer.callbacks.every_n_train_steps={every}",
+        ]
+        start = time.perf_counter()
+        cli = build_cli(args)
+        train_s = time.perf_counter() - start
+        gap = cli.trainer.callback_metrics.get("val/vision_gap")
+        for s in sorted(steps):
+            checkpoint = run / "checkpoints" / f"step={s}.ckpt"
+            results = evaluate(
+                checkpoint=str(checkpoint),
+                output=str(run / f"eval_step{s}.json"),
+                suites=["libero_spatial"],
+                task_ids=[task_id],
+                episodes_per_task=held_out,
+                num_workers=num_workers,
+                camera_size=camera_size,
+                progress=False,
+            )
+            successes = sum(e["success"] for e in results["episodes"])
+            low, high = wilson_interval(successes, held_out)
+            rows.append(
+                {
+                    "demos": n,
+                    "steps": s,
+                    "success": successes / held_out,
+                    "successes": successes,
+                    "episodes": held_out,
+                    "ci95": [round(low, 3), round(high, 3)],
+                    "train_minutes_total": round(train_s / 60, 1),
+                    "record_minutes": round(record_s / 60, 1),
+                    "val_vision_gap": None if gap is None else round(float(gap), 4),
+                }
+            )
+            _print(rows)
+    (out / "results.json").write_text(json.dumps(rows, indent=2))
+    return rows
+
+
+def _print(rows: list[dict]) -> None:
+    print(f"{'demos':>5} {'steps':>6} {'success':>8} {'95% CI':>14} {'train min (run)':>16}")
+    for r in rows:
+        ci = f"[{r['ci95'][0]:.2f}, {r['ci95'][1]:.2f}]"
+        print(
+            f"{r['demos']:>5} {r['steps']:>6} {r['successes']:>3}/{r['episodes']:<4} {ci:>14} "
+            f"{r['train_minutes_total']:>16}",
+            flush=True,
+        )
+
+
+if __name__ == "__main__":
+    from jsonargparse import auto_cli
+
+    auto_cli(bench_learning, as_positional=False)
