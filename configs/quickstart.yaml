@@ -1,13 +1,17 @@
-# Quickstart: the tiny offline Qwen3.5-architecture backbone trained with CLAP on demonstrations the
-# scripted expert records in the real LIBERO simulator (recorded once, then cached), with a short
-# closed-loop rollout at each epoch end. Runs on a CPU in a few minutes:
+# Quickstart: a small tiny Qwen3.5-architecture backbone (random weights, built offline) trained with CLAP on
+# three demonstrations the scripted expert records in the real LIBERO simulator (recorded once, then cached),
+# validated on a fourth and rolled out closed-loop from the three training init states at the end. On a
+# 2-core CPU, recording included:
 #   python -m clap_lightning fit --config configs/quickstart.yaml
+# It trains on the demos' query steps (every 8th step), the observations a chunked policy replaying a demo is
+# queried with; val/vision_gap > 0 shows that it looks. Its rollouts do not succeed yet (see the README).
 seed_everything: 0
 model:
   backbone:
     class_path: backbones.TinyBackbone
     init_args:
       architecture: qwen3_5
+      size: small
   representation:
     class_path: clap_lightning.representations.ClapRepresentation
     init_args:
@@ -15,8 +19,13 @@ model:
   optimizer:
     class_path: torch.optim.AdamW
     init_args:
-      lr: 0.003
+      lr: 0.002
       weight_decay: 1.0e-10
+  lr_scheduler:
+    class_path: torch.optim.lr_scheduler.LinearLR
+    init_args:
+      start_factor: 0.03
+      total_iters: 30
   val_generate_batches: 1
 data:
   source:
@@ -27,18 +36,36 @@ data:
       task_ids: [0]
       init_states: [0, 1, 2]
       camera_size: 128
-  val_episodes: 1
+  # A fourth demo, never trained on: its loss, decoded L1 and vision gap.
+  val_source:
+    class_path: clap_lightning.data.SimulatorDemoSource
+    init_args:
+      root: data/simulator_demos_val
+      suite: libero_spatial
+      task_ids: [0]
+      init_states: [3]
+      camera_size: 128
   horizon: 8
-  batch_size: 8
+  # The observations the policy is queried with when it replays a demo: steps 0, 8, 16, ...
+  train_stride: 8
+  image:
+    image_size: 128
+    crop_scale: 1.0
+    brightness: 0.0
+    contrast: 0.0
+    saturation: 0.0
+    hue: 0.0
+  batch_size: 4
   num_workers: 0
-  val_max_samples: 8
+  val_max_samples: 16
 trainer:
   accelerator: cpu
   devices: 1
   precision: 32-true
-  max_epochs: 2
-  limit_train_batches: 20
-  log_every_n_steps: 5
+  max_epochs: 120
+  check_val_every_n_epoch: 60
+  gradient_clip_val: 1.0
+  log_every_n_steps: 10
   default_root_dir: runs/quickstart
   enable_progress_bar: true
   callbacks:
@@ -46,14 +73,14 @@ trainer:
       init_args:
         dirpath: runs/quickstart/checkpoints
         filename: "{epoch}-{step}"
+        every_n_epochs: 60
         save_last: true
         save_top_k: -1
     - class_path: callbacks.LiberoRolloutCallback
       init_args:
         suites: [libero_spatial]
         task_ids: [0]
-        episodes_per_task: 2
-        every_n_epochs: 1
-        max_steps: 64
+        episodes_per_task: 3
+        every_n_epochs: 120
         camera_size: 128
-        num_workers: 1
+        num_workers: 0

@@ -82,3 +82,15 @@ def test_print_config_shows_the_resolved_plugins(tiny_model_dir, data_dir, capsy
         build_cli(["--config", str(config), "--print_config"], run=False)
     out = capsys.readouterr().out
     assert "Vla0Representation" in out and "Qwen3_5Backbone" in out and "size: 0.8B" in out
+
+
+def test_learning_benchmark_config_layers_on_the_quickstart(tmp_path):
+    args = ["--config", str(CONFIGS / "quickstart.yaml")]
+    args += ["--config", str(CONFIGS / "examples" / "learning_benchmark.yaml")]
+    cli = build_cli([*args, f"--trainer.default_root_dir={tmp_path}"], run=False)
+    data = cli.datamodule
+    assert data.train_stride == 1 and data.val_source is None
+    assert data.image.crop_scale == 0.875 and data.image.brightness == 0.2 and data.image.image_size == 128
+    assert data.source.init_states == list(range(10, 20))
+    assert cli.trainer.max_steps == 2000
+    assert not any(type(c).__name__ == "LiberoRolloutCallback" for c in cli.trainer.callbacks)
