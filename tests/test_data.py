@@ -150,6 +150,22 @@ def test_nan_actions_name_file_episode_and_step(tmp_path):
         LiberoHdf5Source([path]).episodes()
 
 
+def test_statistics_cover_a_separate_validation_source(tmp_path, libero_file):
+    """Validation chunks are encoded with the same bins, so the statistics span them too (else a held-out demo
+    that moves a little further than the training ones stops the run at its first validation)."""
+    wide = random_episode(12, seed=9) * 1.1  # beyond the training episodes' range
+    (tmp_path / "val").mkdir()
+    val_file = write_libero_hdf5(
+        tmp_path / "val" / "KITCHEN_SCENE1_put_the_black_bowl_on_the_plate_demo.hdf5", [wide]
+    )
+    dm = ActionChunkDataModule(
+        LiberoHdf5Source([libero_file]), val_source=LiberoHdf5Source([val_file]), batch_size=2, num_workers=0
+    )
+    train = np.concatenate([random_episode(12, seed=s) for s in range(3)])
+    np.testing.assert_allclose(dm.action_stats().min, np.minimum(train.min(0), wide.min(0)), rtol=1e-6)
+    np.testing.assert_allclose(dm.action_stats().max, np.maximum(train.max(0), wide.max(0)), rtol=1e-6)
+
+
 def test_stats_file_and_out_of_range_validation_data(tmp_path, libero_file):
     stats_file = tmp_path / "stats.json"
     stats_file.write_text(json.dumps({"min": [-0.1] * 7, "max": [0.1] * 7}))

@@ -120,7 +120,8 @@ class ActionChunkDataModule(L.LightningDataModule):
         if callable(declared) and (stats := declared()) is not None:
             return stats
         train, _ = self.splits()
-        fingerprint = hashlib.sha256(self.source.fingerprint().encode()).hexdigest()[:16]
+        sources = [self.source] + ([self.val_source] if self.val_source is not None else [])
+        fingerprint = hashlib.sha256("|".join(s.fingerprint() for s in sources).encode()).hexdigest()[:16]
         cache = self._stats_cache_path()
         if cache is not None and cache.is_file():
             try:
@@ -129,8 +130,9 @@ class ActionChunkDataModule(L.LightningDataModule):
                     return ActionStats.from_dict(cached)
             except (ValueError, OSError):
                 log.warning("ignoring unreadable statistics cache %s", cache)
-        # Statistics over every episode of the source (held-out ones too): the bins must cover the data.
-        all_actions = np.concatenate([self.source.actions(e) for e in range(len(self.source.episodes()))])
+        # Statistics over every episode of the source and of val_source (held-out ones too): the bins must cover
+        # all the data that is encoded, validation included.
+        all_actions = np.concatenate([s.actions(e) for s in sources for e in range(len(s.episodes()))])
         stats = ActionStats.from_actions(all_actions)
         if cache is not None:
             try:
