@@ -4,7 +4,8 @@
 # 2-core CPU, recording included:
 #   python -m clap_lightning fit --config configs/quickstart.yaml
 # It trains on the demos' query steps (every 8th step), the observations a chunked policy replaying a demo is
-# queried with; val/vision_gap > 0 shows that it looks. Its rollouts do not succeed yet (see the README).
+# queried with. val/vision_gap is measured on the held-out demo (≈ 0 when what the model sees does not transfer
+# to an unseen init state). Its rollouts do not succeed yet (see the README).
 seed_everything: 0
 model:
   backbone:
