@@ -61,16 +61,19 @@ def test_every_paper_config_declares_the_protocol_fields():
         assert "instruction: task_language" in text, config.name
 
 
-def test_mistyped_data_folder_fails_before_the_backbone_is_built(monkeypatch, tmp_path):
+@pytest.fixture()
+def refuse_backbone(monkeypatch):
+    """Building the hub backbone (and fetching its weights) fails the test: the data must be checked first."""
     import backbones
 
-    original = backbones.Qwen3_5Backbone.__init__
-
-    @functools.wraps(original)
+    @functools.wraps(backbones.Qwen3_5Backbone.__init__)
     def refuse(self, *args, **kwargs):
         raise AssertionError("the backbone was built (and its weights fetched) before the data was checked")
 
     monkeypatch.setattr(backbones.Qwen3_5Backbone, "__init__", refuse)
+
+
+def test_mistyped_data_folder_fails_before_the_backbone_is_built(refuse_backbone, tmp_path):
     missing = tmp_path / "data" / "libero" / "libero_spatail"
     with pytest.raises(FileNotFoundError, match="libero_spatail"):
         build_cli(
@@ -84,19 +87,10 @@ def test_mistyped_data_folder_fails_before_the_backbone_is_built(monkeypatch, tm
         )
 
 
-def test_missing_keys_fail_before_the_backbone_is_built(monkeypatch, tmp_path):
+def test_missing_keys_fail_before_the_backbone_is_built(refuse_backbone, tmp_path):
     import h5py
     import numpy as np
 
-    import backbones
-
-    original = backbones.Qwen3_5Backbone.__init__
-
-    @functools.wraps(original)
-    def refuse(self, *args, **kwargs):
-        raise AssertionError("the backbone was built before the data was checked")
-
-    monkeypatch.setattr(backbones.Qwen3_5Backbone, "__init__", refuse)
     path = tmp_path / "bad_demo.hdf5"
     with h5py.File(path, "w") as f:
         f.create_group("data/demo_0")["actions"] = np.zeros((3, 7), np.float32)
