@@ -81,10 +81,11 @@ class Discretizer:
         span = np.asarray(self.stats.max, dtype=np.float64) - lo
         return lo, span
 
-    def encode(self, actions: np.ndarray, where: str = "actions") -> np.ndarray:
+    def encode(self, actions: np.ndarray, where: str = "actions", clip: bool = False) -> np.ndarray:
         """Continuous actions (..., D) → integer bins (..., D) in 0..num_bins.
 
-        Raises ActionOutOfRangeError naming ``where`` (file and episode) for values outside the stats.
+        Raises ActionOutOfRangeError naming ``where`` (file and episode) for values outside the stats, unless
+        ``clip`` (inputs at inference, e.g. a robot state just outside the training range: clipped to it).
         """
         actions = np.asarray(actions, dtype=np.float64)
         if actions.shape[-1] != self.stats.dim:
@@ -96,7 +97,7 @@ class Discretizer:
         lo, span = self._range()
         slack = np.maximum(span, 1e-12) * self.tolerance
         below, above = actions < lo - slack, actions > lo + span + slack
-        if below.any() or above.any():
+        if (below.any() or above.any()) and not clip:
             bad = np.argwhere(below | above)[0]
             dim = int(bad[-1])
             raise ActionOutOfRangeError(

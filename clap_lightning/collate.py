@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from clap_lightning.actions import Discretizer
+from clap_lightning.actions import ActionStats, Discretizer
 from clap_lightning.representations.base import IGNORE_INDEX, Representation, TokenIds
 from clap_lightning.template import ActionUnits
 
@@ -19,10 +19,15 @@ class PromptBuilder:
     Args:
         processor: the backbone's HF processor (tokenizer + image processor + chat template).
         representation: the output representation (system prompt, thinking on/off).
+        state_stats: with them the user turn also carries the robot state, binned like the actions:
+            ``<instruction>\nState: 8 integers`` (``data.state: true``); None: instruction only.
     """
 
-    def __init__(self, processor, representation: Representation) -> None:
+    def __init__(
+        self, processor, representation: Representation, state_stats: ActionStats | None = None
+    ) -> None:
         self.processor, self.representation = processor, representation
+        self.state_bins = None if state_stats is None else Discretizer(state_stats, representation.num_bins)
         if representation.enable_thinking and not self.prompt_text("x").endswith("<think>\n"):
             raise ValueError(
                 f"{type(representation).__name__} writes a <think> span, but this backbone's chat template does not "
@@ -37,9 +42,36 @@ class PromptBuilder:
             tokenize=False,
         )
 
-    def encode(self, images: list[torch.Tensor], instructions: list[str]) -> tuple[list[dict], dict]:
+    def user_text(self, instruction: str, state: np.ndarray | None = None, where: str = "observation") -> str:
+        """The user turn's text: the instruction, then the robot state when the prompt carries one."""
+        if self.state_bins is None:
+            return instruction
+        if state is None:
+            raise ValueError(
+                f"{where}: this policy was trained with the robot state in its prompt (data.state: true) but "
+                f"the observation has no state; give {self.state_bins.stats.dim} numbers (LIBERO: eef position, "
+                "eef axis-angle, gripper finger positions)"
+            )
+        state = np.asarray(state, dtype=np.float64).reshape(-1)
+        if len(state) != self.state_bins.stats.dim:
+            raise ValueError(
+                f"{where}: state has {len(state)} numbers, the policy was trained on {self.state_bins.stats.dim}"
+            )
+        bins = self.state_bins.encode(state, where=f"{where} state", clip=True)
+        return f"{instruction}\nState: {' '.join(str(int(b)) for b in bins)}"
+
+    def encode(
+        self,
+        images: list[torch.Tensor],
+        instructions: list[str],
+        states: list[np.ndarray | None] | None = None,
+    ) -> tuple[list[dict], dict]:
         """Per-row unpadded token fields, and the per-image tensors (pixel values, grid sizes)."""
-        texts = [self.prompt_text(i) for i in instructions]
+        states = states if states is not None else [None] * len(instructions)
+        texts = [
+            self.prompt_text(self.user_text(i, s, where=f"observation {r}"))
+            for r, (i, s) in enumerate(zip(instructions, states, strict=True))
+        ]
         out = self.processor(text=texts, images=[[img] for img in images], padding=True, return_tensors="pt")
         rows = []
         for r in range(len(texts)):
@@ -93,8 +125,9 @@ class Collator:
         eos_token: str,
         train: bool,
         seed: int = 0,
+        state_stats: ActionStats | None = None,
     ) -> None:
-        self.prompts = PromptBuilder(processor, representation)
+        self.prompts = PromptBuilder(processor, representation, state_stats)
         self.processor, self.representation, self.discretizer, self.units = (
             processor,
             representation,
@@ -122,7 +155,11 @@ class Collator:
         return self._rng
 
     def __call__(self, samples: list[dict]) -> dict:
-        rows, vision = self.prompts.encode([s["image"] for s in samples], [s["instruction"] for s in samples])
+        rows, vision = self.prompts.encode(
+            [s["image"] for s in samples],
+            [s["instruction"] for s in samples],
+            [s["state"].numpy() if "state" in s else None for s in samples],
+        )
         rng = self._generator()
         full_rows = []
         for sample, row in zip(samples, rows, strict=True):

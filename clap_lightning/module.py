@@ -72,6 +72,7 @@ def metadata_to_dict(metadata: DataMetadata) -> dict:
         "image": image,
         "horizon": metadata.horizon,
         "instruction": metadata.instruction,
+        "state_stats": None if metadata.state_stats is None else metadata.state_stats.to_dict(),
     }
 
 
@@ -86,6 +87,7 @@ def metadata_from_dict(data: dict) -> DataMetadata:
         ImagePreprocessing(**image),
         int(data["horizon"]),
         data.get("instruction"),
+        ActionStats.from_dict(data["state_stats"]) if data.get("state_stats") else None,
     )
 
 
@@ -173,6 +175,7 @@ class VLAModule(L.LightningModule):
             self.backbone.end_of_turn_token,
             train=train,
             seed=self.seed,
+            state_stats=metadata.state_stats,
         )
 
     def as_policy(self):

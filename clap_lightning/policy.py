@@ -57,7 +57,7 @@ class Policy:
         self._previous: dict[Hashable, list[int]] = {}
         self._last_tokens: list[list[int]] = []
         self.discretizer = Discretizer(metadata.stats, representation.num_bins)
-        self.prompts = PromptBuilder(backbone.processor, representation)
+        self.prompts = PromptBuilder(backbone.processor, representation, metadata.state_stats)
         tokenizer = backbone.tokenizer
         self.ids = TokenIds.from_tokenizer(tokenizer, backbone.end_of_turn_token)
         self.pad_id = tokenizer.pad_token_id if tokenizer.pad_token_id is not None else self.ids.eos
@@ -162,7 +162,9 @@ class Policy:
         agent = np.stack([np.asarray(o.agentview) for o in observations])
         wrist = np.stack([np.asarray(o.wrist) for o in observations])
         images = list(self.metadata.image.batch(agent, wrist, train=False))
-        rows, vision = self.prompts.encode(images, [o.instruction for o in observations])
+        rows, vision = self.prompts.encode(
+            images, [o.instruction for o in observations], [o.state for o in observations]
+        )
         inputs = pad_rows(rows, {"input_ids": self.pad_id}, left=True)
         return {**inputs, **vision}
 

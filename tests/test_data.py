@@ -209,3 +209,42 @@ def test_side_by_side_tiling_keeps_two_square_crops():
     assert (side[:, :, 32:] == 0).all()
     with pytest.raises(ValueError, match="tiling='stacked' is not one of squashed_halves, side_by_side"):
         ImagePreprocessing(tiling="stacked")
+
+
+def test_robot_state_comes_from_ee_and_gripper_states_and_enters_the_prompt(tmp_path, tiny_backbone):
+    """``data.state: true``: the 8-D state (eef position + axis-angle, fingers) per step, its own min/max, and
+    ``State: 8 integers`` after the instruction; a file without the keys and a policy input without a state
+    are named."""
+    import h5py
+
+    from clap_lightning.collate import PromptBuilder
+    from clap_lightning.representations import Vla0Representation
+
+    path = write_libero_hdf5(tmp_path / "a_demo.hdf5", [random_episode(6, seed=0), random_episode(5, seed=1)])
+    rng = np.random.default_rng(0)
+    with h5py.File(path, "a") as f:
+        for demo, steps in (("demo_0", 6), ("demo_1", 5)):
+            f[f"data/{demo}/obs/ee_states"] = rng.uniform(-1, 1, (steps, 6))
+            f[f"data/{demo}/obs/gripper_states"] = rng.uniform(0, 0.04, (steps, 2))
+        expected = np.concatenate(
+            [f["data/demo_1/obs/ee_states"][:], f["data/demo_1/obs/gripper_states"][:]], 1
+        )
+    dm = ActionChunkDataModule(LiberoHdf5Source([path]), batch_size=2, num_workers=0, state=True)
+    dm.setup("fit")
+    np.testing.assert_allclose(dm._dataset(train=True)[8]["state"].numpy(), expected[2], rtol=1e-6)
+    stats = dm.metadata().state_stats
+    assert stats.dim == 8 and stats.max[6] <= 0.04
+    prompts = PromptBuilder(tiny_backbone.processor, Vla0Representation(), stats)
+    lowest = np.asarray(stats.min)
+    assert prompts.user_text("go", lowest) == "go\nState: " + " ".join(["0"] * 8)
+    above = np.asarray(stats.max) + 1.0  # clipped to the training range at inference
+    assert prompts.user_text("go", above).endswith(" ".join(["1000"] * 8))
+    assert "State: 0 0" in prompts.prompt_text(prompts.user_text("go", lowest))
+    with pytest.raises(ValueError, match="observation 3: this policy was trained with the robot state"):
+        prompts.user_text("go", None, where="observation 3")
+    with pytest.raises(ValueError, match="state has 7 numbers, the policy was trained on 8"):
+        prompts.user_text("go", lowest[:7])
+    assert PromptBuilder(tiny_backbone.processor, Vla0Representation()).user_text("go", lowest) == "go"
+    bare = write_libero_hdf5(tmp_path / "b_demo.hdf5", [random_episode(6, seed=0)])
+    with pytest.raises(ValueError, match="b_demo.hdf5:demo_0: no obs/ee_states"):
+        ActionChunkDataModule(LiberoHdf5Source([bare]), num_workers=0, state=True).setup("fit")

@@ -360,7 +360,7 @@ def test_callback_prompts_with_the_training_datas_convention():
         pinned._set_instruction(SimpleNamespace(metadata=SimpleNamespace(instruction="bddl")))
 
 
-def test_checkpoint_metadata_records_instruction_and_tiling_and_reads_old_orientation_flags():
+def test_checkpoint_metadata_records_instruction_tiling_and_state_and_reads_old_orientation_flags():
     from clap_lightning.actions import ActionStats
     from clap_lightning.data.datamodule import DataMetadata
     from clap_lightning.module import metadata_from_dict, metadata_to_dict
@@ -373,14 +373,18 @@ def test_checkpoint_metadata_records_instruction_and_tiling_and_reads_old_orient
         ImagePreprocessing(tiling="side_by_side"),
         8,
         "task_language",
+        ActionStats((0.0,) * 8, (2.0,) * 8),
     )
     saved = metadata_to_dict(metadata)
     assert saved["instruction"] == "task_language" and saved["image"]["tiling"] == "side_by_side"
+    assert saved["state_stats"] == {"min": [0.0] * 8, "max": [2.0] * 8}
     assert metadata_from_dict(json.loads(json.dumps(saved))) == metadata
     # a checkpoint from before orientation moved into the sources: either flag meant upright model inputs
     for old_flag in (True, False):
         old = {**saved, "image": {**saved["image"], "rotate_180": old_flag}}
         old.pop("instruction")
+        old.pop("state_stats")
         old["image"].pop("tiling")
         loaded = metadata_from_dict(old)
         assert loaded.image == ImagePreprocessing() and loaded.instruction is None
+        assert loaded.state_stats is None

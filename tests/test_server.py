@@ -128,3 +128,16 @@ def test_concurrent_requests_are_batched(server):
         answers = list(pool.map(one, range(4)))
     assert all(np.asarray(a["actions"]).shape == (8, 7) for a in answers)
     assert max(a["timing"]["batch_size"] for a in answers) > 1
+
+
+def test_a_policy_trained_with_the_robot_state_requires_it_in_each_request():
+    from clap_lightning.serving.server import RequestError, parse_request
+
+    body = {"agentview": _frame(0).tolist(), "wrist": _frame(1).tolist(), "instruction": "go"}
+    assert parse_request(body)[0].state is None
+    with pytest.raises(RequestError, match="missing field 'state': .* robot state \\(8 numbers\\)"):
+        parse_request(body, state_dim=8)
+    with pytest.raises(RequestError, match="state: 7 numbers, the policy was trained on 8"):
+        parse_request({**body, "state": [0.0] * 7}, state_dim=8)
+    observation, _ = parse_request({**body, "state": [0.5] * 8}, state_dim=8)
+    np.testing.assert_array_equal(observation.state, np.full(8, 0.5, np.float32))

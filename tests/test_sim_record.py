@@ -120,7 +120,8 @@ def test_render_off_keeps_physics_and_frames():
 
 
 def test_same_state_gives_the_same_model_input_through_the_file_and_through_the_env(recorded_demo):
-    """recorder → HDF5 → dataset and env → policy: bit-identical upright model inputs and the same instruction."""
+    """recorder → HDF5 → dataset and env → policy: bit-identical upright model inputs, the same instruction and
+    the same robot state (``data.state: true``)."""
     import torch
 
     from clap_lightning.data import LiberoHdf5Source
@@ -130,7 +131,7 @@ def test_same_state_gives_the_same_model_input_through_the_file_and_through_the_
     path, _ = recorded_demo
     source = LiberoHdf5Source([path])
     image = ImagePreprocessing()
-    dataset = ChunkDataset(source, [0], 8, image, train=False)
+    dataset = ChunkDataset(source, [0], 8, image, train=False, state=True)
     with h5py.File(path, "r") as f:
         actions = f["data/demo_0/actions"][:3]
         raw_stored = f["data/demo_0/obs/agentview_rgb"][3]
@@ -145,6 +146,7 @@ def test_same_state_gives_the_same_model_input_through_the_file_and_through_the_
             raw, _, _, _ = env.step(action, render=True)
         observation = env.to_observation(raw)
         assert torch.equal(image(observation.agentview, observation.wrist), dataset[3]["image"])
+        np.testing.assert_array_equal(observation.state, dataset[3]["state"].numpy())
         # the frames the policy gets are upright (LIBERO's raw ones rotated), as the file's are after reading
         np.testing.assert_array_equal(observation.agentview, raw["agentview_image"][::-1, ::-1])
         np.testing.assert_array_equal(

@@ -24,13 +24,16 @@ log = logging.getLogger(__name__)
 @dataclass(frozen=True)
 class DataMetadata:
     """What a policy needs from its training data to act: statistics, units, image preprocessing, horizon,
-    and the instruction convention of its texts (``task_language`` / ``bddl``; None when not declared)."""
+    the instruction convention of its texts (``task_language`` / ``bddl``; None when not declared) and, when
+    the prompt carries the robot state, its statistics."""
 
     stats: ActionStats
     units: ActionUnits
     image: ImagePreprocessing
     horizon: int
     instruction: str | None = None
+    state_stats: ActionStats | None = None
+    """Per-dimension min/max of the robot state when the prompt carries it (``data.state: true``), else None."""
 
 
 class ActionChunkDataModule(L.LightningDataModule):
@@ -56,6 +59,10 @@ class ActionChunkDataModule(L.LightningDataModule):
         train_stride: train on every n-th step of each episode, from its first (1: every step). With the
             action horizon it gives exactly the observations a chunked policy is queried with when it replays a
             demonstration (the quickstart: memorise three demos, then act from their init states).
+        state: write the robot's proprioceptive state into the prompt after the instruction, binned like the
+            actions with its own min/max (``State: 8 integers``; LIBERO: eef position, axis-angle, gripper).
+            Not part of the paper's recipe (images and instruction only); the checkpoint records it, and the
+            policy then needs ``Observation.state`` (the simulator and the server's ``state`` field give it).
     """
 
     def __init__(
@@ -72,6 +79,7 @@ class ActionChunkDataModule(L.LightningDataModule):
         val_max_samples: int | None = 256,
         seed: int = 0,
         train_stride: int = 1,
+        state: bool = False,
     ) -> None:
         super().__init__()
         if train_stride < 1:
@@ -85,7 +93,8 @@ class ActionChunkDataModule(L.LightningDataModule):
         self.source, self.val_source, self.val_episodes = source, val_source, val_episodes
         self.horizon, self.image, self.batch_size, self.num_workers = horizon, image, batch_size, num_workers
         self.stats_file, self.cache_stats, self.val_max_samples = stats_file, cache_stats, val_max_samples
-        self.seed, self.train_stride = seed, train_stride
+        self.seed, self.train_stride, self.state = seed, train_stride, state
+        self._state_stats: ActionStats | None = None
         self.collate_fns: dict[str, object] = {}
         self._stats: ActionStats | None = None
         self._splits: tuple[list[int], list[int]] | None = None
@@ -100,7 +109,26 @@ class ActionChunkDataModule(L.LightningDataModule):
                     f"data.source follows the instruction convention {convention!r} but data.val_source "
                     f"follows {other!r}; set both sources' instruction option to the same value"
                 )
-        return DataMetadata(self.action_stats(), self.source.units, self.image, self.horizon, convention)
+        return DataMetadata(
+            self.action_stats(),
+            self.source.units,
+            self.image,
+            self.horizon,
+            convention,
+            self.state_stats() if self.state else None,
+        )
+
+    def state_stats(self) -> ActionStats:
+        """Min/max of the robot state over every episode of ``source`` and ``val_source`` (binned like the
+        actions, 0..num_bins, in the prompt)."""
+        if self._state_stats is None:
+            sources = [self.source] + ([self.val_source] if self.val_source is not None else [])
+            states = [s.states(e) for s in sources for e in range(len(s.episodes()))]
+            dims = {x.shape[1] for x in states}
+            if len(dims) != 1:
+                raise ValueError(f"data.state: the episodes' states have different dimensions {sorted(dims)}")
+            self._state_stats = ActionStats.from_actions(np.concatenate(states))
+        return self._state_stats
 
     def action_stats(self) -> ActionStats:
         if self._stats is None:
@@ -167,6 +195,8 @@ class ActionChunkDataModule(L.LightningDataModule):
     # -- Lightning hooks ------------------------------------------------------------------------------
     def setup(self, stage: str | None = None) -> None:
         self.action_stats()  # validates the data and fixes the statistics before any training
+        if self.state:
+            self.state_stats()
         if self.val_source is not None:
             self.val_source.episodes()
 
@@ -174,13 +204,19 @@ class ActionChunkDataModule(L.LightningDataModule):
         train_ids, val_ids = self.splits()
         if train:
             return ChunkDataset(
-                self.source, train_ids, self.horizon, self.image, train=True, stride=self.train_stride
+                self.source,
+                train_ids,
+                self.horizon,
+                self.image,
+                train=True,
+                stride=self.train_stride,
+                state=self.state,
             )
         if self.val_source is not None:
             source, ids = self.val_source, list(range(len(self.val_source.episodes())))
         else:
             source, ids = self.source, val_ids
-        return ChunkDataset(source, ids, self.horizon, self.image, train=False)
+        return ChunkDataset(source, ids, self.horizon, self.image, train=False, state=self.state)
 
     def _collate(self, split: str):
         if split not in self.collate_fns:

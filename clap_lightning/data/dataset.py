@@ -28,6 +28,7 @@ class ChunkDataset(Dataset):
         image: the shared image preprocessing.
         train: random crop and colour jitter (otherwise the centre crop).
         stride: steps between two samples of an episode (1: every step).
+        state: add the step's robot state (``source.states``) as ``"state"``.
     """
 
     def __init__(
@@ -38,8 +39,10 @@ class ChunkDataset(Dataset):
         image: ImagePreprocessing,
         train: bool,
         stride: int = 1,
+        state: bool = False,
     ) -> None:
         self.source, self.horizon, self.image, self.train = source, horizon, image, train
+        self.state = state
         infos = source.episodes()
         self.index = [(e, t) for e in episodes for t in range(0, infos[e].length, stride)]
         self.instructions = {e: infos[e].instruction for e in episodes}
@@ -52,7 +55,7 @@ class ChunkDataset(Dataset):
         episode, step = self.index[i]
         agentview, wrist = self.source.frames(episode, step)
         image = self.image(agentview, wrist, train=self.train)
-        return {
+        sample = {
             "image": image,
             "instruction": self.instructions[episode],
             "actions": torch.from_numpy(
@@ -60,3 +63,6 @@ class ChunkDataset(Dataset):
             ),
             "name": f"{self.names[episode]}:{step}",
         }
+        if self.state:
+            sample["state"] = torch.from_numpy(self.source.states(episode)[step].astype(np.float32))
+        return sample

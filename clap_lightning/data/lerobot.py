@@ -58,6 +58,8 @@ class LeRobotSource(EpisodeSource):
         rotate_180: the dataset stores upside-down frames: rotate them on read.
         instruction: the convention its task texts follow (the LIBERO copies carry ``task.language``:
             ``task_language``; ``bddl`` for BDDL texts); recorded in the checkpoint, checked by ``evaluate``.
+        state_key: column of the proprioceptive state, read when the prompt carries it (``data.state: true``;
+            the LIBERO copies: eef position, axis-angle and gripper, 8-D, as the simulator gives it).
     """
 
     def __init__(
@@ -71,7 +73,9 @@ class LeRobotSource(EpisodeSource):
         video_tolerance_s: float | None = None,
         rotate_180: bool = False,
         instruction: str = TASK_LANGUAGE,
+        state_key: str = "observation.state",
     ) -> None:
+        self.state_key = state_key
         self.instruction_convention = check_convention(instruction, "LeRobotSource.instruction")
         self.rotate_180 = rotate_180
         if len(camera_keys) != 2:
@@ -208,6 +212,7 @@ class LeRobotSource(EpisodeSource):
                     "row": row,
                     "rows": table["_rows"],
                     "timestamp": table["timestamp"],
+                    "states": table.get(self.state_key),
                 }
             )
             actions.append(episode_actions)
@@ -256,7 +261,7 @@ class LeRobotSource(EpisodeSource):
     def _frame_tables(self, rows: list[dict]) -> dict[int, tuple[Path, dict]]:
         """Per episode: its data file and its non-image columns (sorted by frame_index)."""
         pq = _pyarrow()
-        columns = [self.action_key, "episode_index", "frame_index", "timestamp", "task_index"]
+        columns = [self.action_key, "episode_index", "frame_index", "timestamp", "task_index", self.state_key]
         chunks = int(self.info.get("chunks_size", 1000))
         by_file: dict[Path, list[int]] = {}
         for row in rows:
@@ -298,6 +303,17 @@ class LeRobotSource(EpisodeSource):
     def actions(self, episode: int) -> np.ndarray:
         self.episodes()
         return self._actions[episode]
+
+    def states(self, episode: int) -> np.ndarray:
+        self.episodes()
+        record = self._records[episode]
+        if record["states"] is None:
+            raise ValueError(
+                f"{self._episodes[episode].name}: no column {self.state_key!r} for the robot state "
+                "(data.state: true); set LeRobotSource.state_key"
+            )
+        states = np.asarray(record["states"], dtype=np.float32)
+        return states[:, None] if states.ndim == 1 else states
 
     def frames(self, episode: int, step: int) -> tuple[np.ndarray, np.ndarray]:
         self.episodes()

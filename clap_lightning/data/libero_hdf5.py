@@ -71,6 +71,7 @@ class LiberoHdf5Source(EpisodeSource):
         self._episodes: list[EpisodeInfo] | None = None
         self._actions: list[np.ndarray] = []
         self._handles: dict[str, object] = {}
+        self._states: dict[int, np.ndarray] = {}
         self._flip: dict[str, bool] = {}
 
     def resolved_files(self) -> list[Path]:
@@ -176,6 +177,35 @@ class LiberoHdf5Source(EpisodeSource):
     def actions(self, episode: int) -> np.ndarray:
         self.episodes()
         return self._actions[episode]
+
+    def states(self, episode: int) -> np.ndarray:
+        """``obs/ee_states`` (eef position + axis-angle) beside ``obs/gripper_states``: the 8-D state the env
+        wrapper gives a policy (see ``clap_lightning.sim.env.robot_state``)."""
+        import h5py
+
+        self.episodes()
+        cached = self._states.get(episode)
+        if cached is not None:
+            return cached
+        path, demo = self._index[episode]
+        name = self._episodes[episode].name
+        with h5py.File(path, "r") as handle:
+            obs = handle["data"][demo]["obs"]
+            missing = [k for k in ("ee_states", "gripper_states") if k not in obs]
+            if missing:
+                raise ValueError(f"{name}: no obs/{missing[0]} for the robot state (data.state: true)")
+            parts = [np.asarray(obs[k], dtype=np.float32) for k in ("ee_states", "gripper_states")]
+        length = self._episodes[episode].length
+        if any(p.ndim != 2 or len(p) != length for p in parts) or parts[0].shape[1] != 6:
+            raise ValueError(
+                f"{name}: obs/ee_states must be T×6 and obs/gripper_states T×2 with T={length}, "
+                f"got {parts[0].shape} and {parts[1].shape}"
+            )
+        states = np.concatenate(parts, axis=1)
+        if not np.isfinite(states).all():
+            raise ValueError(f"{name}: the robot state contains NaN or inf")
+        self._states[episode] = states
+        return states
 
     def frames(self, episode: int, step: int) -> tuple[np.ndarray, np.ndarray]:
         import h5py

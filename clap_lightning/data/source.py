@@ -41,6 +41,14 @@ class EpisodeSource(ABC):
     def frames(self, episode: int, step: int) -> tuple[np.ndarray, np.ndarray]:
         """(agentview, wrist) H×W×3 uint8 frames of one step, in the source's raw orientation."""
 
+    def states(self, episode: int) -> np.ndarray:
+        """The episode's proprioceptive robot states, T×S float32 (LIBERO: eef position, eef axis-angle and the
+        two gripper finger positions, S = 8), for prompts that carry the state (``data.state: true``)."""
+        raise NotImplementedError(
+            f"{type(self).__name__} provides no robot state; set data.state to false or use a source that "
+            "stores one (LiberoHdf5Source, SimulatorDemoSource, LeRobotSource)"
+        )
+
     def check(self) -> None:
         """Validate the data cheaply enough to run before any model is built or downloaded (the CLI does):
         raise naming the missing file, folder or key. The default validates every episode."""

@@ -85,8 +85,12 @@ def decode_image(value, name: str) -> np.ndarray:
     return array
 
 
-def parse_request(body: dict):
-    """A request body → (Observation, stream); RequestError naming the field on anything malformed."""
+def parse_request(body: dict, state_dim: int | None = None):
+    """A request body → (Observation, stream); RequestError naming the field on anything malformed.
+
+    ``state_dim``: the policy's prompt carries a robot state of this many numbers (``data.state: true``), so
+    ``state`` is required and must have that length.
+    """
     from clap_lightning.observation import Observation
 
     if not isinstance(body, dict):
@@ -109,6 +113,14 @@ def parse_request(body: dict):
             raise RequestError(
                 422, f"state: must be a flat list of finite numbers, got shape {list(state.shape)}"
             )
+    if state_dim is not None:
+        if state is None:
+            raise RequestError(
+                422,
+                f"missing field 'state': this policy was trained with the robot state ({state_dim} numbers)",
+            )
+        if len(state) != state_dim:
+            raise RequestError(422, f"state: {len(state)} numbers, the policy was trained on {state_dim}")
     stream = body.get("stream")
     if stream is not None and not isinstance(stream, str):
         raise RequestError(422, "stream: must be a string naming the observation stream (e.g. the robot)")
@@ -171,6 +183,8 @@ def create_app(
     from fastapi import FastAPI, Request
     from fastapi.responses import JSONResponse
 
+    state_stats = getattr(getattr(policy, "metadata", None), "state_stats", None)
+    state_dim = None if state_stats is None else state_stats.dim
     if max_batch < 1:
         raise ValueError(f"serve --max_batch must be at least 1, got {max_batch}")
     limit = int(max_body_mb * 2**20)
@@ -279,7 +293,7 @@ def create_app(
         except (json.JSONDecodeError, UnicodeDecodeError) as error:
             return refuse(400, f"the body is not valid JSON ({error})")
         try:
-            observation, stream = parse_request(payload)
+            observation, stream = parse_request(payload, state_dim)
         except RequestError as error:
             return refuse(error.status, str(error))
         future = asyncio.get_running_loop().create_future()
