@@ -258,3 +258,14 @@ def test_cli_make_tiny_model(tmp_path):
 
     main(["make-tiny-model", "--output", str(tmp_path / "cli"), "--architecture", "qwen2_5_vl"])
     assert json.loads((tmp_path / "cli" / "config.json").read_text())["model_type"] == "qwen2_5_vl"
+
+
+def test_small_size_rotates_whole_heads_and_micro_keeps_qwen35s_share(processor):
+    """Qwen3.5 rotates a quarter of its 256-wide heads (32 frequencies); on 32-wide heads that leaves 4, so the
+    ``small`` model rotates them whole (16 frequencies over t/h/w as 8/4/4) and ``micro`` stays as it was."""
+    from clap_lightning.tiny.configs import model_config_for
+
+    small = model_config_for("qwen3_5", processor.tokenizer, size="small").text_config.rope_parameters
+    micro = model_config_for("qwen3_5", processor.tokenizer, size="micro").text_config.rope_parameters
+    assert (small["partial_rotary_factor"], small["mrope_section"]) == (1.0, [8, 4, 4])
+    assert (micro["partial_rotary_factor"], micro["mrope_section"]) == (0.25, [2, 1, 1])

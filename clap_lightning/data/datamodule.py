@@ -63,6 +63,8 @@ class ActionChunkDataModule(L.LightningDataModule):
             actions with its own min/max (``State: 8 integers``; LIBERO: eef position, axis-angle, gripper).
             Not part of the paper's recipe (images and instruction only); the checkpoint records it, and the
             policy then needs ``Observation.state`` (the simulator and the server's ``state`` field give it).
+        state_noise: std of Gaussian noise on the training states, per unit of each dimension's range (0.005 ≈
+            5 bins): the policy then cannot key on a bin or two, which closed-loop states never match exactly.
     """
 
     def __init__(
@@ -80,6 +82,7 @@ class ActionChunkDataModule(L.LightningDataModule):
         seed: int = 0,
         train_stride: int = 1,
         state: bool = False,
+        state_noise: float = 0.0,
     ) -> None:
         super().__init__()
         if train_stride < 1:
@@ -93,7 +96,9 @@ class ActionChunkDataModule(L.LightningDataModule):
         self.source, self.val_source, self.val_episodes = source, val_source, val_episodes
         self.horizon, self.image, self.batch_size, self.num_workers = horizon, image, batch_size, num_workers
         self.stats_file, self.cache_stats, self.val_max_samples = stats_file, cache_stats, val_max_samples
-        self.seed, self.train_stride, self.state = seed, train_stride, state
+        if state_noise < 0 or (state_noise > 0 and not state):
+            raise ValueError(f"data.state_noise={state_noise} needs data.state: true and a value >= 0")
+        self.seed, self.train_stride, self.state, self.state_noise = seed, train_stride, state, state_noise
         self._state_stats: ActionStats | None = None
         self.collate_fns: dict[str, object] = {}
         self._stats: ActionStats | None = None
@@ -117,6 +122,10 @@ class ActionChunkDataModule(L.LightningDataModule):
             convention,
             self.state_stats() if self.state else None,
         )
+
+    def _state_range(self) -> np.ndarray:
+        stats = self.state_stats()
+        return np.asarray(stats.max, dtype=np.float64) - np.asarray(stats.min, dtype=np.float64)
 
     def state_stats(self) -> ActionStats:
         """Min/max of the robot state over every episode of ``source`` and ``val_source`` (binned like the
@@ -211,6 +220,8 @@ class ActionChunkDataModule(L.LightningDataModule):
                 train=True,
                 stride=self.train_stride,
                 state=self.state,
+                state_noise=self.state_noise,
+                state_range=self._state_range() if self.state_noise > 0 else None,
             )
         if self.val_source is not None:
             source, ids = self.val_source, list(range(len(self.val_source.episodes())))

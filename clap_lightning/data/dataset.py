@@ -29,6 +29,9 @@ class ChunkDataset(Dataset):
         train: random crop and colour jitter (otherwise the centre crop).
         stride: steps between two samples of an episode (1: every step).
         state: add the step's robot state (``source.states``) as ``"state"``.
+        state_noise: in training, Gaussian noise on the state with this std per unit of each dimension's
+            range (``state_range``; 0.005 ≈ 5 of the prompt's 1000 bins).
+        state_range: per-dimension max − min of the states (the statistics), needed when ``state_noise`` > 0.
     """
 
     def __init__(
@@ -40,9 +43,15 @@ class ChunkDataset(Dataset):
         train: bool,
         stride: int = 1,
         state: bool = False,
+        state_noise: float = 0.0,
+        state_range: np.ndarray | None = None,
     ) -> None:
         self.source, self.horizon, self.image, self.train = source, horizon, image, train
         self.state = state
+        self.state_noise = state_noise if train else 0.0
+        self.state_range = None if state_range is None else torch.as_tensor(state_range, dtype=torch.float32)
+        if self.state_noise > 0 and self.state_range is None:
+            raise ValueError("ChunkDataset: state_noise needs state_range")
         infos = source.episodes()
         self.index = [(e, t) for e in episodes for t in range(0, infos[e].length, stride)]
         self.instructions = {e: infos[e].instruction for e in episodes}
@@ -64,5 +73,8 @@ class ChunkDataset(Dataset):
             "name": f"{self.names[episode]}:{step}",
         }
         if self.state:
-            sample["state"] = torch.from_numpy(self.source.states(episode)[step].astype(np.float32))
+            state = torch.from_numpy(self.source.states(episode)[step].astype(np.float32))
+            if self.state_noise > 0:
+                state = state + torch.randn(state.shape) * self.state_noise * self.state_range
+            sample["state"] = state
         return sample

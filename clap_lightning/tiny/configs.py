@@ -21,6 +21,9 @@ class TinySize:
             attention, repeated over ``layers`` (Qwen3.5's checkpoints: ``LLLF``).
         min_image_side: the image processor enlarges smaller images to this many pixels square (Qwen3.5's
             checkpoints: 256, so 64 image tokens); smaller gives fewer image tokens.
+        rotary_fraction: share of each 32-wide head that is rotated (Qwen3.5's ``partial_rotary_factor``:
+            0.25 of its 256-wide heads, 32 frequencies). On a 32-wide head 0.25 leaves 4 frequencies, too few
+            for the model to tell the 56 integers' positions apart; 1.0 gives 16.
     """
 
     hidden: int
@@ -30,17 +33,23 @@ class TinySize:
     vision_heads: int
     layer_pattern: str = "LLLF"
     min_image_side: int = 256
+    rotary_fraction: float = 0.25
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        values = asdict(self)
+        if self.rotary_fraction == 0.25:
+            values.pop("rotary_fraction")  # sizes defined before the option keep their cache folders
+        return values
 
 
 SIZES: dict[str, TinySize] = {
     # ≈ 1 M parameters: the unit tests' model; fast, but too small a vision tower to tell frames apart.
     "micro": TinySize(hidden=128, layers=4, vision_hidden=32, vision_depth=2, vision_heads=2),
-    # The smallest that learns to act from its cameras on a CPU (see the README's learning benchmark).
-    # One gated-DeltaNet layer then full attention (the hybrid cache stays exercised; DeltaNet's CPU reference
-    # kernel costs ≈ 0.7 s per layer and batch of 8 here, full attention a fraction), 16 image tokens at 128 px.
+    # The smallest that learns to act in the simulator on a CPU (the quickstart; see the README). One gated-
+    # DeltaNet layer then full attention (the hybrid cache stays exercised; DeltaNet's CPU reference kernel costs
+    # ≈ 0.7 s per layer and batch of 8 here, full attention a fraction), 16 image tokens at 128 px, and fully
+    # rotary heads: with 4 frequencies it memorised its demos' 56-integer chunks slower and lost its place in
+    # them when generating (train token accuracy 0.97 after 500 steps, 1.0 with 16).
     "small": TinySize(
         hidden=128,
         layers=4,
@@ -49,6 +58,7 @@ SIZES: dict[str, TinySize] = {
         vision_heads=4,
         layer_pattern="LFFF",
         min_image_side=128,
+        rotary_fraction=1.0,
     ),
 }
 """Named tiny sizes (``TinyBackbone(size=...)``)."""
@@ -112,7 +122,13 @@ def model_config_for(architecture: str, tokenizer, vocab_size: int | None = None
     if architecture == "qwen3_5":
         from transformers import Qwen3_5Config
 
-        # Partial rotary: 32 * 0.25 = 8 rotary dims = 4 frequencies split over (t, h, w) by mrope_section.
+        # Partial rotary: 32 * 0.25 = 8 rotary dims = 4 frequencies split over (t, h, w) by mrope_section
+        # [2, 1, 1], scaled with the rotated share (1.0: 16 frequencies, [8, 4, 4]).
+        scale = round(dims.rotary_fraction / 0.25)
+        if scale * 0.25 != dims.rotary_fraction or scale < 1:
+            raise ValueError(
+                f"rotary_fraction must be a multiple of 0.25 up to 1, got {dims.rotary_fraction}"
+            )
         text.update(
             layer_types=[
                 "full_attention"
@@ -128,8 +144,8 @@ def model_config_for(architecture: str, tokenizer, vocab_size: int | None = None
             rope_parameters=dict(
                 rope_type="default",
                 rope_theta=10_000_000.0,
-                partial_rotary_factor=0.25,
-                mrope_section=[2, 1, 1],
+                partial_rotary_factor=dims.rotary_fraction,
+                mrope_section=[2 * scale, scale, scale],
                 mrope_interleaved=True,
             ),
         )
