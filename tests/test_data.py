@@ -248,3 +248,22 @@ def test_robot_state_comes_from_ee_and_gripper_states_and_enters_the_prompt(tmp_
     bare = write_libero_hdf5(tmp_path / "b_demo.hdf5", [random_episode(6, seed=0)])
     with pytest.raises(ValueError, match="b_demo.hdf5:demo_0: no obs/ee_states"):
         ActionChunkDataModule(LiberoHdf5Source([bare]), num_workers=0, state=True).setup("fit")
+
+
+def test_state_noise_perturbs_training_states_by_a_share_of_their_range(tmp_path):
+    import h5py
+
+    path = write_libero_hdf5(tmp_path / "a_demo.hdf5", [random_episode(40, seed=0)])
+    with h5py.File(path, "a") as f:
+        f["data/demo_0/obs/ee_states"] = np.linspace(0, 1, 40)[:, None] * np.arange(1, 7)
+        steps = np.arange(40)
+        f["data/demo_0/obs/gripper_states"] = np.stack([steps % 2 * 0.03, steps % 3 * 0.02], axis=1)
+        raw = np.concatenate([f["data/demo_0/obs/ee_states"][:], f["data/demo_0/obs/gripper_states"][:]], 1)
+    torch.manual_seed(0)
+    dm = ActionChunkDataModule(LiberoHdf5Source([path]), num_workers=0, state=True, state_noise=0.01)
+    dm.setup("fit")
+    noisy = np.stack([dm._dataset(train=True)[t]["state"].numpy() for t in range(40)])
+    spread = (noisy - raw).std(0) / (raw.max(0) - raw.min(0))
+    np.testing.assert_allclose(spread, 0.01, rtol=0.35)
+    with pytest.raises(ValueError, match="data.state_noise=0.01 needs data.state: true"):
+        ActionChunkDataModule(LiberoHdf5Source([path]), state_noise=0.01)
