@@ -70,6 +70,7 @@ def bench_learning(
             f"--data.source.init_args.init_states={json.dumps(init_states)}",
             f"--data.source.init_args.camera_size={camera_size}",
             f"--trainer.max_steps={max(steps)}",
+            f"--model.lr_scheduler.init_args.total_steps={max(steps)}",
             f"--trainer.default_root_dir={run}",
             "--trainer.enable_progress_bar=false",
             f"--trainer.callbacks.dirpath={run / 'checkpoints'}",

@@ -3,9 +3,10 @@
 # validated on a fourth and rolled out closed-loop from the three training init states at the end. On a
 # 2-core CPU, recording included:
 #   python -m clap_lightning fit --config configs/quickstart.yaml
-# It trains on the demos' query steps (every 8th step), the observations a chunked policy replaying a demo is
-# queried with. val/vision_gap is measured on the held-out demo (≈ 0 when what the model sees does not transfer
-# to an unseen init state). Its rollouts do not succeed yet (see the README).
+# It memorises the demos' query steps (every 8th step: the observations a chunked policy replaying a demo is
+# queried with), with the robot state in the prompt (data.state; not in the paper's recipe, which sees images
+# only). val/vision_gap is measured on the held-out demo (≈ 0: what the model sees does not transfer to an
+# unseen init state; three demos teach no generalisation). See the README for what it achieves.
 seed_everything: 0
 model:
   backbone:
@@ -20,13 +21,16 @@ model:
   optimizer:
     class_path: torch.optim.AdamW
     init_args:
-      lr: 0.002
+      lr: 0.003
       weight_decay: 1.0e-10
+  # One cycle over the run's 600 steps (60 epochs of 10 batches): warm-up, then annealing to ≈ 0, which
+  # takes the training token accuracy to 1.0.
   lr_scheduler:
-    class_path: torch.optim.lr_scheduler.LinearLR
+    class_path: torch.optim.lr_scheduler.OneCycleLR
     init_args:
-      start_factor: 0.03
-      total_iters: 30
+      max_lr: 0.003
+      total_steps: 600
+      pct_start: 0.1
   val_generate_batches: 1
 data:
   source:
@@ -49,6 +53,7 @@ data:
   horizon: 8
   # The observations the policy is queried with when it replays a demo: steps 0, 8, 16, ...
   train_stride: 8
+  state: true
   image:
     image_size: 128
     crop_scale: 1.0
@@ -63,7 +68,7 @@ trainer:
   accelerator: cpu
   devices: 1
   precision: 32-true
-  max_epochs: 120
+  max_epochs: 60
   check_val_every_n_epoch: 60
   gradient_clip_val: 1.0
   log_every_n_steps: 10
@@ -82,6 +87,6 @@ trainer:
         suites: [libero_spatial]
         task_ids: [0]
         episodes_per_task: 3
-        every_n_epochs: 120
+        every_n_epochs: 60
         camera_size: 128
         num_workers: 0

@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+import torch
 
 from clap_lightning.lightning_cli import build_cli
 from tests.conftest import random_episode, write_libero_hdf5
@@ -93,4 +94,9 @@ def test_learning_benchmark_config_layers_on_the_quickstart(tmp_path):
     assert data.image.crop_scale == 0.875 and data.image.brightness == 0.2 and data.image.image_size == 128
     assert data.source.init_states == list(range(10, 20))
     assert cli.trainer.max_steps == 2000
+    assert (
+        cli.model.scheduler_factory(torch.optim.SGD([torch.zeros(1, requires_grad=True)], lr=1.0)).total_steps
+        == 2000
+    )
+    assert data.state  # the quickstart's state prompt carries over
     assert not any(type(c).__name__ == "LiberoRolloutCallback" for c in cli.trainer.callbacks)

@@ -2,6 +2,14 @@
 # but trained on every step of N demos with random crops and colour jitter, for generalisation to init states
 # it never saw. Layered on the quickstart:
 #   python -m clap_lightning fit --config configs/quickstart.yaml --config configs/examples/learning_benchmark.yaml
+model:
+  # the quickstart's one cycle, over this run's steps (bench_learning.py sets both to its largest --steps)
+  lr_scheduler:
+    class_path: torch.optim.lr_scheduler.OneCycleLR
+    init_args:
+      max_lr: 0.003
+      total_steps: 2000
+      pct_start: 0.1
 data:
   source:
     class_path: clap_lightning.data.SimulatorDemoSource
