@@ -125,7 +125,7 @@ def model_config_for(architecture: str, tokenizer, vocab_size: int | None = None
         # Partial rotary: 32 * 0.25 = 8 rotary dims = 4 frequencies split over (t, h, w) by mrope_section
         # [2, 1, 1], scaled with the rotated share (1.0: 16 frequencies, [8, 4, 4]).
         scale = round(dims.rotary_fraction / 0.25)
-        if scale * 0.25 != dims.rotary_fraction or scale < 1:
+        if scale * 0.25 != dims.rotary_fraction or not 1 <= scale <= 4:
             raise ValueError(
                 f"rotary_fraction must be a multiple of 0.25 up to 1, got {dims.rotary_fraction}"
             )
