@@ -180,11 +180,13 @@ def test_evaluate_writes_results_and_resumes(tmp_path):
     assert len(data["episodes"]) == 4
 
 
-def test_workers_batch_queries_into_one_call_and_match_in_process():
+def test_workers_batch_queries_into_one_call_and_match_in_process(tmp_path):
     keys = episode_keys(["libero_spatial"], [0, 1], 2)
     protocol = RolloutProtocol(max_steps=24)
     policy = FakeChunkPolicy(STILL)
-    pool = WorkerPool(2, protocol, env_factory=fake_env_factory(step_delay=0.005), worker_timeout_s=30)
+    # both workers' first envs are built together, however unevenly the two processes start
+    env_factory = fake_env_factory(step_delay=0.005, start_barrier=(str(tmp_path), 2))
+    pool = WorkerPool(2, protocol, env_factory=env_factory, worker_timeout_s=30)
     results = pool.run(keys, policy)
     assert sorted(r.key for r in results) == keys
     assert all(r.steps == 34 and r.queries == 3 and r.error is None for r in results)

@@ -32,6 +32,8 @@ class FakeLiberoEnv:
             of the same episode succeeds.
         step_delay: seconds slept per physics step (to emulate cost).
         render_delay: seconds slept per rendered frame.
+        start_barrier: ``(folder, count)``: the constructor waits (up to 60 s) until ``count`` envs have
+            been built with that folder, so parallel workers start their episodes together.
     """
 
     def __init__(
@@ -44,8 +46,11 @@ class FakeLiberoEnv:
         fault_once_dir: str | None = None,
         step_delay: float = 0.0,
         render_delay: float = 0.0,
+        start_barrier: tuple[str, int] | None = None,
     ):
         check_suite(suite)
+        if start_barrier is not None:
+            _wait_at_barrier(*start_barrier)
         self.suite, self.task_id, self.camera_size, self.seed = suite, task_id, camera_size, seed
         self.instruction = f"fake instruction for {suite} task {task_id}"
         self.num_init_states = INIT_STATES_PER_TASK
@@ -124,6 +129,15 @@ class FakeLiberoEnv:
             time.sleep(3600)
         if kind == "kill":
             os.kill(os.getpid(), signal.SIGKILL)
+
+
+def _wait_at_barrier(folder: str, count: int, timeout_s: float = 60.0) -> None:
+    (Path(folder) / f"{os.getpid()}-{time.monotonic_ns()}").touch()
+    deadline = time.monotonic() + timeout_s
+    while len(list(Path(folder).iterdir())) < count:
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"start barrier in {folder}: {count} envs were not built within {timeout_s} s")
+        time.sleep(0.01)
 
 
 def make_fake_env(suite: str, task_id: int, protocol: RolloutProtocol, **kwargs) -> FakeLiberoEnv:

@@ -92,7 +92,7 @@ def _worker_main(
                     )
                     conn.send(("result", job, result))
                     continue
-                conn.send(("alive", job))
+            conn.send(("ready", job))  # env built (or reused): this episode's queries come soon
             if step_policy_factory is not None:
                 loop = episode_loop(env, episode, protocol, False, record_video, on_step)
                 result = drive(loop, step_actor(env, step_policy_factory()))
@@ -133,7 +133,7 @@ class _Worker:
     job_id: int = -1
     env_key: tuple[str, int] | None = None
     last_heard: float = field(default_factory=time.monotonic)
-    queried_this_episode: bool = False
+    env_ready: bool = False  # this job's env is built: its queries are worth waiting for
     query: object = None
     heard: bool = False
 
@@ -235,7 +235,7 @@ class WorkerPool:
             job.attempts += 1
             self._next_job_id += 1
             worker.job, worker.job_id, worker.env_key = job, self._next_job_id, job.key[:2]
-            worker.queried_this_episode, worker.query = False, None
+            worker.env_ready, worker.query = False, None
             worker.last_heard = time.monotonic()
             video = self.record_video and (self.video_keys is None or job.key in self.video_keys)
             worker.conn.send(("run", worker.job_id, *job.key, video))
@@ -290,8 +290,10 @@ class WorkerPool:
                                 if message[1] != worker.job_id:
                                     continue
                                 if message[0] == "query":
-                                    worker.query, worker.queried_this_episode = message[2], True
+                                    worker.query, worker.env_ready = message[2], True
                                     first_query_at = first_query_at or now
+                                elif message[0] == "ready":
+                                    worker.env_ready = True
                                 elif message[0] == "result":
                                     result = message[2]
                                     result.attempts = worker.job.attempts
@@ -317,10 +319,8 @@ class WorkerPool:
                             lost(worker, f"made no progress for {limit:.0f} s and was killed")
                 querying = [w for w in workers if w.query is not None]
                 if querying and policy is not None:
-                    # wait for the workers in their policy phase (not those building / resetting an env)
-                    stepping = [
-                        w for w in workers if w.job is not None and w.query is None and w.queried_this_episode
-                    ]
+                    # wait (up to batch_wait_s) for the workers whose env is ready, not those building one
+                    stepping = [w for w in workers if w.job is not None and w.query is None and w.env_ready]
                     if not stepping or now - (first_query_at or now) >= self.batch_wait_s:
                         self._answer(policy, querying)
                         first_query_at = None
