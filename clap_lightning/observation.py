@@ -48,6 +48,9 @@ class ImagePreprocessing:
         contrast: colour-jitter contrast factor in training.
         saturation: colour-jitter saturation factor in training.
         hue: colour-jitter hue factor in training.
+        noise: std, in pixel levels (0–255), of Gaussian noise added to every pixel in training. Renderers and
+            cameras differ by a level here and there between two frames of the same scene; a model fitted to
+            few demos without this noise can flip a token (and then its whole chunk) over such a difference.
     """
 
     image_size: int = 224
@@ -57,6 +60,7 @@ class ImagePreprocessing:
     contrast: float = 0.2
     saturation: float = 0.2
     hue: float = 0.05
+    noise: float = 0.0
     _jitter: object = field(default=None, init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
@@ -66,6 +70,8 @@ class ImagePreprocessing:
             )
         if not 0.0 < self.crop_scale <= 1.0:
             raise ValueError(f"crop_scale must be in (0, 1], got {self.crop_scale}")
+        if not 0.0 <= self.noise < 255.0:
+            raise ValueError(f"noise must be a pixel-level std in [0, 255), got {self.noise}")
         if self.tiling not in TILINGS:
             raise ValueError(f"tiling={self.tiling!r} is not one of {', '.join(TILINGS)}")
 
@@ -79,6 +85,8 @@ class ImagePreprocessing:
         image = torch.cat(tiles, dim=-1)
         if train and any((self.brightness, self.contrast, self.saturation, self.hue)):
             image = self._color_jitter()(image)
+        if train and self.noise > 0:
+            image = image + torch.randn_like(image) * (self.noise / 255.0)
         return (image.clamp(0, 1) * 255).round().to(torch.uint8)
 
     def _camera(self, frames: np.ndarray, train: bool) -> torch.Tensor:

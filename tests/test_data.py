@@ -197,6 +197,18 @@ def test_preprocessing_crops_and_tiles_both_cameras_without_flipping():
         prep.batch(frames.astype(np.float32), frames)
 
 
+def test_pixel_noise_has_its_std_in_training_only():
+    frames = np.full((4, 32, 32, 3), 128, np.uint8)
+    off = {"image_size": 32, "crop_scale": 1.0, "brightness": 0, "contrast": 0, "saturation": 0, "hue": 0}
+    prep = ImagePreprocessing(**off, noise=4.0)
+    torch.manual_seed(0)
+    noisy = prep.batch(frames, frames, train=True).float()
+    assert abs((noisy - 128).std().item() - 4.0) < 0.2 and abs((noisy - 128).mean().item()) < 0.2
+    assert (prep.batch(frames, frames) == 128).all()
+    with pytest.raises(ValueError, match="noise must be a pixel-level std"):
+        ImagePreprocessing(noise=-1.0)
+
+
 def test_side_by_side_tiling_keeps_two_square_crops():
     """VLA-0's tiling: each camera's crop at image_size × image_size, next to each other."""
     frames = np.random.default_rng(0).integers(0, 255, (1, 64, 64, 3), dtype=np.uint8)
