@@ -279,3 +279,10 @@ def test_state_noise_perturbs_training_states_by_a_share_of_their_range(tmp_path
     np.testing.assert_allclose(spread, 0.01, rtol=0.35)
     with pytest.raises(ValueError, match="data.state_noise=0.01 needs data.state: true"):
         ActionChunkDataModule(LiberoHdf5Source([path]), state_noise=0.01)
+
+
+def test_simulator_demos_refuse_negative_after_success_before_any_env():
+    from clap_lightning.data import SimulatorDemoSource
+
+    with pytest.raises(ValueError, match="data.source.after_success must be >= 0, got -1"):
+        SimulatorDemoSource(after_success=-1).check()

@@ -24,6 +24,7 @@ RECORD_ARGS = {
     "init_states": [0],
     "camera_size": 64,
     "max_steps": 200,
+    "after_success": 4,
 }
 
 
@@ -62,8 +63,12 @@ def test_recorded_file_layout(recorded_demo):
         for key, width in shapes.items():
             assert demo["obs"][key].shape == (n, width), key
         assert demo["states"].shape[0] == n and demo["robot_states"].shape == (n, 9)
-        dones = demo["dones"][:]
-        assert dones[-1] == 1 and dones[:-1].sum() == 0 and demo["rewards"][-1] == 1
+        # the expert goes on for after_success steps past the success: reward from there on, done at the end
+        success_step = int(demo.attrs["success_step"])
+        assert success_step == n - 1 - RECORD_ARGS["after_success"]
+        rewards, dones = demo["rewards"][:], demo["dones"][:]
+        assert rewards[:success_step].sum() == 0 and (rewards[success_step:] == 1).all()
+        assert dones[-1] == 1 and dones[:-1].sum() == 0
 
 
 def test_second_call_reuses_the_cache(recorded_demo, monkeypatch):

@@ -28,6 +28,8 @@ class SimulatorDemoSource(LiberoHdf5Source):
         instruction: ``task_language`` (LIBERO's ``task.language``, as the standard evaluation prompts) or
             ``bddl`` (the ``problem_info`` text the files store); see `LiberoHdf5Source`.
         action_noise: DART noise on the executed translation (see ``record_demos``); 0 records the expert as is.
+        after_success: steps recorded after each demo's success (the expert's release and retreat; see
+            ``record_demos``); 0 ends the demos at success.
     """
 
     def __init__(
@@ -41,6 +43,7 @@ class SimulatorDemoSource(LiberoHdf5Source):
         seed: int = 7,
         instruction: str = TASK_LANGUAGE,
         action_noise: float = 0.0,
+        after_success: int = 0,
     ) -> None:
         self.root, self.suite, self.task_ids, self.init_states = (
             root,
@@ -49,13 +52,15 @@ class SimulatorDemoSource(LiberoHdf5Source):
             list(init_states),
         )
         self.camera_size, self.max_steps, self.seed = camera_size, max_steps, seed
-        self.action_noise = action_noise
+        self.action_noise, self.after_success = action_noise, after_success
         super().__init__([str(Path(root) / suite)], units=ActionUnits(), instruction=instruction)
 
     def check(self) -> None:
         """Validate the suite, task ids and init states (no env is built; the recording happens in training)."""
         from clap_lightning.sim.record import _task_info
 
+        if self.after_success < 0:
+            raise ValueError(f"data.source.after_success must be >= 0, got {self.after_success}")
         _task_info(self.suite, self.task_ids, self.init_states)
 
     def resolved_files(self) -> list[Path]:
@@ -75,5 +80,6 @@ class SimulatorDemoSource(LiberoHdf5Source):
             max_steps=self.max_steps,
             seed=self.seed,
             action_noise=self.action_noise,
+            after_success=self.after_success,
         )
         return [Path(p) for p in paths]

@@ -88,11 +88,14 @@ def record_episode(
     max_steps: int,
     action_noise: float = 0.0,
     rng: np.random.Generator | None = None,
+    after_success: int = 0,
 ) -> tuple[dict, bool]:
     """Run one protocol episode with the expert, rendering every recorded step; return its arrays and success.
 
     The protocol: reset, set init state ``episode``, :data:`NUM_WAIT_STEPS` unrecorded wait steps, then up to
-    ``max_steps`` expert steps, stopping at success. Step ``t`` stores the observation the action was chosen from.
+    ``max_steps`` expert steps, stopping ``after_success`` steps after success (the expert goes on with its plan:
+    release, retreat). Step ``t`` stores the observation the action was chosen from; ``arrays["success_step"]``
+    is the step whose action reached success.
     """
     from clap_lightning.sim.env import quat_to_axis_angle
 
@@ -111,8 +114,10 @@ def record_episode(
     )
     steps = {key: [] for key in keys}
     steps["robot_states"] = []
-    done = False
-    for _ in range(max_steps):
+    done, success_step, remaining = False, None, after_success
+    for t in range(max_steps + after_success):
+        if success_step is None and t >= max_steps:
+            break
         action = expert.act(obs)
         executed = action
         if action_noise > 0:
@@ -133,11 +138,16 @@ def record_episode(
         steps["states"].append(env.env.get_sim_state())
         steps["actions"].append(action)
         obs, _, done, _ = env.step(executed, render=True)
-        if done:
+        if success_step is None and done:
+            success_step = t
+        elif success_step is not None:
+            remaining -= 1
+        if success_step is not None and remaining == 0:
             break
     arrays = {key: np.stack(values) for key, values in steps.items()}
     arrays["actions"] = arrays["actions"].astype(np.float64)
-    return arrays, done
+    arrays["success_step"] = success_step
+    return arrays, success_step is not None
 
 
 def _write(path: str, env: LiberoEnv, demos: list[tuple[int, dict]], config: dict) -> None:
@@ -177,6 +187,8 @@ def _write(path: str, env: LiberoEnv, demos: list[tuple[int, dict]], config: dic
         for i, (episode, reset_index, arrays) in enumerate(demos):
             demo = data.create_group(f"demo_{i}")
             n = len(arrays["actions"])
+            success_step = arrays.get("success_step")
+            success_step = n - 1 if success_step is None else int(success_step)
             obs = demo.create_group("obs")
             for key in ("agentview_rgb", "eye_in_hand_rgb"):
                 frames = arrays[key].astype(np.uint8)
@@ -191,12 +203,16 @@ def _write(path: str, env: LiberoEnv, demos: list[tuple[int, dict]], config: dic
             demo.create_dataset("actions", data=arrays["actions"])
             demo.create_dataset("states", data=arrays["states"])
             demo.create_dataset("robot_states", data=arrays["robot_states"])
-            # LIBERO's convention for successful demos: sparse reward and done on the last step only.
+            # LIBERO's convention for successful demos: sparse reward (from the success step on; steps the
+            # expert recorded after it keep it) and done on the last step only.
             rewards = np.zeros(n)
-            rewards[-1] = 1.0
+            rewards[success_step:] = 1.0
+            dones = np.zeros(n, dtype=np.uint8)
+            dones[-1] = 1
             demo.create_dataset("rewards", data=rewards)
-            demo.create_dataset("dones", data=rewards.astype(np.uint8))
+            demo.create_dataset("dones", data=dones)
             demo.attrs["num_samples"] = n
+            demo.attrs["success_step"] = success_step
             demo.attrs["init_state"] = episode
             # Fixture placement depends on how many resets the env had seen: replaying needs the same count.
             demo.attrs["env_reset_index"] = reset_index
@@ -215,6 +231,7 @@ def record_demos(
     max_steps: int = 300,
     seed: int = 7,
     action_noise: float = 0.0,
+    after_success: int = 0,
     overwrite: bool = False,
 ) -> list[str]:
     """Record scripted-expert demonstrations in LIBERO, one LIBERO-format HDF5 file per task.
@@ -234,15 +251,21 @@ def record_demos(
         action_noise: std (action units) of Gaussian noise added to the executed translation, never to the
             stored actions (DART): demos then cover states just off the expert's path, labelled with its
             corrections; an init state listed twice gives two different noisy demos.
+        after_success: steps the expert keeps acting (and is recorded) after the task succeeded: its release
+            and retreat. A policy trained on them knows what comes after the demos' last step, so one that is
+            slightly behind its demo at the end goes on to place instead of copying the padded final action
+            (a stop). 0 ends each demo at success, like LIBERO's.
         overwrite: record again even when a matching file exists.
 
     Returns:
         The paths of the files, one per task.
 
     Raises:
-        ValueError: unknown suite, task id or init state (before any env is built).
+        ValueError: unknown suite, task id or init state, negative ``after_success`` (before any env is built).
         RuntimeError: the expert solved no episode of a task.
     """
+    if after_success < 0:
+        raise ValueError(f"after_success must be >= 0 (steps recorded after success), got {after_success}")
     tasks = _task_info(suite, list(task_ids), list(init_states))
     paths = []
     for task_id, task in zip(task_ids, tasks, strict=True):
@@ -250,6 +273,8 @@ def record_demos(
         config = _recording_config(suite, task_id, task.name, list(init_states), camera_size, max_steps, seed)
         if action_noise > 0:  # only then, so that files recorded before the option existed stay valid
             config["action_noise"] = action_noise
+        if after_success > 0:  # likewise
+            config["after_success"] = after_success
         if not overwrite and cached_config(path) == config:
             print(f"[record] {suite} task {task_id}: reusing {path}", flush=True)
             paths.append(path)
@@ -262,7 +287,9 @@ def record_demos(
             for episode in init_states:
                 start = time.time()
                 try:
-                    arrays, success = record_episode(env, expert, episode, max_steps, action_noise, rng)
+                    arrays, success = record_episode(
+                        env, expert, episode, max_steps, action_noise, rng, after_success
+                    )
                 except Exception as error:  # an episode that crashes counts as a failure, like in evaluation
                     print(f"[record] {suite} task {task_id} episode {episode}: error {error!r}", flush=True)
                     continue
