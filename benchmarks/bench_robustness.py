@@ -47,6 +47,8 @@ def bench_robustness(
     source = LiberoHdf5Source(files, units=policy.metadata.units)
     source.check()
     rng = np.random.default_rng(seed)
+    if state_stats is not None:
+        bin_width = (np.asarray(state_stats.max) - np.asarray(state_stats.min)) / policy.discretizer.num_bins
     kinds = ["clean", "pixels"] + (["state"] if state_stats is not None else [])
     errors: dict[str, list[float]] = {kind: [] for kind in kinds}
     for episode, info in enumerate(source.episodes()):
@@ -65,8 +67,7 @@ def bench_robustness(
                 )
                 labels.append("pixels")
                 if state is not None:
-                    low, high = np.asarray(state_stats.min), np.asarray(state_stats.max)
-                    moved = state + rng.choice([-1, 0, 1], size=state.shape) * (high - low) / 1000
+                    moved = state + rng.choice([-1, 0, 1], size=state.shape) * bin_width
                     batch.append(Observation(agentview, wrist, info.instruction, state=moved))
                     labels.append("state")
             target = chunk_at(actions, step, policy.horizon)

@@ -48,9 +48,8 @@ class ImagePreprocessing:
         contrast: colour-jitter contrast factor in training.
         saturation: colour-jitter saturation factor in training.
         hue: colour-jitter hue factor in training.
-        noise: std, in pixel levels (0–255), of Gaussian noise added to every pixel in training. Renderers and
-            cameras differ by a level here and there between two frames of the same scene; a model fitted to
-            few demos without this noise can flip a token (and then its whole chunk) over such a difference.
+        noise: std, in pixel levels (0–255), of Gaussian noise added to every pixel in training (renderers and
+            cameras differ by a level here and there between two frames of the same scene).
     """
 
     image_size: int = 224

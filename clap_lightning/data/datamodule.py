@@ -64,7 +64,7 @@ class ActionChunkDataModule(L.LightningDataModule):
             Not part of the paper's recipe (images and instruction only); the checkpoint records it, and the
             policy then needs ``Observation.state`` (the simulator and the server's ``state`` field give it).
         state_noise: std of Gaussian noise on the training states, per unit of each dimension's range (0.005 ≈
-            5 bins): the policy then cannot key on a bin or two, which closed-loop states never match exactly.
+            5 bins), against a policy that keys on exact bins (closed-loop states are never exactly a demo's).
     """
 
     def __init__(

@@ -187,8 +187,7 @@ def _write(path: str, env: LiberoEnv, demos: list[tuple[int, dict]], config: dic
         for i, (episode, reset_index, arrays) in enumerate(demos):
             demo = data.create_group(f"demo_{i}")
             n = len(arrays["actions"])
-            success_step = arrays.get("success_step")
-            success_step = n - 1 if success_step is None else int(success_step)
+            success_step = int(arrays["success_step"])  # only successful demos are written
             obs = demo.create_group("obs")
             for key in ("agentview_rgb", "eye_in_hand_rgb"):
                 frames = arrays[key].astype(np.uint8)
@@ -252,9 +251,8 @@ def record_demos(
             stored actions (DART): demos then cover states just off the expert's path, labelled with its
             corrections; an init state listed twice gives two different noisy demos.
         after_success: steps the expert keeps acting (and is recorded) after the task succeeded: its release
-            and retreat. A policy trained on them knows what comes after the demos' last step, so one that is
-            slightly behind its demo at the end goes on to place instead of copying the padded final action
-            (a stop). 0 ends each demo at success, like LIBERO's.
+            and retreat, so the demos' last chunks are the expert's next moves rather than the padded final
+            action. 0 ends each demo at success, like LIBERO's.
         overwrite: record again even when a matching file exists.
 
     Returns:
