@@ -43,16 +43,31 @@ def check_data_sources(config) -> None:
 
     from clap_lightning.data.source import EpisodeSource
 
+    def build(key: str, value, kind):
+        parser = ArgumentParser(exit_on_error=False)
+        parser.add_argument(f"--{key}", type=kind)
+        value = value.as_dict() if hasattr(value, "as_dict") else value
+        return parser.instantiate_classes(parser.parse_object({key: value}))[key]
+
     data = config.get("data")
     for key in ("source", "val_source"):
         source = data.get(key) if data is not None else None
         if source is None:
             continue
-        parser = ArgumentParser(exit_on_error=False)
-        parser.add_argument(f"--{key}", type=EpisodeSource)
-        value = source.as_dict() if hasattr(source, "as_dict") else source
-        built = parser.instantiate_classes(parser.parse_object({key: value}))
-        built[key].check()
+        built = build(key, source, EpisodeSource)
+        built.check()
+        replay_bins = getattr(built, "replay_bins", 0)
+        model = config.get("model")
+        representation = model.get("representation") if model is not None else None
+        if replay_bins and representation is not None:
+            from clap_lightning.representations.base import Representation
+
+            num_bins = build("representation", representation, Representation).num_bins
+            if num_bins != replay_bins:
+                raise ValueError(
+                    f"data.{key}.replay_bins={replay_bins} puts the demos' actions on a {replay_bins}-bin grid, "
+                    f"but model.representation writes {num_bins} bins: set them equal"
+                )
 
 
 def build_cli(args: list[str] | None = None, run: bool = True) -> ClapLightningCLI:

@@ -5,8 +5,9 @@
 #   python -m clap_lightning fit --config configs/quickstart.yaml
 # It memorises the demos' query steps (every 8th step: the observations a chunked policy replaying a demo is
 # queried with), with the robot state in the prompt (data.state; not in the paper's recipe, which sees images
-# only). val/vision_gap is measured on the held-out demo (≈ 0: what the model sees does not transfer to an
-# unseen init state; three demos teach no generalisation). See the README for what it achieves.
+# only). The demos are recorded with their actions on the policy's 1000-bin grid (replay_bins), so a model
+# that writes them exactly retraces them. val/vision_gap is measured on the held-out demo (≈ 0: three demos
+# teach no generalisation to an unseen init state). See the README for what it achieves.
 seed_everything: 0
 model:
   backbone:
@@ -39,17 +40,14 @@ data:
       root: data/simulator_demos
       suite: libero_spatial
       task_ids: [0]
-      init_states: [0, 1, 2]
+      # 0-2 train; 3 is held out (val_episodes): its loss, decoded L1 and vision gap.
+      init_states: [0, 1, 2, 3]
       camera_size: 128
-  # A fourth demo, never trained on: its loss, decoded L1 and vision gap.
-  val_source:
-    class_path: clap_lightning.data.SimulatorDemoSource
-    init_args:
-      root: data/simulator_demos_val
-      suite: libero_spatial
-      task_ids: [0]
-      init_states: [3]
-      camera_size: 128
+      # Re-record each demo by executing its actions as the 1000-bin representation writes them: without it
+      # the binned chunks leave the robot a fraction of a millimetre off the demo, where the memorised model
+      # has never been (README, "What the quickstart learns").
+      replay_bins: 1000
+  val_episodes: 1
   horizon: 8
   # The observations the policy is queried with when it replays a demo: steps 0, 8, 16, ...
   train_stride: 8

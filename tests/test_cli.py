@@ -101,3 +101,22 @@ def test_missing_data_file_fails_before_training(tmp_path):
 def test_unknown_command_names_the_known_ones():
     with pytest.raises(SystemExit, match="known commands: fit, validate"):
         main(["train"])
+
+
+def test_replay_bins_that_differ_from_the_representation_fail_before_recording(tmp_path, monkeypatch):
+    pytest.importorskip("libero.libero", reason="the source's check validates the suite with LIBERO")
+    from clap_lightning.sim import record
+
+    monkeypatch.setattr(record, "LiberoEnv", lambda *a, **k: pytest.fail("an env was built"))
+    with pytest.raises(
+        ValueError, match="data.source.replay_bins=1000 .* model.representation writes 256 bins"
+    ):
+        main(
+            [
+                "fit",
+                "--config",
+                str(Path(__file__).resolve().parents[1] / "configs" / "quickstart.yaml"),
+                f"--data.source.init_args.root={tmp_path}",
+                "--model.representation.init_args.num_bins=256",
+            ]
+        )

@@ -286,3 +286,5 @@ def test_simulator_demos_refuse_negative_after_success_before_any_env():
 
     with pytest.raises(ValueError, match="data.source.after_success must be >= 0, got -1"):
         SimulatorDemoSource(after_success=-1).check()
+    with pytest.raises(ValueError, match="data.source.replay_bins must be >= 0, got -2"):
+        SimulatorDemoSource(replay_bins=-2).check()

@@ -30,6 +30,9 @@ class SimulatorDemoSource(LiberoHdf5Source):
         action_noise: DART noise on the executed translation (see ``record_demos``); 0 records the expert as is.
         after_success: steps recorded after each demo's success (the expert's release and retreat; see
             ``record_demos``); 0 ends the demos at success.
+        replay_bins: K > 0 re-records each demo by executing its actions binned to K bins (see
+            ``record_demos``), so a policy writing K-bin integers (the representation's ``num_bins``) that
+            reproduces them meets exactly the recorded observations; 0 stores the expert's actions.
     """
 
     def __init__(
@@ -44,6 +47,7 @@ class SimulatorDemoSource(LiberoHdf5Source):
         instruction: str = TASK_LANGUAGE,
         action_noise: float = 0.0,
         after_success: int = 0,
+        replay_bins: int = 0,
     ) -> None:
         self.root, self.suite, self.task_ids, self.init_states = (
             root,
@@ -52,7 +56,7 @@ class SimulatorDemoSource(LiberoHdf5Source):
             list(init_states),
         )
         self.camera_size, self.max_steps, self.seed = camera_size, max_steps, seed
-        self.action_noise, self.after_success = action_noise, after_success
+        self.action_noise, self.after_success, self.replay_bins = action_noise, after_success, replay_bins
         super().__init__([str(Path(root) / suite)], units=ActionUnits(), instruction=instruction)
 
     def check(self) -> None:
@@ -61,6 +65,8 @@ class SimulatorDemoSource(LiberoHdf5Source):
 
         if self.after_success < 0:
             raise ValueError(f"data.source.after_success must be >= 0, got {self.after_success}")
+        if self.replay_bins < 0:
+            raise ValueError(f"data.source.replay_bins must be >= 0, got {self.replay_bins}")
         _task_info(self.suite, self.task_ids, self.init_states)
 
     def resolved_files(self) -> list[Path]:
@@ -81,5 +87,6 @@ class SimulatorDemoSource(LiberoHdf5Source):
             seed=self.seed,
             action_noise=self.action_noise,
             after_success=self.after_success,
+            replay_bins=self.replay_bins,
         )
         return [Path(p) for p in paths]

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import time
+from contextlib import closing as _closing
 from dataclasses import fields
 
 import numpy as np
@@ -89,24 +90,26 @@ def record_episode(
     action_noise: float = 0.0,
     rng: np.random.Generator | None = None,
     after_success: int = 0,
+    render: bool = True,
 ) -> tuple[dict, bool]:
     """Run one protocol episode with the expert, rendering every recorded step; return its arrays and success.
 
     The protocol: reset, set init state ``episode``, :data:`NUM_WAIT_STEPS` unrecorded wait steps, then up to
     ``max_steps`` expert steps, stopping ``after_success`` steps after success (the expert goes on with its plan:
     release, retreat). Step ``t`` stores the observation the action was chosen from; ``arrays["success_step"]``
-    is the step whose action reached success.
+    is the step whose action reached success. Without ``render`` nothing is rendered and the arrays have no
+    camera frames (the physics, and so the expert's actions, are the same).
     """
     from clap_lightning.sim.env import quat_to_axis_angle
 
     obs = env.reset(episode, render=False)
     expert.reset(env)
     for i in range(NUM_WAIT_STEPS):
-        obs, _, _, _ = env.step(WAIT_ACTION, render=i == NUM_WAIT_STEPS - 1)
+        obs, _, _, _ = env.step(WAIT_ACTION, render=render and i == NUM_WAIT_STEPS - 1)
+    cameras = ("agentview_rgb", "eye_in_hand_rgb") if render else ()
     keys = (
         "actions",
-        "agentview_rgb",
-        "eye_in_hand_rgb",
+        *cameras,
         "gripper_states",
         "joint_states",
         "ee_states",
@@ -125,8 +128,9 @@ def record_episode(
             # visits states just off the nominal path and labels them with the expert's correction.
             executed = action.copy()
             executed[:3] = np.clip(executed[:3] + rng.normal(0.0, action_noise, 3), -1.0, 1.0)
-        steps["agentview_rgb"].append(obs["agentview_image"])
-        steps["eye_in_hand_rgb"].append(obs["robot0_eye_in_hand_image"])
+        if render:
+            steps["agentview_rgb"].append(obs["agentview_image"])
+            steps["eye_in_hand_rgb"].append(obs["robot0_eye_in_hand_image"])
         steps["gripper_states"].append(obs["robot0_gripper_qpos"])
         steps["joint_states"].append(obs["robot0_joint_pos"])
         steps["ee_states"].append(
@@ -137,7 +141,7 @@ def record_episode(
         )
         steps["states"].append(env.env.get_sim_state())
         steps["actions"].append(action)
-        obs, _, done, _ = env.step(executed, render=True)
+        obs, _, done, _ = env.step(executed, render=render)
         if success_step is None and done:
             success_step = t
         elif success_step is not None:
@@ -221,6 +225,45 @@ def _write(path: str, env: LiberoEnv, demos: list[tuple[int, dict]], config: dic
     os.replace(tmp, path)
 
 
+class ChunkReplay:
+    """Plays back a fixed action sequence as if it were the expert (the last action holds past its end)."""
+
+    def __init__(self, actions: np.ndarray) -> None:
+        self.actions, self.t = np.asarray(actions, dtype=np.float64), 0
+
+    def reset(self, env) -> None:
+        self.t = 0
+
+    def act(self, raw_obs: dict) -> np.ndarray:
+        action = self.actions[min(self.t, len(self.actions) - 1)]
+        self.t += 1
+        return action.copy()
+
+
+def _run_episodes(env, expert, suite, task_id, episodes, action_noise, rng, after_success, render) -> list:
+    """Record each ``(init_state, step_limit)`` in turn with ``expert(init_state)``; return
+    ``(init_state, reset_index, arrays)`` of the successful episodes."""
+    demos = []
+    for episode, limit in episodes:
+        start = time.time()
+        try:
+            arrays, success = record_episode(
+                env, expert(episode), episode, limit, action_noise, rng, after_success, render
+            )
+        except Exception as error:  # an episode that crashes counts as a failure, like in evaluation
+            print(f"[record] {suite} task {task_id} episode {episode}: error {error!r}", flush=True)
+            continue
+        steps = len(arrays["actions"])
+        print(
+            f"[record] {suite} task {task_id} episode {episode}{'' if render else ' (expert pass)'}: "
+            f"steps={steps} success={success} ({time.time() - start:.0f} s)",
+            flush=True,
+        )
+        if success:
+            demos.append((episode, env.num_resets, arrays))
+    return demos
+
+
 def record_demos(
     output: str,
     suite: str = "libero_spatial",
@@ -231,6 +274,7 @@ def record_demos(
     seed: int = 7,
     action_noise: float = 0.0,
     after_success: int = 0,
+    replay_bins: int = 0,
     overwrite: bool = False,
 ) -> list[str]:
     """Record scripted-expert demonstrations in LIBERO, one LIBERO-format HDF5 file per task.
@@ -253,60 +297,138 @@ def record_demos(
         after_success: steps the expert keeps acting (and is recorded) after the task succeeded: its release
             and retreat, so the demos' last chunks are the expert's next moves rather than the padded final
             action. 0 ends each demo at success, like LIBERO's.
+        replay_bins: 0 stores the expert's own actions. K > 0 first runs the expert without rendering, then
+            records each demo again by executing its actions as a K-bin policy writes them (binned with the
+            per-dimension min/max of all the demos of this call, then de-normalised): the stored actions lie
+            on the grid a policy trained on exactly these files (representation ``num_bins`` K) decodes to,
+            and the stored observations are the ones that policy meets when it reproduces them. A replay that
+            has not succeeded by the end of its actions holds the last one (as a chunk padded with it does),
+            within ``max_steps``; a demo whose binned replay fails is dropped.
         overwrite: record again even when a matching file exists.
 
     Returns:
         The paths of the files, one per task.
 
     Raises:
-        ValueError: unknown suite, task id or init state, negative ``after_success`` (before any env is built).
-        RuntimeError: the expert solved no episode of a task.
+        ValueError: unknown suite, task id or init state, negative ``after_success`` or ``replay_bins`` (before
+            any env is built).
+        RuntimeError: no episode of a task succeeded.
     """
     if after_success < 0:
         raise ValueError(f"after_success must be >= 0 (steps recorded after success), got {after_success}")
+    if replay_bins < 0:
+        raise ValueError(f"replay_bins must be >= 0 (0: store the expert's actions), got {replay_bins}")
     tasks = _task_info(suite, list(task_ids), list(init_states))
-    paths = []
+    paths, configs = [], []
     for task_id, task in zip(task_ids, tasks, strict=True):
-        path = os.path.join(output, suite, f"{task.name}_demo.hdf5")
+        paths.append(os.path.join(output, suite, f"{task.name}_demo.hdf5"))
         config = _recording_config(suite, task_id, task.name, list(init_states), camera_size, max_steps, seed)
-        if action_noise > 0:  # only then, so that files recorded before the option existed stay valid
+        # Each option only when set, so that files recorded before it existed stay valid.
+        if action_noise > 0:
             config["action_noise"] = action_noise
-        if after_success > 0:  # likewise
+        if after_success > 0:
             config["after_success"] = after_success
-        if not overwrite and cached_config(path) == config:
+        if replay_bins > 0:  # the bins' min/max span every task of the call
+            config["replay_bins"] = replay_bins
+            config["replay_task_ids"] = list(task_ids)
+        configs.append(config)
+    cached = [
+        not overwrite and cached_config(path) == config for path, config in zip(paths, configs, strict=True)
+    ]
+    if replay_bins > 0 and not all(cached):
+        cached = [False] * len(paths)  # the binning grid depends on all of them
+    expert_demos = {}
+    for task_id, task, path, is_cached in zip(task_ids, tasks, paths, cached, strict=True):
+        if is_cached:
             print(f"[record] {suite} task {task_id}: reusing {path}", flush=True)
-            paths.append(path)
             continue
-        env = LiberoEnv(suite, task_id, camera_size=camera_size, seed=seed, hard_reset=False)
-        try:
-            expert = ScriptedExpert()
-            demos = []
-            rng = np.random.default_rng([seed, task_id])
-            for episode in init_states:
-                start = time.time()
-                try:
-                    arrays, success = record_episode(
-                        env, expert, episode, max_steps, action_noise, rng, after_success
-                    )
-                except Exception as error:  # an episode that crashes counts as a failure, like in evaluation
-                    print(f"[record] {suite} task {task_id} episode {episode}: error {error!r}", flush=True)
-                    continue
-                steps = len(arrays["actions"])
-                print(
-                    f"[record] {suite} task {task_id} episode {episode}: steps={steps} success={success} "
-                    f"({time.time() - start:.0f} s)",
-                    flush=True,
-                )
-                if success:
-                    demos.append((episode, env.num_resets, arrays))
+        with _closing(LiberoEnv(suite, task_id, camera_size=camera_size, seed=seed, hard_reset=False)) as env:
+            demos = _run_episodes(
+                env,
+                lambda _episode: ScriptedExpert(),
+                suite,
+                task_id,
+                [(episode, max_steps) for episode in init_states],
+                action_noise,
+                np.random.default_rng([seed, task_id]),
+                after_success,
+                render=replay_bins == 0,
+            )
             if not demos:
                 raise RuntimeError(
                     f"the scripted expert solved no episode of {suite!r} task {task_id} ({task.name}) "
                     f"from init states {list(init_states)} within {max_steps} steps"
                 )
-            _write(path, env, demos, config)
-        finally:
-            env.close()
-        print(f"[record] {suite} task {task_id}: {len(demos)}/{len(init_states)} demos -> {path}", flush=True)
-        paths.append(path)
+            if replay_bins == 0:
+                _write(path, env, demos, configs[task_ids.index(task_id)])
+                print(
+                    f"[record] {suite} task {task_id}: {len(demos)}/{len(init_states)} demos -> {path}",
+                    flush=True,
+                )
+            expert_demos[task_id] = demos
+    if replay_bins > 0 and expert_demos:
+        _record_replays(
+            expert_demos,
+            tasks,
+            paths,
+            configs,
+            suite=suite,
+            task_ids=list(task_ids),
+            num_init_states=len(init_states),
+            camera_size=camera_size,
+            max_steps=max_steps,
+            seed=seed,
+            after_success=after_success,
+            replay_bins=replay_bins,
+        )
     return paths
+
+
+def _record_replays(
+    expert_demos: dict,
+    tasks: list,
+    paths: list[str],
+    configs: list[dict],
+    *,
+    suite: str,
+    task_ids: list[int],
+    num_init_states: int,
+    camera_size: int,
+    max_steps: int,
+    seed: int,
+    after_success: int,
+    replay_bins: int,
+) -> None:
+    """Record every expert demo again by executing its binned actions (see ``record_demos``'s ``replay_bins``)."""
+    from clap_lightning.actions import ActionStats, Discretizer
+
+    every = [arrays["actions"] for demos in expert_demos.values() for _, _, arrays in demos]
+    grid = Discretizer(ActionStats.from_actions(np.concatenate(every)), replay_bins)
+    for task_id, task, path, config in zip(task_ids, tasks, paths, configs, strict=True):
+        binned = {
+            episode: grid.decode(grid.encode(arrays["actions"])).astype(np.float64)
+            for episode, _, arrays in expert_demos[task_id]
+        }
+        with _closing(LiberoEnv(suite, task_id, camera_size=camera_size, seed=seed, hard_reset=False)) as env:
+            demos = _run_episodes(
+                env,
+                lambda episode, binned=binned: ChunkReplay(binned[episode]),
+                suite,
+                task_id,
+                [(episode, max_steps) for episode in binned],
+                0.0,
+                None,
+                after_success,
+                render=True,
+            )
+            if not demos:
+                raise RuntimeError(
+                    f"no demo of {suite!r} task {task_id} ({task.name}) succeeds with its actions binned to "
+                    f"{replay_bins} bins"
+                )
+            _write(path, env, demos, config)
+        print(
+            f"[record] {suite} task {task_id}: {len(demos)}/{num_init_states} demos (actions on the "
+            f"{replay_bins}-bin grid) -> {path}",
+            flush=True,
+        )
