@@ -120,7 +120,7 @@ def test_instruction_convention_of_the_env():
     env = LiberoEnv("libero_spatial", 0, camera_size=SIZE)
     try:
         assert env.instruction == task.language and env.instruction != env.bddl_instruction
-        assert env.fingerprint()["instruction"] == "task_language"
+        assert env.instruction_convention == "task_language"
     finally:
         env.close()
     bddl = LiberoEnv("libero_spatial", 0, camera_size=SIZE, instruction="bddl")

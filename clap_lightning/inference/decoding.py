@@ -17,7 +17,7 @@ attention layers keep rejected entries masked out (``attention_mask`` 0: holes n
 
 Identity holds in exact arithmetic; in floating point a multi-token forward may round differently from a
 one-token one (different matmul shapes), which can flip a near-tie between two tokens. The tests check identity
-on real inputs; ``verify=True`` in ``Policy`` compares both paths on every call.
+on real inputs (``tests/test_decoding.py``) and ``bench`` reports whether both paths wrote the same tokens.
 
 ``compile=True`` runs the verification forwards (not the prefill) through ``torch.compile`` (inductor,
 ``dynamic=True``), compiled once per model and shared by every decoder of it. transformers' past recording
@@ -76,10 +76,6 @@ class DecodeStats:
     drafted_tokens: int = 0  # draft tokens fed for verification
     accepted_tokens: int = 0  # draft tokens kept
     seconds: float = 0.0
-
-    @property
-    def passes_per_token(self) -> float:
-        return self.forward_passes / max(self.generated_tokens, 1)
 
 
 class ConstrainedDecoder:

@@ -10,7 +10,6 @@ import subprocess
 import sys
 import warnings
 from importlib import metadata
-from typing import Any
 
 import numpy as np
 
@@ -371,22 +370,6 @@ class LiberoEnv:
             instruction=self.instruction,
             state=robot_state(raw_obs),
         )
-
-    def check_success(self) -> bool:
-        """The task's success check on the current state (what ``done`` from :meth:`step` reports)."""
-        return bool(self.env.check_success())
-
-    def fingerprint(self) -> dict[str, Any]:
-        """Everything about the simulator setup that changes results, for a protocol fingerprint."""
-        return {
-            "renderer": self.renderer,
-            "camera_size": self.camera_size,
-            "seed": self.seed,
-            "hard_reset": self.hard_reset,
-            "instruction": self.instruction_convention,
-            "frames": "upright (raw frames rotated 180°)",
-            "versions": package_versions(),
-        }
 
     def close(self) -> None:
         """Free the simulator and its GL context (call it: EGL prints tracebacks at exit otherwise)."""

@@ -210,16 +210,6 @@ def pick_place_tasks(env) -> list[PickPlaceTask]:
     return tasks
 
 
-def pick_place_task(env) -> PickPlaceTask:
-    """The single pick-and-place task of a LIBERO env (see :func:`pick_place_tasks`); ValueError when several."""
-    tasks = pick_place_tasks(env)
-    if len(tasks) != 1:
-        raise ValueError(
-            f"task {getattr(env, 'task_name', '?')!r} has {len(tasks)} pick-and-place goals, not one"
-        )
-    return tasks[0]
-
-
 @dataclass
 class ScriptedExpert:
     """Waypoint controller: above the object, descend, grasp, lift, above the target, lower, release, retreat
@@ -251,8 +241,6 @@ class ScriptedExpert:
     task: PickPlaceTask | None = field(default=None, init=False)
     tasks: list[PickPlaceTask] = field(default_factory=list, init=False)
     phase: str = field(default="idle", init=False)
-
-    PHASES = ("above", "descend", "grasp", "lift", "carry", "lower", "release", "retreat", "done")
 
     def reset(self, env_or_tasks) -> None:
         """Start an episode: read the sub-tasks from a ``LiberoEnv`` (or raw LIBERO env) after its reset, or take

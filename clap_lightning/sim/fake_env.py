@@ -96,9 +96,6 @@ class FakeLiberoEnv:
             state=np.array([raw_obs["position"]] + [0.0] * 7),
         )
 
-    def fingerprint(self) -> dict:
-        return {"renderer": "fake", "camera_size": self.camera_size, "seed": self.seed}
-
     def close(self) -> None:
         self.closed = True
 
