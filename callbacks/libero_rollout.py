@@ -42,6 +42,7 @@ class LiberoRolloutCallback(Callback):
         max_steps: policy step limit for all suites; None uses the published per-suite limits.
         action_horizon: chunk steps executed open-loop per policy query.
         replan_steps: override of ``action_horizon``.
+        ensemble: temporal ensembling's weight of the older chunks (queries every step; see ``evaluate``).
         camera_size: camera resolution (square).
         hard_reset: rebuild the MuJoCo model on every reset (the protocol's default, ≈ 5.5 s each); false (the
             default here, a training-time signal) reuses it: same placements and first frames, physics equal
@@ -66,6 +67,7 @@ class LiberoRolloutCallback(Callback):
         max_steps: int | None = None,
         action_horizon: int = 8,
         replan_steps: int | None = None,
+    ensemble: float | None = None,
         camera_size: int = 256,
         hard_reset: bool = False,
         instruction: str | None = None,
@@ -86,6 +88,7 @@ class LiberoRolloutCallback(Callback):
             max_steps=max_steps,
             action_horizon=action_horizon,
             replan_steps=replan_steps,
+            ensemble=ensemble,
             camera_size=camera_size,
             hard_reset=hard_reset,
             instruction=instruction or "task_language",

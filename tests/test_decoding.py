@@ -102,30 +102,3 @@ def test_lookup_draft_continues_latest_match():
     tail = [7, 8, 9, 7, 8]
     assert lookup_draft([tail], tail, limit=3) == [9, 7, 8]
     assert lookup_draft([[1, 2]], [5], limit=3) == []
-
-
-def test_temporal_ensembler_weights_newest_one_older_half():
-    from clap_lightning.inference.ensemble import TemporalEnsembler
-
-    class Counting:
-        horizon = 3
-
-        def __init__(self):
-            self.calls = 0
-
-        def act(self, observations, streams=None):
-            self.calls += 1
-            return np.full((1, 3, 1), float(self.calls))
-
-        def reset(self, stream=None):
-            self.calls = 0
-
-    ensembler = TemporalEnsembler(Counting())
-    assert ensembler.act(None)[0] == 1.0
-    assert ensembler.act(None)[0] == pytest.approx((2 * 1 + 1 * 0.5) / 1.5)
-    assert ensembler.act(None)[0] == pytest.approx((3 + 0.5 * 2 + 0.5 * 1) / 2.0)
-    assert ensembler.act(None)[0] == pytest.approx(
-        (4 + 0.5 * 3 + 0.5 * 2) / 2.0
-    )  # the first chunk has expired
-    ensembler.reset()
-    assert ensembler.act(None)[0] == 1.0

@@ -38,6 +38,39 @@ def test_success_ends_episode_at_once_and_replan_steps():
     assert (result.steps, result.queries) == (30, 4)
 
 
+class CountingChunkPolicy:
+    """The k-th query's chunk moves by k at every step of the chunk (horizon 3)."""
+
+    horizon = 3
+
+    def __init__(self):
+        self.calls = 0
+
+    def act(self, observations):
+        self.calls += 1
+        return np.tile([float(self.calls), 0, 0, 0, 0, 0, -1], (len(observations), self.horizon, 1))
+
+
+def test_temporal_ensembling_queries_every_step_and_weights_newest_one_older_half():
+    env = FakeLiberoEnv("libero_spatial", 0)
+    protocol = RolloutProtocol(max_steps=4, num_wait_steps=0, ensemble=0.5)
+    policy = CountingChunkPolicy()
+    result = run_episode(env, 0, protocol, policy=policy)
+    assert (result.steps, result.queries, protocol.steps_per_query) == (4, 4, 1)
+    executed = [
+        1.0,
+        (2 + 0.5 * 1) / 1.5,
+        (3 + 0.5 * 2 + 0.5 * 1) / 2,
+        (4 + 0.5 * 3 + 0.5 * 2) / 2,
+    ]  # 1st expired
+    assert env.position == pytest.approx(0.05 * sum(executed))
+    policy.calls = 0
+    run_episode(env, 1, RolloutProtocol(max_steps=1, num_wait_steps=0, ensemble=0.5), policy=policy)
+    assert env.position == pytest.approx(0.05 * 1.0)  # a new episode starts without the old chunks
+    with pytest.raises(ValueError, match="ensemble .* must be >= 0"):
+        RolloutProtocol(ensemble=-0.5)
+
+
 def test_published_step_limits():
     protocol = RolloutProtocol()
     limits = {

@@ -1,1 +1,1 @@
-"""Inference: fast constrained decoding, temporal ensembling, latency benchmark and export to a plain HF folder."""
+"""Inference: fast constrained decoding, latency benchmark and export to a plain HF folder."""

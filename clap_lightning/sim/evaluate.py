@@ -191,6 +191,7 @@ def evaluate(
     max_steps: int | None = None,
     action_horizon: int = 8,
     replan_steps: int | None = None,
+    ensemble: float | None = None,
     camera_size: int = 256,
     hard_reset: bool = True,
     instruction: str = "task_language",
@@ -200,6 +201,7 @@ def evaluate(
     progress: bool = True,
     env_factory: EnvFactory | None = None,
     policy_factory: Callable | None = None,
+    compare: list[str] | None = None,
 ) -> dict:
     """Evaluate a checkpoint (or the scripted expert) closed-loop on LIBERO / LIBERO-PRO suites.
 
@@ -221,6 +223,9 @@ def evaluate(
         max_steps: policy step limit for all suites; None uses the published per-suite limits.
         action_horizon: chunk steps executed open-loop per policy query.
         replan_steps: override of ``action_horizon`` (e.g. 5 as openpi).
+        ensemble: temporal ensembling (VLA-0): query every step and act on the weighted mean of the chunks
+            covering it, the newest with weight 1 and each older one with this weight (VLA-0: 0.5); None
+            executes the chunks open-loop.
         camera_size: camera resolution (square).
         hard_reset: rebuild the MuJoCo model on every reset (LIBERO's default, ≈ 5.5 s); false reuses it (≈ 0.3 s:
             same placements and first frames, physics equal only up to the solver's last bits).
@@ -234,12 +239,26 @@ def evaluate(
         env_factory: advanced / tests: ``(suite, task_id, protocol) -> env`` instead of the LIBERO env.
         policy_factory: advanced / tests: ``() -> ChunkPolicy`` (``policy="model"``) or a picklable
             ``() -> StepPolicy`` (``policy="expert"``) instead of the checkpoint / scripted expert.
+        compare: ``[A.json, B.json]``: evaluate nothing; pair the two results files' episodes by (suite, task,
+            init state) and print per suite both success rates, the difference A − B with its 95 % interval
+            and McNemar's exact p-value (``clap_lightning.sim.compare``); returns that comparison.
 
     Returns:
         The results file content.
     """
     from clap_lightning.sim.workers import run_episodes
 
+    if compare is not None:
+        from clap_lightning.sim.compare import compare_results, print_comparison
+
+        if len(compare) != 2:
+            raise ValueError(
+                f"compare takes two results files [A.json, B.json], got {len(compare)}: {compare}"
+            )
+        comparison = compare_results(*compare)
+        if progress:
+            print_comparison(comparison)
+        return comparison
     if policy not in POLICIES:
         raise ValueError(f"policy must be one of {POLICIES}, got {policy!r}")
     if policy == "model" and policy_factory is None:
@@ -255,6 +274,7 @@ def evaluate(
         max_steps=max_steps,
         action_horizon=action_horizon,
         replan_steps=replan_steps,
+        ensemble=ensemble,
         camera_size=camera_size,
         hard_reset=hard_reset,
         instruction=instruction,

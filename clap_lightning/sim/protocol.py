@@ -76,6 +76,10 @@ class RolloutProtocol:
         action_horizon: steps of each predicted chunk that are executed open-loop before the policy is
             queried again (CLAP executes all 8).
         replan_steps: overrides ``action_horizon`` (e.g. 5 as in openpi); ``None`` uses ``action_horizon``.
+        ensemble: temporal ensembling (VLA-0's LIBERO protocol): the policy is queried at every step and the
+            executed action is the weighted mean of every chunk that covers the step, the newest with weight 1
+            and each older one with this weight (VLA-0: 0.5). Every step is then rendered and queried (about
+            ``action_horizon`` times the policy calls). ``None`` executes the chunks open-loop.
         camera_size: square resolution of both camera frames.
         hard_reset: rebuild the MuJoCo model on every reset (LIBERO's default and the standard scripts', ≈ 5.5 s)
             instead of reusing it (≈ 0.3 s). The fast reset gives the same placements and first frames, but the
@@ -92,6 +96,7 @@ class RolloutProtocol:
     max_steps: int | None = None
     action_horizon: int = 8
     replan_steps: int | None = None
+    ensemble: float | None = None
     camera_size: int = 256
     hard_reset: bool = True
     instruction: str = TASK_LANGUAGE
@@ -107,6 +112,8 @@ class RolloutProtocol:
             raise ValueError(f"action_horizon must be >= 1, got {self.action_horizon}")
         if self.replan_steps is not None and self.replan_steps < 1:
             raise ValueError(f"replan_steps must be >= 1 or None, got {self.replan_steps}")
+        if self.ensemble is not None and self.ensemble < 0:
+            raise ValueError(f"ensemble (the older chunks' weight) must be >= 0 or None, got {self.ensemble}")
         if self.camera_size < 8:
             raise ValueError(f"camera_size must be >= 8, got {self.camera_size}")
         check_convention(self.instruction, "instruction")
@@ -114,7 +121,9 @@ class RolloutProtocol:
 
     @property
     def steps_per_query(self) -> int:
-        """Chunk steps executed open-loop between two policy queries."""
+        """Chunk steps executed open-loop between two policy queries (1 with temporal ensembling)."""
+        if self.ensemble is not None:
+            return 1
         return self.replan_steps if self.replan_steps is not None else self.action_horizon
 
     def step_limit(self, suite: str) -> int:

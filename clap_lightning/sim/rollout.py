@@ -105,6 +105,25 @@ class EpisodeResult:
 EpisodeLoop = Generator[Query, np.ndarray, EpisodeResult]
 
 
+class TemporalEnsemble:
+    """The chunks that cover the current step and their weighted mean (newest weight 1, older ``older_weight``).
+
+    ``add(chunk)`` at every step, then ``action()``; a chunk predicted at step s covers s .. s + len - 1.
+    """
+
+    def __init__(self, older_weight: float) -> None:
+        self.older_weight, self.chunks = older_weight, []
+
+    def add(self, chunk: np.ndarray) -> None:
+        self.chunks = [(chunk, age + 1) for chunk, age in self.chunks if age + 1 < len(chunk)]
+        self.chunks.append((chunk, 0))
+
+    def action(self) -> np.ndarray:
+        weights = [self.older_weight] * (len(self.chunks) - 1) + [1.0]
+        rows = [chunk[age] for chunk, age in self.chunks]
+        return np.average(np.stack(rows), axis=0, weights=weights)
+
+
 def _has_frames(raw_obs: dict) -> bool:
     return all(raw_obs.get(k) is not None for k in CAMERA_KEYS)
 
@@ -131,8 +150,8 @@ def episode_loop(
     """Run episode ``episode`` of ``env``'s task under ``protocol``; yields queries, returns the result.
 
     ``env.reset(episode)`` starts from init state ``episode``; ``num_wait_steps`` wait actions follow, then
-    the policy is queried every ``protocol.steps_per_query`` steps (or earlier if its chunk is shorter)
-    until the env reports success (``done``) or ``step_limit + num_wait_steps`` env steps ran. Camera
+    the policy is queried every ``protocol.steps_per_query`` steps (or earlier if its chunk is shorter; with
+    ``protocol.ensemble`` every step, acting on the ensemble of the chunks that cover it) until the env reports success (``done``) or ``step_limit + num_wait_steps`` env steps ran. Camera
     frames are rendered only for the steps whose observation the policy will see, unless a video is
     recorded. Any exception ends the episode as a failure with its message in ``error``.
     """
@@ -149,6 +168,7 @@ def episode_loop(
         if record_video:
             frames.append(env.to_observation(raw).agentview)
         queue: list[np.ndarray] = []
+        ensemble = TemporalEnsemble(protocol.ensemble) if protocol.ensemble is not None else None
         while t < total:
             if t < wait:
                 action = wait_action
@@ -160,6 +180,9 @@ def episode_loop(
                     observation = env.to_observation(raw) if needs_images else None
                     chunk = _as_chunk((yield Query(observation, raw, t)))
                     result.queries += 1
+                    if ensemble is not None:
+                        ensemble.add(chunk)
+                        chunk = ensemble.action()[None]
                     queue = list(chunk[:per_query])
                 action = queue.pop(0)
             next_is_query = t + 1 >= wait and not queue and t + 1 < total
