@@ -77,6 +77,9 @@ class HFBackbone(Backbone):
         from backbones.processors import load_processor
 
         self.model_name_or_path = model_name_or_path
+        from clap_lightning.console import quiet_kernel_fallbacks
+
+        quiet_kernel_fallbacks()
         torch_dtype = "auto" if dtype == "auto" else _DTYPES[dtype]
         common = {"trust_remote_code": trust_remote_code, "revision": revision}
         self.processor = load_processor(model_name_or_path, **common, **(processor_kwargs or {}))
@@ -110,6 +113,9 @@ class HFBackbone(Backbone):
             model = get_peft_model(model, config)
         model.train()  # from_pretrained returns eval mode; Lightning switches to eval for validation itself
         self.model = model
+        self.kernels = linear_attention_kernels(model.config)
+        if self.kernels:
+            log.info("%s linear-attention kernels: %s", type(model).__name__, self.kernels)
 
     @property
     def base_model(self) -> nn.Module:
@@ -150,3 +156,17 @@ def _vision_tower(model: nn.Module) -> nn.Module | None:
         if isinstance(module, nn.Module):
             return module
     return None
+
+
+def linear_attention_kernels(config) -> dict[str, str]:
+    """For a model with gated-DeltaNet layers (Qwen3.5), which kernel packages are importable (they are used on
+    CUDA only): ``{"flash-linear-attention": "installed" | "missing", "causal-conv1d": ...}``; {} otherwise."""
+    import importlib.util
+
+    text = getattr(config, "text_config", config)
+    if "linear_attention" not in (getattr(text, "layer_types", None) or []):
+        return {}
+    return {
+        name: "installed" if importlib.util.find_spec(module) is not None else "missing"
+        for name, module in (("flash-linear-attention", "fla"), ("causal-conv1d", "causal_conv1d"))
+    }

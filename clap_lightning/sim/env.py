@@ -55,9 +55,7 @@ def validate_suite(suite: str) -> None:
 
     Cheap: reads the benchmark table without building any environment.
     """
-    from libero.libero import benchmark
-
-    available = benchmark.get_benchmark_dict()
+    available = _libero_benchmark_module().get_benchmark_dict()
     if suite not in available:
         others = len(set(available) - set(suite_names()))
         raise ValueError(
@@ -168,11 +166,27 @@ def robot_state(raw_obs: dict) -> np.ndarray:
     ).astype(np.float32)
 
 
-def _task_and_init_states(suite: str, task_id: int):
+def _libero_benchmark_module():
+    """``libero.libero.benchmark``, imported without robosuite's macro-file warnings."""
+    from clap_lightning.console import quiet_robosuite
+
+    quiet_robosuite()
     from libero.libero import benchmark
 
+    return benchmark
+
+
+def libero_benchmark(suite: str):
+    """LIBERO's benchmark object of ``suite`` (validated), built without its task-order console line."""
+    from clap_lightning.console import without_libero_task_order_line
+
     validate_suite(suite)
-    benchmark_suite = benchmark.get_benchmark_dict()[suite]()
+    with without_libero_task_order_line():
+        return _libero_benchmark_module().get_benchmark_dict()[suite]()
+
+
+def _task_and_init_states(suite: str, task_id: int):
+    benchmark_suite = libero_benchmark(suite)
     if not 0 <= task_id < benchmark_suite.n_tasks:
         raise ValueError(
             f"task id {task_id} is out of range for {suite!r} (0..{benchmark_suite.n_tasks - 1})"
@@ -223,6 +237,9 @@ class LiberoEnv:
         self.renderer = select_renderer(renderer)
         mujoco_version_warning()
         task, init_states = _task_and_init_states(suite, task_id)
+        from clap_lightning.console import quiet_robosuite
+
+        quiet_robosuite()
         from libero.libero import get_libero_path
         from libero.libero.envs import OffScreenRenderEnv
 

@@ -10,7 +10,7 @@ from dataclasses import fields
 
 import numpy as np
 
-from clap_lightning.sim.env import NUM_WAIT_STEPS, WAIT_ACTION, LiberoEnv, package_versions, validate_suite
+from clap_lightning.sim.env import NUM_WAIT_STEPS, WAIT_ACTION, LiberoEnv, libero_benchmark, package_versions
 from clap_lightning.sim.expert import ScriptedExpert
 
 FORMAT_VERSION = 1
@@ -64,10 +64,7 @@ def cached_config(path: str) -> dict | None:
 
 def _task_info(suite: str, task_ids: list[int], init_states: list[int]) -> list:
     """Validate suite, task ids and init-state indices before any env is built; return the tasks."""
-    from libero.libero import benchmark
-
-    validate_suite(suite)
-    bench = benchmark.get_benchmark_dict()[suite]()
+    bench = libero_benchmark(suite)
     tasks = []
     for task_id in task_ids:
         if not 0 <= task_id < bench.n_tasks:
