@@ -4,6 +4,7 @@
 state, and returns the action chunk in env units with the generated text and timings. Requests are queued and
 one model worker batches whatever is waiting (up to ``max_batch``), so concurrent clients share forward passes.
 ``GET /health`` is open; ``/act`` and ``/info`` need ``Authorization: Bearer <token>`` when a token is set.
+``serve --websocket_port`` adds openpi's websocket protocol (``clap_lightning.serving.openpi``).
 """
 
 # No `from __future__ import annotations`: FastAPI resolves the handlers' `Request` annotation at runtime.
@@ -11,7 +12,9 @@ import asyncio
 import base64
 import binascii
 import contextlib
+import dataclasses
 import hashlib
+import hmac
 import io
 import json
 import logging
@@ -20,6 +23,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+
+from clap_lightning.serving.openpi import OpenpiKeys
 
 log = logging.getLogger(__name__)
 
@@ -167,7 +172,14 @@ def fingerprint_of(path: str) -> str:
 
 
 def create_app(
-    policy, token: str | None = None, max_batch: int = 8, max_body_mb: float = 16.0, fingerprint: str = ""
+    policy,
+    token: str | None = None,
+    max_batch: int = 8,
+    max_body_mb: float = 16.0,
+    fingerprint: str = "",
+    websocket_port: int | None = None,
+    websocket_host: str = "127.0.0.1",
+    openpi_keys=None,
 ):
     """The FastAPI app serving a Policy (see the module docstring for the endpoints).
 
@@ -177,6 +189,10 @@ def create_app(
         max_batch: most queued requests one forward batch answers.
         max_body_mb: larger request bodies are refused with 413.
         fingerprint: identifies the loaded weights in ``/info``.
+        websocket_port: also speak openpi's websocket protocol on this port (``clap_lightning.serving.openpi``),
+            answered through the same batching queue; None: HTTP only.
+        websocket_host: interface of the websocket port.
+        openpi_keys: an ``OpenpiKeys`` (where the images, state and prompt are in openpi observations).
     """
     from concurrent.futures import ThreadPoolExecutor
 
@@ -235,11 +251,30 @@ def create_app(
                 )
             state["served"] += len(jobs)
 
+    async def submit(observation, stream) -> dict:
+        """Queue one observation for the batching worker and wait for its result."""
+        future = asyncio.get_running_loop().create_future()
+        await state["queue"].put(_Job(observation, stream, future))
+        return await future
+
     @contextlib.asynccontextmanager
     async def lifespan(app):
         state["queue"] = asyncio.Queue()
         state["worker"] = asyncio.create_task(worker())
+        websocket = None
+        if websocket_port is not None:
+            from clap_lightning.serving.openpi import OpenpiKeys, serve_websocket
+
+            metadata = {**policy_info(policy, fingerprint), "protocol": "openpi websocket + msgpack"}
+            keys = openpi_keys if openpi_keys is not None else OpenpiKeys()
+            metadata["openpi_keys"] = dataclasses.asdict(keys)
+            websocket = await serve_websocket(
+                submit, metadata, keys, state_dim, token, websocket_host, websocket_port
+            )
         yield
+        if websocket is not None:
+            websocket.close()
+            await websocket.wait_closed()
         state["worker"].cancel()
         executor.shutdown(wait=False, cancel_futures=True)
 
@@ -252,7 +287,8 @@ def create_app(
         if token is None:
             return None
         header = request.headers.get("authorization", "")
-        if header != f"Bearer {token}":
+        scheme, _, value = header.partition(" ")
+        if scheme.lower() != "bearer" or not hmac.compare_digest(value.strip().encode(), token.encode()):
             reason = "missing" if not header else "wrong"
             return JSONResponse(
                 {"error": f"{reason} bearer token (send 'Authorization: Bearer <token>')"},
@@ -296,10 +332,8 @@ def create_app(
             observation, stream = parse_request(payload, state_dim)
         except RequestError as error:
             return refuse(error.status, str(error))
-        future = asyncio.get_running_loop().create_future()
-        await state["queue"].put(_Job(observation, stream, future))
         try:
-            result = await future
+            result = await submit(observation, stream)
         except Exception as error:  # noqa: BLE001
             return refuse(500, f"the policy failed: {type(error).__name__}: {error}")
         result["timing"]["total_s"] = time.perf_counter() - received
@@ -319,8 +353,10 @@ def serve(
     device: str | None = None,
     fast_decoding: bool = True,
     threads: int | None = None,
+    websocket_port: int | None = None,
+    openpi_keys: OpenpiKeys = OpenpiKeys(),  # noqa: B008 - a frozen default, rendered as nested options
 ) -> None:
-    """Serve a trained policy over HTTP.
+    """Serve a trained policy over HTTP (and, with ``websocket_port``, openpi's websocket protocol).
 
     Args:
         checkpoint: a Lightning checkpoint from ``fit`` or a folder from ``export``.
@@ -333,6 +369,9 @@ def serve(
         device: ``cpu``, ``cuda`` ...; None keeps the checkpoint's (CPU).
         fast_decoding: draft-and-verify decoding (token-identical to ``generate``).
         threads: torch CPU threads (None leaves torch's default).
+        websocket_port: also serve openpi's websocket + msgpack protocol on this port (``openpi-client``'s
+            ``WebsocketClientPolicy(host, port, api_key=token)``), through the same batching queue.
+        openpi_keys: the observation keys of the openpi protocol (defaults: openpi's LIBERO client).
     """
     import os
 
@@ -352,5 +391,8 @@ def serve(
         max_batch=max_batch,
         max_body_mb=max_body_mb,
         fingerprint=fingerprint_of(checkpoint),
+        websocket_port=websocket_port,
+        websocket_host=host,
+        openpi_keys=openpi_keys,
     )
     uvicorn.run(app, host=host, port=port, log_level="info")
