@@ -141,3 +141,25 @@ def test_a_policy_trained_with_the_robot_state_requires_it_in_each_request():
         parse_request({**body, "state": [0.0] * 7}, state_dim=8)
     observation, _ = parse_request({**body, "state": [0.5] * 8}, state_dim=8)
     np.testing.assert_array_equal(observation.state, np.full(8, 0.5, np.float32))
+
+
+def test_openapi_page_shows_the_act_schema_and_the_bearer_scheme(server):
+    import httpx
+
+    spec = httpx.get(f"{server}/openapi.json").json()
+    act = spec["paths"]["/act"]["post"]
+    request = act["requestBody"]["content"]["application/json"]["schema"]
+    assert set(request["required"]) == {"agentview", "wrist", "instruction"}
+    assert set(request["properties"]) == {"agentview", "wrist", "instruction", "state", "stream"}
+    assert request["additionalProperties"] is False
+    ok = act["responses"]["200"]["content"]["application/json"]["schema"]["$ref"]
+    assert ok.endswith("/ActResponse") and {"401", "413", "422"} <= set(act["responses"])
+    assert set(spec["components"]["schemas"]["ActResponse"]["properties"]) >= {
+        "actions",
+        "text",
+        "status",
+        "timing",
+    }
+    assert act["security"] == [{"HTTPBearer": []}]
+    assert spec["components"]["securitySchemes"]["HTTPBearer"]["scheme"] == "bearer"
+    assert httpx.get(f"{server}/docs").status_code == 200

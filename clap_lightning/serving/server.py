@@ -196,8 +196,15 @@ def create_app(
     """
     from concurrent.futures import ThreadPoolExecutor
 
-    from fastapi import FastAPI, Request
+    from fastapi import Depends, FastAPI, Request
     from fastapi.responses import JSONResponse
+    from fastapi.security import HTTPBearer
+
+    from clap_lightning.serving.schema import ERRORS, ActRequest, ActResponse, Health
+
+    # Declared for the OpenAPI page (the lock on /act and /info); the check itself is `unauthorized` below,
+    # so that a refusal keeps this API's error body.
+    bearer = HTTPBearer(auto_error=False, description="serve --token / $CLAP_LIGHTNING_TOKEN")
 
     state_stats = getattr(getattr(policy, "metadata", None), "state_stats", None)
     state_dim = None if state_stats is None else state_stats.dim
@@ -297,7 +304,7 @@ def create_app(
             )
         return None
 
-    @app.get("/health")
+    @app.get("/health", response_model=Health)
     async def health() -> dict:
         return {
             "status": "ok",
@@ -305,13 +312,24 @@ def create_app(
             "served": state["served"],
         }
 
-    @app.get("/info")
+    @app.get("/info", responses={401: ERRORS[401]}, dependencies=[Depends(bearer)])
     async def info(request: Request):
         if (denied := unauthorized(request)) is not None:
             return denied
         return policy_info(policy, fingerprint)
 
-    @app.post("/act")
+    @app.post(
+        "/act",
+        response_model=ActResponse,
+        responses=ERRORS,
+        dependencies=[Depends(bearer)],
+        openapi_extra={
+            "requestBody": {
+                "required": True,
+                "content": {"application/json": {"schema": ActRequest.model_json_schema()}},
+            }
+        },
+    )
     async def act(request: Request):
         received = time.perf_counter()
         if (denied := unauthorized(request)) is not None:
