@@ -50,3 +50,49 @@ def test_export_refuses_a_non_empty_folder_and_a_folder_checkpoint(checkpoint, t
         export(str(tmp_path), str(tmp_path / "out"))
     with pytest.raises(FileNotFoundError, match="action_config.json"):
         load_action_config(tmp_path)
+
+
+def test_export_writes_a_model_card_with_statistics_training_and_the_evaluation_table(checkpoint, tmp_path):
+    from clap_lightning.inference.export import export
+    from clap_lightning.sim.evaluate import evaluate
+    from clap_lightning.sim.fake_env import FakeChunkPolicy, fake_env_factory
+
+    results = tmp_path / "eval.json"
+    evaluate(
+        output=str(results),
+        suites=["libero_goal"],
+        task_ids=[0],
+        episodes_per_task=2,
+        num_workers=0,
+        progress=False,
+        env_factory=fake_env_factory(),
+        policy_factory=lambda: FakeChunkPolicy(),
+    )
+    config = tmp_path / "config.yaml"
+    config.write_text("seed_everything: 0\nmodel:\n  optimizer: AdamW\n")
+    folder = tmp_path / "my-policy"
+    export(checkpoint, str(folder), results=str(results), training_config=str(config))
+    card = (folder / "README.md").read_text()
+    assert card.startswith("---\nlibrary_name: transformers\n") and "# my-policy:" in card
+    assert "ClapRepresentation" in card and "8 steps × 7 dimensions, 1000 bins" in card
+    stats = json.loads((folder / "action_config.json").read_text())["metadata"]["stats"]
+    assert f"| x | {stats['min'][0]:.6g} | {stats['max'][0]:.6g} |" in card and "| gripper |" in card
+    assert "seed_everything: 0\nmodel:\n  optimizer: AdamW" in card
+    assert "no training counters" in card  # this fixture's checkpoint is not one of Lightning's fit
+    lightning = {"global_step": 600, "epoch": 59, "pytorch-lightning_version": "2.6.6"}
+    lightning["optimizer_states"] = [
+        {"param_groups": [{"initial_lr": 1.2e-4, "max_lr": 3e-3, "weight_decay": 0.0}]}
+    ]
+    lightning["lr_schedulers"] = [{"total_steps": 600}]
+    from clap_lightning.inference.model_card import _training
+
+    assert _training(lightning) == [
+        "- steps: 600, epochs: 60",
+        "- optimizer: initial_lr 0.00012, max_lr 0.003, weight_decay 0",
+        "- learning-rate schedule over 600 steps",
+        "- Lightning 2.6.6",
+    ]
+    assert "| libero_goal | 2 | 100.0 % | [34.2, 100.0] |" in card and "- seed: `7`" in card
+    with pytest.raises(FileNotFoundError, match="export --results .*missing.json"):
+        export(checkpoint, str(tmp_path / "other"), results=str(tmp_path / "missing.json"))
+    assert not (tmp_path / "other").exists()  # refused before anything is written

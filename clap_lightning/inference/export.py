@@ -15,14 +15,23 @@ ACTION_CONFIG = "action_config.json"
 FORMAT_VERSION = 1
 
 
-def export(checkpoint: str, output: str, dtype: str | None = None, overwrite: bool = False) -> str:
-    """Write a trained checkpoint as a plain Hugging Face model folder.
+def export(
+    checkpoint: str,
+    output: str,
+    dtype: str | None = None,
+    overwrite: bool = False,
+    results: str | None = None,
+    training_config: str | None = None,
+) -> str:
+    """Write a trained checkpoint as a plain Hugging Face model folder with a model card (``README.md``).
 
     Args:
         checkpoint: a Lightning checkpoint written by ``fit``.
         output: the folder to write (created).
         dtype: cast the weights (``float32``, ``bfloat16``, ``float16``); None keeps the checkpoint's.
         overwrite: write into an existing non-empty folder.
+        results: an ``evaluate`` results file: the card gets its per-suite table (95 % intervals) and protocol.
+        training_config: the fit's ``config.yaml`` (LightningCLI writes it beside the logs), quoted in the card.
 
     Returns:
         The output folder.
@@ -42,6 +51,16 @@ def export(checkpoint: str, output: str, dtype: str | None = None, overwrite: bo
         raise ValueError(
             f"export --checkpoint {checkpoint!r} is a folder; give the .ckpt file written by fit"
         )
+    for value, option in ((results, "results"), (training_config, "training_config")):
+        if value is not None and not Path(value).is_file():
+            raise FileNotFoundError(f"export --{option} {value!r} does not exist")
+    if results is not None:
+        try:
+            json.loads(Path(results).read_text())["suites"]
+        except (ValueError, KeyError, TypeError) as error:
+            raise ValueError(
+                f"export --results {results!r} is not an evaluate results file ({error!r})"
+            ) from error
     policy = Policy.from_checkpoint(checkpoint)
     model = policy.backbone.model
     if hasattr(model, "merge_and_unload"):  # peft: fold the adapters into the weights
@@ -67,6 +86,19 @@ def export(checkpoint: str, output: str, dtype: str | None = None, overwrite: bo
         "source_checkpoint": str(checkpoint),
     }
     (out / ACTION_CONFIG).write_text(json.dumps(config, indent=2, default=_jsonable))
+    from clap_lightning.inference.model_card import model_card
+
+    counters = torch.load(checkpoint, map_location="cpu", weights_only=False)
+    counters.pop("state_dict", None)
+    card = model_card(
+        policy,
+        counters,
+        str(checkpoint),
+        out.resolve().name,
+        results=results,
+        training_config=training_config,
+    )
+    (out / "README.md").write_text(card)
     return str(out)
 
 

@@ -1,0 +1,131 @@
+"""The model card ``export`` writes as ``README.md`` beside the weights: what the policy is, what it was trained on
+and how, and, given a results file, how it scored under which protocol."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+DIMENSIONS = ("x", "y", "z", "roll", "pitch", "yaw", "gripper")
+
+
+def _fmt(value) -> str:
+    return f"{value:.4g}" if isinstance(value, float) else str(value)
+
+
+def _args(init_args: dict) -> str:
+    return ", ".join(f"`{k}={_fmt(v)}`" for k, v in init_args.items() if v is not None) or "defaults"
+
+
+def _training(checkpoint: dict) -> list[str]:
+    if "global_step" not in checkpoint:
+        return ["- the checkpoint carries no training counters (not written by Lightning's fit)"]
+    lines = [f"- steps: {checkpoint['global_step']}, epochs: {checkpoint.get('epoch', -1) + 1}"]
+    optimizers = checkpoint.get("optimizer_states") or []
+    if optimizers:
+        group = optimizers[0]["param_groups"][0]
+        keys = [k for k in ("initial_lr", "max_lr", "weight_decay") if k in group]
+        lines.append("- optimizer: " + ", ".join(f"{k} {_fmt(group[k])}" for k in keys))
+    schedulers = checkpoint.get("lr_schedulers") or []
+    if schedulers and "total_steps" in schedulers[0]:
+        lines.append(f"- learning-rate schedule over {schedulers[0]['total_steps']} steps")
+    lines.append(f"- Lightning {checkpoint.get('pytorch-lightning_version', '?')}")
+    return lines
+
+
+def _results(path: str) -> list[str]:
+    data = json.loads(Path(path).read_text())
+    lines = [
+        f"Closed-loop results from `{Path(path).name}` ({'complete' if data.get('complete') else 'incomplete'} run):",
+        "",
+        "| suite | episodes | success | 95 % CI |",
+        "|---|---|---|---|",
+    ]
+    for suite, row in data.get("suites", {}).items():
+        low, high = row["ci95"]
+        rate = row["success_rate"]
+        lines.append(
+            f"| {suite} | {row['episodes']} | {'-' if rate is None else f'{100 * rate:.1f} %'} | "
+            f"[{100 * low:.1f}, {100 * high:.1f}] |"
+        )
+    fingerprint = data.get("fingerprint", {})
+    protocol = fingerprint.get("protocol", {})
+    if protocol:
+        lines += ["", "Protocol fingerprint:", ""]
+        lines += [f"- {k}: `{v}`" for k, v in protocol.items()]
+        for key in ("step_limits", "renderer", "versions"):
+            if key in fingerprint:
+                lines.append(f"- {key}: `{fingerprint[key]}`")
+    return lines
+
+
+def model_card(
+    policy,
+    checkpoint: dict,
+    source: str,
+    name: str,
+    results: str | None = None,
+    training_config: str | None = None,
+) -> str:
+    """The card's Markdown. ``checkpoint`` is the loaded Lightning checkpoint (its training counters), ``name``
+    the exported folder's, ``results`` an ``evaluate`` results file, ``training_config`` the fit's ``config.yaml``."""
+    from clap_lightning.plugins import spec
+
+    backbone, representation = spec(policy.backbone), spec(policy.representation)
+    metadata = policy.metadata
+    units = metadata.units
+    lines = [
+        "---",
+        "library_name: transformers",
+        "pipeline_tag: robotics",
+        "tags: [clap_lightning, vision-language-action, robotics]",
+        "---",
+        "",
+        f"# {name}: a vision-language-action policy trained with clap_lightning",
+        "",
+        "A vision-language model fine-tuned to *write* robot actions as text, with no architecture change. "
+        "Load it with `clap_lightning.policy.Policy.from_pretrained(folder)` (or serve it with "
+        "`python -m clap_lightning serve --checkpoint folder`); `AutoModelForImageTextToText.from_pretrained` "
+        "loads the model alone, and `action_config.json` holds what acting needs beyond it.",
+        "",
+        "## Model",
+        "",
+        f"- backbone: `{backbone['class_path']}` ({_args(backbone.get('init_args', {}))})",
+        f"- representation: `{representation['class_path']}` ({_args(representation.get('init_args', {}))})",
+        f"- chunk: {policy.horizon} steps × {policy.representation.action_dim} dimensions, "
+        f"{policy.representation.num_bins} bins per dimension",
+        f"- inputs: two upright camera images tiled into {metadata.image.image_size} px "
+        f"({metadata.image.tiling}), the instruction ({metadata.instruction or 'undeclared'} convention)"
+        + (", and the robot state" if metadata.state_stats is not None else ""),
+        "",
+        "## Action statistics (the de-normalisation of the bins)",
+        "",
+        f"Units: {units.meters_per_unit} m and {units.radians_per_unit} rad per action unit; gripper "
+        f"{units.gripper_open} is open.",
+        "",
+        "| dimension | min | max |",
+        "|---|---|---|",
+    ]
+    names = (
+        DIMENSIONS if metadata.stats.dim == len(DIMENSIONS) else [str(i) for i in range(metadata.stats.dim)]
+    )
+    for name, low, high in zip(names, metadata.stats.min, metadata.stats.max, strict=True):
+        lines.append(f"| {name} | {low:.6g} | {high:.6g} |")
+    if metadata.state_stats is not None:
+        lines += ["", f"Robot state: {metadata.state_stats.dim} numbers, binned with their own min/max."]
+    lines += ["", "## Training", "", *_training(checkpoint), f"- source checkpoint: `{source}`"]
+    if training_config is not None:
+        lines += [
+            "",
+            "The fit's configuration:",
+            "",
+            "```yaml",
+            Path(training_config).read_text().rstrip(),
+            "```",
+        ]
+    lines += ["", "## Evaluation", ""]
+    if results is not None:
+        lines += _results(results)
+    else:
+        lines.append("No results file was given to `export` (`--results eval.json`).")
+    return "\n".join(lines) + "\n"
