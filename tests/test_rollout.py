@@ -423,3 +423,22 @@ def test_checkpoint_metadata_records_instruction_tiling_and_state_and_reads_old_
         loaded = metadata_from_dict(old)
         assert loaded.image == ImagePreprocessing() and loaded.instruction is None
         assert loaded.state_stats is None
+
+
+def test_evaluate_writes_the_success_chart_beside_the_results(tmp_path):
+    from PIL import Image
+
+    output = tmp_path / "run" / "results.json"
+    evaluate(
+        output=str(output),
+        suites=["libero_goal", "libero_spatial_swap"],
+        task_ids=[0, 1, 2],
+        episodes_per_task=2,
+        num_workers=0,
+        progress=False,
+        env_factory=fake_env_factory(),
+        policy_factory=FakeChunkPolicy,
+    )
+    chart = tmp_path / "run" / "results.png"
+    with Image.open(chart) as image:
+        assert image.format == "PNG" and image.size[0] == 990 and image.size[1] > 300  # 6 task rows

@@ -213,7 +213,8 @@ def evaluate(
         checkpoint: trained checkpoint to load with ``Policy.from_checkpoint`` (needed for ``policy="model"``).
         policy: ``"model"`` (the checkpoint) or ``"expert"`` (the scripted pick-and-place expert, privileged).
         output: JSON results file (per-episode records, per-task success with 95 % Wilson intervals,
-            per-suite summary, LIBERO-PRO table, protocol fingerprint).
+            per-suite summary, LIBERO-PRO table, protocol fingerprint); the per-task success chart goes beside
+            it as ``<output stem>.png``.
         suites: suites to run, e.g. libero_spatial, libero_goal_swap (LIBERO-PRO: <suite>_lan/_object/_swap/_task).
         task_ids: task indices to run in every suite; None runs all.
         episodes_per_task: episodes per task (1..50; 50 is the comparable protocol).
@@ -340,8 +341,13 @@ def evaluate(
         )
     missing = [key for key in keys if key not in results.episodes]
     data = results.write(complete=not missing)
+    if data["tasks"]:
+        from clap_lightning.sim.chart import chart_path, success_chart
+
+        success_chart(data, chart_path(output))
     if progress:
         _print_summary(data)
+        print(f"results: {output}; chart: {chart_path(output)}")
     return data
 
 
