@@ -14,6 +14,7 @@ COMMANDS: dict[str, str] = {
     "serve": "clap_lightning.serving.server:serve",
     "bench": "clap_lightning.inference.bench:bench",
     "export": "clap_lightning.inference.export:export",
+    "show-data": "clap_lightning.data.show:show_data",
 }
 TRAINER_COMMANDS = ("fit", "validate", "test", "predict")
 

@@ -120,3 +120,38 @@ def test_replay_bins_that_differ_from_the_representation_fail_before_recording(t
                 "--model.representation.init_args.num_bins=256",
             ]
         )
+
+
+def test_show_data_renders_samples_as_the_model_sees_them(tmp_path):
+    import base64
+    import io
+    import re
+
+    from PIL import Image
+
+    path = write_libero_hdf5(tmp_path / "demo.hdf5", [random_episode(20, seed=s) for s in range(2)])
+    config = write_config(tmp_path, str(path))
+    output = tmp_path / "show.html"
+    main(
+        [
+            "show-data",
+            "--configs",
+            f"[{config}]",
+            "--output",
+            str(output),
+            "--samples",
+            "3",
+            "--overrides",
+            "[--model.representation.init_args.mask_p_max=0.9, --model.representation.init_args.unmasked_prob=0.0]",
+        ]
+    )
+    page = output.read_text()
+    images = re.findall(r"base64,([A-Za-z0-9+/=]+)'", page)
+    assert len(images) == 3
+    with Image.open(io.BytesIO(base64.b64decode(images[0]))) as image:
+        assert image.size == (224, 224)  # the default squashed_halves tiling the processor receives
+    assert page.count("<b>prompt</b>") == 3 and "&lt;|image_pad|&gt; × " in page
+    assert page.count("&lt;/think&gt;") >= 6  # in every target and every masked input
+    assert "class='masked'>?</b>" in page  # masking on: the model input shows the ? the loss does not see
+    with pytest.raises(FileNotFoundError, match="show-data --configs: .*nope.yaml"):
+        main(["show-data", "--configs", f"[{tmp_path / 'nope.yaml'}]"])
