@@ -8,11 +8,8 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-import os
-import tempfile
 
 import lightning.pytorch as pl
-import numpy as np
 import torch
 from lightning.pytorch.callbacks import Callback
 
@@ -67,7 +64,7 @@ class LiberoRolloutCallback(Callback):
         max_steps: int | None = None,
         action_horizon: int = 8,
         replan_steps: int | None = None,
-    ensemble: float | None = None,
+        ensemble: float | None = None,
         camera_size: int = 256,
         hard_reset: bool = False,
         instruction: str | None = None,
@@ -199,6 +196,8 @@ class LiberoRolloutCallback(Callback):
             return
         import wandb
 
+        from clap_lightning.sim.video import write_episode_video
+
         instructions = {r.key[:2]: r.instruction for r in self.last_results}
         table = wandb.Table(columns=["suite", "task_id", "instruction", "episodes", "success_rate"])
         for suite, task_id in tasks:
@@ -209,7 +208,7 @@ class LiberoRolloutCallback(Callback):
         payload = {"rollout/tasks": table}
         for result in self.last_results:
             if result.video is not None:
-                path = _write_mp4(result.video)
+                path = write_episode_video(result)
                 caption = f"{result.suite} task {result.task_id} ep {result.episode}: " + (
                     "success" if result.success else "failure"
                 )
@@ -218,17 +217,3 @@ class LiberoRolloutCallback(Callback):
                 )
         for logger in loggers:
             logger.experiment.log(payload | {"trainer/global_step": trainer.global_step})
-
-
-def _write_mp4(frames: np.ndarray, fps: int = 20) -> str:
-    """Write T×H×W×3 RGB frames to a temporary mp4 (OpenCV comes with LIBERO; no moviepy needed)."""
-    import cv2
-
-    fd, path = tempfile.mkstemp(suffix=".mp4", prefix="rollout_")
-    os.close(fd)
-    height, width = frames.shape[1:3]
-    writer = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*"mp4v"), fps, (width, height))
-    for frame in frames:
-        writer.write(cv2.cvtColor(np.ascontiguousarray(frame), cv2.COLOR_RGB2BGR))
-    writer.release()
-    return path

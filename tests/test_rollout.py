@@ -94,7 +94,9 @@ def test_episode_exceptions_and_bad_chunks_are_failures():
 def test_expert_step_policy_and_video():
     env = FakeLiberoEnv("libero_spatial", 0)
     result = run_episode(env, 0, RolloutProtocol(), step_policy=FakeExpert(), record_video=True)
-    assert result.success and result.queries == 10 and result.video.shape == (21, 16, 16, 3)
+    # agentview beside the wrist camera, every step (the reset frame included)
+    assert result.success and result.queries == 10 and result.video.shape == (21, 16, 32, 3)
+    assert [n["step"] for n in result.notes] == list(range(10, 20)) and len(result.notes[0]["chunk"]) == 1
 
 
 def test_wilson_interval_and_summary():
@@ -442,3 +444,55 @@ def test_evaluate_writes_the_success_chart_beside_the_results(tmp_path):
     chart = tmp_path / "run" / "results.png"
     with Image.open(chart) as image:
         assert image.format == "PNG" and image.size[0] == 990 and image.size[1] > 300  # 6 task rows
+
+
+def test_evaluate_record_video_writes_one_captioned_mp4_per_episode(tmp_path):
+    import cv2
+
+    from clap_lightning.sim import video
+
+    output = tmp_path / "results.json"
+    data = evaluate(
+        output=str(output),
+        suites=["libero_goal"],
+        task_ids=[0],
+        episodes_per_task=2,
+        num_workers=0,
+        progress=False,
+        record_video=True,
+        camera_size=16,
+        env_factory=fake_env_factory(),
+        policy_factory=FakeChunkPolicy,
+    )
+    for record in data["episodes"]:
+        path = tmp_path / "results_videos" / f"libero_goal_task0_ep{record['episode']}.mp4"
+        assert record["video_path"] == str(path)
+        capture = cv2.VideoCapture(str(path))
+        frames = int(capture.get(cv2.CAP_PROP_FRAME_COUNT))
+        ok, frame = capture.read()
+        capture.release()
+        assert ok and frames == record["steps"] + 1  # the reset frame, then one per step
+        scale = video.scale_for(2 * 16)
+        assert (
+            scale == 24 and frame.shape[1] == 2 * 16 * scale and frame.shape[0] > 16 * scale
+        )  # caption panel
+    assert "video" not in data["episodes"][0] and "notes" not in data["episodes"][0]
+
+
+def test_video_captions_follow_the_query_that_chose_each_action():
+    from clap_lightning.sim.rollout import EpisodeResult
+    from clap_lightning.sim.video import _note_at
+
+    notes = [
+        {"step": 10, "chunk": [[0.1] * 7] * 8, "text": "a"},
+        {"step": 18, "chunk": [[0.2] * 7] * 8, "text": "b"},
+    ]
+    assert _note_at(notes, 5) == (-1, None)  # a wait step
+    assert _note_at(notes, 10)[0] == 0 and _note_at(notes, 17)[0] == 0 and _note_at(notes, 18)[0] == 1
+    result = EpisodeResult(
+        "libero_goal", 0, 0, True, 20, video=np.zeros((21, 16, 32, 3), np.uint8), notes=notes
+    )
+    from clap_lightning.sim.video import annotated_frames
+
+    frames = annotated_frames(result)
+    assert frames.shape[0] == 21 and frames[12, 16 * 24 :].any()  # captions drawn under the cameras

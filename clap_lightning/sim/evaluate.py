@@ -233,7 +233,9 @@ def evaluate(
         instruction: ``task_language`` (the standard scripts' ``task.language``; the perturbed BDDL text for
             LIBERO-PRO ``_lan`` / ``_task`` suites) or ``bddl`` (the BDDL text); must be the convention the
             checkpoint was trained with (checked) and is recorded in the fingerprint.
-        record_video: render every step (slow); videos are not stored in the results file.
+        record_video: render every step (slow) and write one captioned mp4 per episode (upright agentview and
+            wrist camera; each query's think text or integers, the executed action and the latency) to
+            ``<output stem>_videos/<suite>_task<id>_ep<episode>.mp4``; its path goes into the episode's record.
         overwrite: discard an existing ``output`` instead of resuming it.
         device: torch device for the model; None picks CUDA when available.
         progress: show a progress bar.
@@ -326,6 +328,13 @@ def evaluate(
     with _Progress(len(keys), len(keys) - len(todo), results, enabled=progress) as bar:
 
         def on_result(result: EpisodeResult) -> None:
+            if result.video is not None:
+                from clap_lightning.sim.video import write_episode_video
+
+                name = f"{result.suite}_task{result.task_id}_ep{result.episode}.mp4"
+                path = Path(output).with_name(Path(output).stem + "_videos") / name
+                result.video_path = str(write_episode_video(result, str(path)))
+                result.video = result.notes = None  # the frames are in the file now
             results.add(result)
             bar.update()
 

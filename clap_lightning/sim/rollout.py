@@ -89,7 +89,11 @@ class EpisodeResult:
     seconds: float = 0.0
     attempts: int = 1
     video: np.ndarray | None = field(default=None, repr=False)
-    """T×H×W×3 uint8 agentview frames (upright) when a video was requested."""
+    """T×H×2W×3 uint8 frames, upright agentview beside the wrist camera, when a video was requested."""
+    notes: list[dict] | None = field(default=None, repr=False)
+    """With a video: per query its step, the executed chunk and what the policy said (text, status, latency)."""
+    video_path: str | None = None
+    """Where ``evaluate`` wrote the video (it is in the results file; the frames are not)."""
 
     @property
     def key(self) -> tuple[str, int, int]:
@@ -98,11 +102,42 @@ class EpisodeResult:
     def record(self) -> dict:
         out = asdict(self)
         out.pop("video")
+        out.pop("notes")
         out["seconds"] = round(self.seconds, 3)
         return out
 
 
-EpisodeLoop = Generator[Query, np.ndarray, EpisodeResult]
+EpisodeLoop = Generator[Query, np.ndarray | tuple[np.ndarray, dict], EpisodeResult]
+"""Yields queries; is sent a chunk, or ``(chunk, note)`` where the note says what the policy wrote."""
+
+
+def act_on_batch(policy: ChunkPolicy, observations: list, streams: list) -> tuple[np.ndarray, list[dict]]:
+    """``policy.act`` on a batch (a ``Policy``'s ``act_with_details``), and per row a note: its text and parse
+    status when the policy reports them, and the batch's latency. A policy that takes ``streams`` (one id per
+    episode) drafts from each episode's own previous chunk (the actions are the same either way)."""
+    import inspect
+
+    import torch
+
+    detailed = getattr(policy, "act_with_details", None)
+    method = detailed if detailed is not None else policy.act
+    kwargs = {"streams": streams} if "streams" in inspect.signature(method).parameters else {}
+    start = time.perf_counter()
+    with torch.no_grad():
+        answer = method(observations, **kwargs)
+    latency = time.perf_counter() - start
+    chunks, notes = answer, [{} for _ in observations]
+    if detailed is not None:
+        chunks, parsed, texts = answer
+        notes = [{"text": t, "status": p.status} for t, p in zip(texts, parsed, strict=True)]
+    chunks = np.asarray(chunks)
+    if chunks.ndim != 3 or chunks.shape[0] != len(observations) or chunks.shape[2] != 7:
+        raise ValueError(
+            f"policy.act returned shape {chunks.shape} for {len(observations)} observations; expected (B, horizon, 7)"
+        )
+    for note in notes:
+        note.update(latency_s=latency, batch_size=len(observations))
+    return chunks, notes
 
 
 class TemporalEnsemble:
@@ -166,7 +201,8 @@ def episode_loop(
         raw = env.reset(episode, render=record_video or (needs_images and wait == 0))
         result.instruction = env.instruction
         if record_video:
-            frames.append(env.to_observation(raw).agentview)
+            frames.append(_video_frame(env, raw))
+            result.notes = []
         queue: list[np.ndarray] = []
         ensemble = TemporalEnsemble(protocol.ensemble) if protocol.ensemble is not None else None
         while t < total:
@@ -178,18 +214,24 @@ def episode_loop(
                     if needs_images and not _has_frames(raw):
                         raw = {**raw, **env.render_observation()}
                     observation = env.to_observation(raw) if needs_images else None
-                    chunk = _as_chunk((yield Query(observation, raw, t)))
+                    answer = yield Query(observation, raw, t)
+                    note = None
+                    if isinstance(answer, tuple):
+                        answer, note = answer
+                    chunk = _as_chunk(answer)
                     result.queries += 1
                     if ensemble is not None:
                         ensemble.add(chunk)
                         chunk = ensemble.action()[None]
                     queue = list(chunk[:per_query])
+                    if record_video:
+                        result.notes.append({"step": t, "chunk": np.asarray(queue).tolist(), **(note or {})})
                 action = queue.pop(0)
             next_is_query = t + 1 >= wait and not queue and t + 1 < total
             raw, _, done, _ = env.step(action, render=record_video or (needs_images and next_is_query))
             t += 1
             if record_video:
-                frames.append(env.to_observation(raw).agentview)
+                frames.append(_video_frame(env, raw))
             if on_step is not None:
                 on_step(t)
             if done:
@@ -214,6 +256,11 @@ def episode_loop(
     return result
 
 
+def _video_frame(env: EnvLike, raw: dict) -> np.ndarray:
+    observation = env.to_observation(raw)
+    return np.concatenate([observation.agentview, observation.wrist], axis=1)
+
+
 def drive(loop: EpisodeLoop, act: Callable[[Query], np.ndarray]) -> EpisodeResult:
     """Run an episode loop to the end with ``act`` answering every query (exceptions go into the loop)."""
     try:
@@ -229,11 +276,12 @@ def drive(loop: EpisodeLoop, act: Callable[[Query], np.ndarray]) -> EpisodeResul
         return stop.value
 
 
-def chunk_policy_actor(policy: ChunkPolicy) -> Callable[[Query], np.ndarray]:
-    """Answer single queries with a chunk policy (batch of one)."""
+def chunk_policy_actor(policy: ChunkPolicy) -> Callable[[Query], tuple[np.ndarray, dict]]:
+    """Answer single queries with a chunk policy (batch of one), with the note of what it wrote."""
 
-    def act(query: Query) -> np.ndarray:
-        return np.asarray(policy.act([query.observation]))[0]
+    def act(query: Query) -> tuple[np.ndarray, dict]:
+        chunks, notes = act_on_batch(policy, [query.observation], [0])
+        return chunks[0], notes[0]
 
     return act
 

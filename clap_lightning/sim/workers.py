@@ -16,8 +16,6 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from multiprocessing.connection import Connection, wait
 
-import numpy as np
-
 from clap_lightning.sim.protocol import RolloutProtocol
 from clap_lightning.sim.rollout import (
     ChunkPolicy,
@@ -25,6 +23,7 @@ from clap_lightning.sim.rollout import (
     EpisodeResult,
     Query,
     StepPolicyFactory,
+    act_on_batch,
     drive,
     episode_loop,
     libero_env,
@@ -98,14 +97,14 @@ def _worker_main(
                 result = drive(loop, step_actor(env, step_policy_factory()))
             else:
 
-                def act(query: Query, job=job) -> np.ndarray:
+                def act(query: Query, job=job) -> tuple:
                     conn.send(("query", job, query.observation))
                     reply = receive()
                     if reply[0] == "stop":
                         raise SystemExit(0)
                     if reply[0] == "error":
                         raise _PolicyError(reply[2])
-                    return reply[2]
+                    return reply[2], reply[3]  # the chunk and its note (text, latency)
 
                 result = drive(episode_loop(env, episode, protocol, True, record_video, on_step), act)
             if result.error is not None:  # a failed episode may leave the sim in a bad state: rebuild
@@ -333,15 +332,18 @@ class WorkerPool:
         observations = [w.query for w in querying]
         self.batch_sizes.append(len(observations))
         try:
-            chunks = _checked_act(policy, observations, [w.job_id for w in querying])
-            replies = [("chunk", w.job_id, chunk) for w, chunk in zip(querying, chunks, strict=True)]
+            chunks, notes = act_on_batch(policy, observations, [w.job_id for w in querying])
+            replies = [
+                ("chunk", w.job_id, chunk, note)
+                for w, chunk, note in zip(querying, chunks, notes, strict=True)
+            ]
         except Exception as batch_error:  # find which observation fails; the others still get actions
             log.warning("batched policy.act failed (%s); retrying one by one", batch_error)
             replies = []
             for worker, observation in zip(querying, observations, strict=True):
                 try:
-                    chunk = _checked_act(policy, [observation], [worker.job_id])[0]
-                    replies.append(("chunk", worker.job_id, chunk))
+                    chunks, notes = act_on_batch(policy, [observation], [worker.job_id])
+                    replies.append(("chunk", worker.job_id, chunks[0], notes[0]))
                 except Exception as error:
                     replies.append(("error", worker.job_id, f"policy: {type(error).__name__}: {error}"))
         for worker, reply in zip(querying, replies, strict=True):
@@ -351,23 +353,6 @@ class WorkerPool:
                 worker.conn.send(reply)
             except (BrokenPipeError, OSError):
                 pass  # its death is noticed through the sentinel
-
-
-def _checked_act(policy: ChunkPolicy, observations: list, streams: list) -> np.ndarray:
-    """``policy.act`` on a batch; a policy that takes ``streams`` (one id per episode) drafts from each
-    episode's own previous chunk (Policy's fast decoding; the actions are the same either way)."""
-    import inspect
-
-    import torch
-
-    kwargs = {"streams": streams} if "streams" in inspect.signature(policy.act).parameters else {}
-    with torch.no_grad():
-        chunks = np.asarray(policy.act(observations, **kwargs))
-    if chunks.ndim != 3 or chunks.shape[0] != len(observations) or chunks.shape[2] != 7:
-        raise ValueError(
-            f"policy.act returned shape {chunks.shape} for {len(observations)} observations; expected (B, horizon, 7)"
-        )
-    return chunks
 
 
 def _exitcode(worker: _Worker):
