@@ -8,6 +8,7 @@ Trainer: seconds, not minutes), and the checkpoint is written in Lightning's for
 
 from __future__ import annotations
 
+import contextlib
 import os
 from pathlib import Path
 
@@ -106,3 +107,34 @@ def stream_observations(data_folder: str | Path, episode: int = 0, steps: range 
         agentview, wrist = source.frames(episode, step)
         observations.append(Observation(agentview, wrist, info.instruction))
     return observations
+
+
+def free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@contextlib.contextmanager
+def serving(app, port: int):
+    """A real uvicorn serving ``app`` on 127.0.0.1:``port`` in a daemon thread, until the block ends."""
+    import threading
+    import time
+
+    import uvicorn
+
+    instance = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
+    thread = threading.Thread(target=instance.run, daemon=True)
+    thread.start()
+    deadline = time.time() + 60
+    while not instance.started:
+        if time.time() > deadline or not thread.is_alive():
+            raise RuntimeError("the test server did not start")
+        time.sleep(0.05)
+    try:
+        yield f"http://127.0.0.1:{port}"
+    finally:
+        instance.should_exit = True
+        thread.join(timeout=30)

@@ -2,9 +2,6 @@
 
 from __future__ import annotations
 
-import socket
-import threading
-import time
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
@@ -14,12 +11,6 @@ pytest.importorskip("openpi_client", reason="needs openpi-client (the test extra
 
 TOKEN = "s3cret"
 PROMPT = "put the bowl on the plate"
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _state_policy():
@@ -46,24 +37,14 @@ def _state_policy():
 
 @pytest.fixture(scope="module")
 def served():
-    import uvicorn
-
     from clap_lightning.serving.server import create_app
+    from tests.inference_helpers import free_port, serving
 
     policy = _state_policy()
-    http_port, ws_port = _free_port(), _free_port()
+    ws_port = free_port()
     app = create_app(policy, token=TOKEN, max_batch=4, fingerprint="test", websocket_port=ws_port)
-    instance = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=http_port, log_level="warning"))
-    thread = threading.Thread(target=instance.run, daemon=True)
-    thread.start()
-    deadline = time.time() + 60
-    while not instance.started:
-        if time.time() > deadline or not thread.is_alive():
-            raise RuntimeError("the test server did not start")
-        time.sleep(0.05)
-    yield policy, f"http://127.0.0.1:{http_port}", ws_port
-    instance.should_exit = True
-    thread.join(timeout=30)
+    with serving(app, free_port()) as http:
+        yield policy, http, ws_port
 
 
 def _obs(seed: int, chw: bool = False) -> dict:

@@ -88,7 +88,8 @@ def export(
     (out / ACTION_CONFIG).write_text(json.dumps(config, indent=2, default=_jsonable))
     from clap_lightning.inference.model_card import model_card
 
-    counters = torch.load(checkpoint, map_location="cpu", weights_only=False)
+    # memory-mapped: the card needs the training counters, not a second read of the weights
+    counters = torch.load(checkpoint, map_location="cpu", weights_only=False, mmap=True)
     counters.pop("state_dict", None)
     card = model_card(
         policy,

@@ -95,26 +95,21 @@ def _key(obs: dict, key: str):
 
 
 def _image(value, key: str) -> np.ndarray:
-    from clap_lightning.serving.server import MAX_IMAGE_SIDE, RequestError
+    from clap_lightning.serving.server import RequestError, check_image_shape
 
     array = np.asarray(value)
     if array.ndim == 3 and array.shape[0] == 3 and array.shape[-1] != 3:
         array = np.transpose(array, (1, 2, 0))  # openpi's image_tools may hand CHW
-    if array.ndim != 3 or array.shape[-1] != 3:
-        raise RequestError(422, f"{key}: image shape {list(array.shape)} is not H×W×3 (or 3×H×W)")
+    check_image_shape(array, key, accepted="H×W×3 (or 3×H×W)")
     if array.dtype != np.uint8:
         raise RequestError(422, f"{key}: image dtype {array.dtype}; send uint8 (0..255)")
-    if max(array.shape[:2]) > MAX_IMAGE_SIDE or min(array.shape[:2]) < 2:
-        raise RequestError(
-            422, f"{key}: image side must be 2..{MAX_IMAGE_SIDE} px, got {list(array.shape[:2])}"
-        )
     return np.ascontiguousarray(array)
 
 
 def observation_from_openpi(obs, keys: OpenpiKeys, state_dim: int | None):
     """An openpi observation dict → (Observation, stream); ``RequestError`` naming the key on anything wrong."""
     from clap_lightning.observation import Observation
-    from clap_lightning.serving.server import RequestError
+    from clap_lightning.serving.server import RequestError, check_instruction
 
     if not isinstance(obs, dict):
         raise RequestError(422, f"the observation must be a dict, got {type(obs).__name__}")
@@ -133,8 +128,7 @@ def observation_from_openpi(obs, keys: OpenpiKeys, state_dim: int | None):
         prompt = prompt.decode()
     if isinstance(prompt, np.ndarray) and prompt.ndim == 0:
         prompt = str(prompt)
-    if not isinstance(prompt, str) or not prompt.strip():
-        raise RequestError(422, f"{keys.prompt}: the instruction must be a non-empty string")
+    prompt = check_instruction(prompt, keys.prompt)
     state = None
     if state_dim is not None:
         try:

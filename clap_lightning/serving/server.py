@@ -81,13 +81,27 @@ def decode_image(value, name: str) -> np.ndarray:
             422,
             f"{name}: expected a base64 PNG/JPEG string or an H×W×3 nested array, got {type(value).__name__}",
         )
+    check_image_shape(array, name)
+    return array
+
+
+def check_image_shape(array: np.ndarray, name: str, accepted: str = "H×W×3") -> None:
+    """RequestError naming ``name`` unless ``array`` is H×W×3 with sides in 2..MAX_IMAGE_SIDE."""
     if array.ndim != 3 or array.shape[-1] != 3:
-        raise RequestError(422, f"{name}: image shape {list(array.shape)} is not H×W×3")
+        raise RequestError(422, f"{name}: image shape {list(array.shape)} is not {accepted}")
     if max(array.shape[:2]) > MAX_IMAGE_SIDE or min(array.shape[:2]) < 2:
         raise RequestError(
             422, f"{name}: image side must be 2..{MAX_IMAGE_SIDE} px, got {list(array.shape[:2])}"
         )
-    return array
+
+
+def check_instruction(instruction, name: str) -> str:
+    """The instruction, or RequestError naming ``name`` when it is not a non-empty string of ≤ 1000 characters."""
+    if not isinstance(instruction, str) or not instruction.strip():
+        raise RequestError(422, f"{name}: must be a non-empty string")
+    if len(instruction) > 1000:
+        raise RequestError(422, f"{name}: longer than 1000 characters")
+    return instruction
 
 
 def parse_request(body: dict, state_dim: int | None = None):
@@ -103,11 +117,7 @@ def parse_request(body: dict, state_dim: int | None = None):
     for key in ("agentview", "wrist", "instruction"):
         if key not in body:
             raise RequestError(422, f"missing field {key!r} (required: agentview, wrist, instruction)")
-    instruction = body["instruction"]
-    if not isinstance(instruction, str) or not instruction.strip():
-        raise RequestError(422, "instruction: must be a non-empty string")
-    if len(instruction) > 1000:
-        raise RequestError(422, "instruction: longer than 1000 characters")
+    instruction = check_instruction(body["instruction"], "instruction")
     state = body.get("state")
     if state is not None:
         try:

@@ -335,7 +335,7 @@ def record_demos(
     if replay_bins > 0 and not all(cached):
         cached = [False] * len(paths)  # the binning grid depends on all of them
     expert_demos = {}
-    for task_id, task, path, is_cached in zip(task_ids, tasks, paths, cached, strict=True):
+    for task_id, task, path, config, is_cached in zip(task_ids, tasks, paths, configs, cached, strict=True):
         if is_cached:
             print(f"[record] {suite} task {task_id}: reusing {path}", flush=True)
             continue
@@ -357,7 +357,7 @@ def record_demos(
                     f"from init states {list(init_states)} within {max_steps} steps"
                 )
             if replay_bins == 0:
-                _write(path, env, demos, configs[task_ids.index(task_id)])
+                _write(path, env, demos, config)
                 print(
                     f"[record] {suite} task {task_id}: {len(demos)}/{len(init_states)} demos -> {path}",
                     flush=True,

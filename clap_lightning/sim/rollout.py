@@ -186,7 +186,8 @@ def episode_loop(
 
     ``env.reset(episode)`` starts from init state ``episode``; ``num_wait_steps`` wait actions follow, then
     the policy is queried every ``protocol.steps_per_query`` steps (or earlier if its chunk is shorter; with
-    ``protocol.ensemble`` every step, acting on the ensemble of the chunks that cover it) until the env reports success (``done``) or ``step_limit + num_wait_steps`` env steps ran. Camera
+    ``protocol.ensemble`` every step, acting on the ensemble of the chunks that cover it) until the env
+    reports success (``done``) or ``step_limit + num_wait_steps`` env steps ran. Camera
     frames are rendered only for the steps whose observation the policy will see, unless a video is
     recorded. Any exception ends the episode as a failure with its message in ``error``.
     """
