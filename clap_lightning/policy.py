@@ -17,7 +17,7 @@ from clap_lightning.collate import PromptBuilder, pad_rows
 from clap_lightning.data.datamodule import DataMetadata
 from clap_lightning.observation import Observation
 from clap_lightning.representations.base import ParsedChunk, Representation, TokenIds
-from clap_lightning.representations.grammar import ActionGrammar
+from clap_lightning.representations.grammar import ActionGrammar, bind_segments
 
 
 class Policy:
@@ -60,6 +60,7 @@ class Policy:
         self.prompts = PromptBuilder(backbone.processor, representation, metadata.state_stats)
         tokenizer = backbone.tokenizer
         self.ids = TokenIds.from_tokenizer(tokenizer, backbone.end_of_turn_token)
+        self._segments = bind_segments(representation.segments(), tokenizer, self.ids)
         self.pad_id = tokenizer.pad_token_id if tokenizer.pad_token_id is not None else self.ids.eos
 
     @property
@@ -206,7 +207,6 @@ class Policy:
                 self.ids.eos,
                 self.pad_id,
                 self.max_new_tokens,
-                action_dim=self.representation.action_dim,
                 max_draft=self.max_draft,
                 compile=self.compile,
             )
@@ -237,19 +237,12 @@ class Policy:
         return tokens[: tokens.index(self.ids.eos) + 1] if self.ids.eos in tokens else tokens
 
     def grammar(self) -> ActionGrammar:
-        return ActionGrammar(
-            self.ids,
-            self.representation.num_integers,
-            self.representation.num_bins,
-            thinking=self.representation.enable_thinking,
-            max_think_tokens=getattr(self.representation, "max_think_tokens", 96),
-        )
+        """A fresh grammar of the representation's segments (one per decoding call: it holds row state)."""
+        return ActionGrammar(self._segments, self.ids)
 
     @property
     def max_new_tokens(self) -> int:
-        numbers = self.representation.num_integers * (len(str(self.representation.num_bins)) + 1)
-        think = getattr(self.representation, "max_think_tokens", 0) + 1 + len(self.ids.after_think)
-        return numbers + (think if self.representation.enable_thinking else 0) + 1
+        return ActionGrammar(self._segments, self.ids).max_tokens()
 
     def decode(self, tokens: list[int]) -> str:
         """Generated ids → text, stopping at end of turn and dropping padding."""

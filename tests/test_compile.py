@@ -48,7 +48,7 @@ def test_compile_path_pads_to_fixed_widths_and_keeps_tokens(representation, monk
         # Drafts from other observations: rows reject different counts (per-row rollback + holes).
         other = eager.generate_tokens(eager.prompt_inputs(observations[::-1][: len(rows)]), fast=True)
         assert padded.generate_tokens(inputs, references=other, fast=True) == reference
-    keep = eager.max_draft + len(eager.ids.after_think) + 3
+    keep = eager.max_draft + eager.grammar().longest_literal() + 3
     widths = {w for s in spies for w in s.widths}
     assert widths <= {*decoding.COMPILE_WIDTHS, keep}, widths
 

@@ -100,3 +100,14 @@ def test_learning_benchmark_config_layers_on_the_quickstart(tmp_path):
     )
     assert data.state  # the quickstart's state prompt carries over
     assert not any(type(c).__name__ == "LiberoRolloutCallback" for c in cli.trainer.callbacks)
+
+
+@pytest.mark.parametrize("base", ["quickstart.yaml", "qwen3_5-0.8b-clap.yaml"])
+def test_clap_suffix_example_swaps_only_the_representation(base, tiny_model_dir, data_dir, tmp_path):
+    from clap_lightning.representations import ClapSuffixRepresentation
+
+    config = CONFIGS / base
+    args = ["--config", str(config), "--config", str(CONFIGS / "examples" / "clap_suffix.yaml")]
+    cli = build_cli([*args, *overrides(config, tiny_model_dir, data_dir)], run=False)
+    assert type(cli.model.representation) is ClapSuffixRepresentation
+    assert cli.model.representation.horizon == 8 and not cli.model.representation.enable_thinking

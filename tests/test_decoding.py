@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from clap_lightning.inference.drafts import IntegerDrafter, RowHistory, integers_of, lookup_draft
+from clap_lightning.inference.drafts import IntegerDrafter, lookup_draft
 from clap_lightning.observation import Observation
 
 
@@ -15,10 +15,18 @@ def _policy(representation: str, **options):
     from clap_lightning.data.datamodule import DataMetadata
     from clap_lightning.observation import ImagePreprocessing
     from clap_lightning.policy import Policy
-    from clap_lightning.representations import ClapRepresentation, Vla0Representation
+    from clap_lightning.representations import (
+        ClapRepresentation,
+        ClapSuffixRepresentation,
+        Vla0Representation,
+    )
     from clap_lightning.template import ActionUnits
 
-    rep = ClapRepresentation(max_think_tokens=12) if representation == "clap" else Vla0Representation()
+    rep = {
+        "clap": lambda: ClapRepresentation(max_think_tokens=12),
+        "clap_suffix": lambda: ClapSuffixRepresentation(max_description_tokens=12),
+        "vla0": Vla0Representation,
+    }[representation]()
     metadata = DataMetadata(
         ActionStats((-1.0,) * 7, (1.0,) * 7), ActionUnits(), ImagePreprocessing(image_size=64), 8
     )
@@ -33,7 +41,7 @@ def _observations(count: int, seed: int = 0) -> list[Observation]:
     return [Observation(frame(), frame(), f"put bowl {i} on the plate") for i in range(count)]
 
 
-@pytest.fixture(scope="module", params=["vla0", "clap"])
+@pytest.fixture(scope="module", params=["vla0", "clap", "clap_suffix"])
 def policy(request):
     return _policy(request.param)
 
@@ -82,19 +90,25 @@ def test_policy_fast_and_generate_agree_on_chunks():
 def test_integer_drafter_completes_to_nearest_and_extrapolates():
     from clap_lightning.representations.base import TokenIds
 
-    ids = TokenIds(digits=tuple(range(10, 20)), space=1, question=2, eos=3, think_end=4, after_think=(5,))
+    ids = TokenIds(digits=tuple(range(10, 20)), space=1, question=2, eos=3, think_end=4)
     drafter = IntegerDrafter(ids, num_integers=8, action_dim=2, num_bins=1000)
     assert drafter._complete("5", 523) == "523"
     assert drafter._complete("54", 523) == "540"
     assert drafter._complete("9", 20) == "9"
     assert drafter._complete("9", 50) == "90"
     assert drafter._complete("0", 700) == "0"
-    row = RowHistory(integers=[100, 1000, 110, 1000, 120, 1000])
-    tokens = drafter.draft(row, "", limit=20)
-    # linear extrapolation fits best: 130 and 1000, then end of turn after the eighth integer
-    assert tokens == [11, 13, 10, 1, 11, 10, 10, 10, 3]
-    assert drafter.draft(row, "12", limit=3) == [19, 1, 11]  # "12" completes to the nearest: 129
-    assert integers_of(ids, [4, 5, 11, 12, 1, 10, 3]) == [12, 0]
+    done = [100, 1000, 110, 1000, 120, 1000]
+    tokens = drafter.draft(done, None, "", limit=20)
+    # linear extrapolation fits best: 130 and 1000, and the eighth integer is the last
+    assert tokens == [11, 13, 10, 1, 11, 10, 10, 10]
+    assert drafter.draft(done, None, "12", limit=3) == [19, 1, 11]  # "12" completes to the nearest: 129
+    # a reference chunk (the previous query) at the step shift that fits best
+    assert drafter.draft([120, 1000], [100, 1000, 120, 1000, 140, 1000, 160, 1000], "", limit=4) == [
+        11,
+        14,
+        10,
+        1,
+    ]
 
 
 def test_lookup_draft_continues_latest_match():

@@ -4,7 +4,14 @@ import numpy as np
 import pytest
 import torch
 
-from clap_lightning.representations import ActionGrammar, ClapRepresentation, TokenIds, Vla0Representation
+from clap_lightning.representations import (
+    ActionGrammar,
+    ClapRepresentation,
+    ClapSuffixRepresentation,
+    TokenIds,
+    Vla0Representation,
+)
+from clap_lightning.representations.segments import Free
 from clap_lightning.template import ActionUnits, describe_chunk
 
 
@@ -29,7 +36,9 @@ def sample_chunk(seed=0):
     return chunk, bins
 
 
-@pytest.mark.parametrize("representation", [Vla0Representation(), ClapRepresentation()])
+@pytest.mark.parametrize(
+    "representation", [Vla0Representation(), ClapRepresentation(), ClapSuffixRepresentation()]
+)
 def test_prompt_plus_completion_is_the_chat_template_rendering(processor, ids, representation):
     chunk, bins = sample_chunk()
     tokenizer = processor.tokenizer
@@ -38,12 +47,12 @@ def test_prompt_plus_completion_is_the_chat_template_rendering(processor, ids, r
         messages, add_generation_prompt=True, enable_thinking=representation.enable_thinking, tokenize=False
     )
     completion = representation.completion(tokenizer, ids, bins, chunk, ActionUnits(), rng=None)
-    assistant = {
-        "role": "assistant",
-        "content": [{"type": "text", "text": representation.numbers_text(bins)}],
-    }
     reasoning = representation.reasoning(chunk, ActionUnits())
-    if reasoning is not None:
+    content = representation.numbers_text(bins)
+    if isinstance(representation, ClapSuffixRepresentation):
+        content += "\n" + reasoning  # the description is ordinary content after the integers
+    assistant = {"role": "assistant", "content": [{"type": "text", "text": content}]}
+    if representation.enable_thinking:
         assistant["reasoning_content"] = reasoning
     full = processor.apply_chat_template(
         messages + [assistant], enable_thinking=representation.enable_thinking, tokenize=False
@@ -144,29 +153,77 @@ def _run_grammar(grammar, ids, choose):
     return out
 
 
-@pytest.mark.parametrize("thinking", [False, True])
-def test_grammar_only_admits_well_formed_chunks(processor, ids, thinking):
+@pytest.mark.parametrize(
+    "rep",
+    [
+        Vla0Representation(),
+        ClapRepresentation(max_think_tokens=5),
+        ClapSuffixRepresentation(max_description_tokens=5),
+    ],
+    ids=["vla0", "clap", "clap_suffix"],
+)
+def test_grammar_only_admits_well_formed_chunks(processor, ids, rep):
     tokenizer = processor.tokenizer
     letter = tokenizer.encode("a", add_special_tokens=False)[0]
-    rep = ClapRepresentation() if thinking else Vla0Representation()
     rng = np.random.default_rng(0)
     for _ in range(20):
-        grammar = ActionGrammar(ids, 56, 1000, thinking=thinking, max_think_tokens=5)
+        grammar = ActionGrammar.of(rep, tokenizer, ids)
         tokens = _run_grammar(
-            grammar, ids, lambda allowed: letter if allowed is None else int(rng.choice(allowed))
+            grammar, ids, lambda allowed: letter if isinstance(allowed, Free) else int(rng.choice(allowed))
         )
         text = tokenizer.decode(tokens[:-1])
         parsed = rep.parse(text)
         assert parsed.status == "ok", (text, parsed.problems)
-        numbers = rep.split(text)[1].strip().split(" ")
+        reasoning, numbers = rep.split(text)
+        numbers = numbers.strip().split(" ")
         assert len(numbers) == 56 and all(n == str(int(n)) and 0 <= int(n) <= 1000 for n in numbers)
+        if rep.enable_thinking or isinstance(rep, ClapSuffixRepresentation):
+            assert reasoning == "a" * 5  # the free text is cut at its budget
 
 
-def test_grammar_as_logits_processor_masks_scores(ids):
-    grammar = ActionGrammar(ids, 2, 1000)
+def test_grammar_as_logits_processor_masks_scores(processor, ids):
+    grammar = ActionGrammar.of(Vla0Representation(horizon=1, action_dim=2), processor.tokenizer, ids)
     vocab = max(max(ids.digits), ids.space, ids.eos) + 5
     scores = torch.zeros(1, vocab)
     first = grammar(torch.tensor([[1, 2, 3]]), scores.clone())
     assert torch.isfinite(first[0]).nonzero().flatten().tolist() == sorted(ids.digits)
     after_zero = grammar(torch.tensor([[1, 2, 3, ids.digits[0]]]), scores.clone())
     assert torch.isfinite(after_zero[0]).nonzero().flatten().tolist() == [ids.space]
+
+
+def test_clap_suffix_writes_the_integers_then_the_description(processor, ids):
+    chunk, bins = sample_chunk()
+    rep = ClapSuffixRepresentation()
+    completion = rep.completion(processor.tokenizer, ids, bins, chunk, ActionUnits(), rng=None)
+    numbers = " ".join(str(b) for b in bins.reshape(-1))
+    assert completion.text == f"{numbers}\n{describe_chunk(chunk)}<|im_end|>"
+    parsed = rep.parse(completion.text.removesuffix("<|im_end|>"))
+    assert parsed.status == "ok" and parsed.reasoning == describe_chunk(chunk)
+    np.testing.assert_array_equal(parsed.bins, bins)
+    # the action mask covers the integers only, which come first
+    mask = completion.action_mask
+    assert mask[0] and sum(mask) == sum(len(str(b)) for b in bins.reshape(-1)) + 55
+    assert not any(mask[sum(mask) :])
+
+
+def test_a_new_format_is_its_segments_alone(processor, ids):
+    """A format no shipped representation writes (a tag before the integers) works through completion, grammar
+    and parse from its segments alone."""
+    from clap_lightning.representations.segments import Integers, Literal
+
+    class Tagged(Vla0Representation):
+        def segments(self):
+            return [Literal("ACT:"), Integers(self.num_integers, self.num_bins, self.action_dim)]
+
+    rep = Tagged(horizon=1)
+    chunk, bins = sample_chunk()
+    completion = rep.completion(processor.tokenizer, ids, bins[:1], chunk[:1], ActionUnits(), rng=None)
+    assert completion.text.startswith("ACT:") and completion.text.endswith("<|im_end|>")
+    grammar = ActionGrammar.of(rep, processor.tokenizer, ids)
+    grammar.start(1)
+    forced = []
+    while len(grammar.allowed(0)) == 1:
+        forced.append(grammar.allowed(0)[0])
+        grammar.advance(0, forced[-1])
+    assert processor.tokenizer.decode(forced) == "ACT:"
+    assert rep.parse("ACT: 1 2 3 4 5 6 7").bins.tolist() == [[1, 2, 3, 4, 5, 6, 7]]

@@ -33,7 +33,6 @@ not compileable (its conv states grow and are reassigned), and its crop moves on
 
 from __future__ import annotations
 
-import dataclasses
 import time
 import warnings
 from collections.abc import Callable
@@ -41,8 +40,9 @@ from dataclasses import dataclass
 
 import torch
 
-from clap_lightning.inference.drafts import IntegerDrafter, RowHistory, integers_of, lookup_draft
+from clap_lightning.inference.drafts import RowHistory
 from clap_lightning.representations.grammar import ActionGrammar
+from clap_lightning.representations.segments import Free
 
 # Chunk widths a compiled decoder pads its verification chunks to (longer chunks: to the most a row feeds).
 COMPILE_WIDTHS = (2, 4, 8)
@@ -81,13 +81,15 @@ class DecodeStats:
 class ConstrainedDecoder:
     """Greedy decoding under an ``ActionGrammar`` that confirms several tokens per forward pass.
 
+    Generic over representations: what is forced, what may be drafted and which tokens a position may choose
+    between all come from the grammar (the representation's segments).
+
     Args:
         model: the transformers model (``Qwen3_5ForConditionalGeneration`` or another image-text-to-text model).
         grammar: the representation's grammar (reset per call).
         eos: the end-of-turn id.
         pad: the padding id.
         max_new_tokens: cap on generated tokens per row (as ``generate``'s).
-        action_dim: integers per action step (for integer drafts).
         max_draft: most draft tokens fed per row and forward pass (0: forced tokens only). Each row's draft
             length adapts as assisted generation's does: longer after a fully accepted draft, back to just past the
             accepted count otherwise (on CPU every verified token costs a few percent of a forward pass).
@@ -104,7 +106,6 @@ class ConstrainedDecoder:
         eos: int,
         pad: int,
         max_new_tokens: int,
-        action_dim: int = 7,
         max_draft: int = 12,
         min_draft: int = 2,
         forced: bool = True,
@@ -115,11 +116,12 @@ class ConstrainedDecoder:
         self._forward = compiled_forward(model) if compile else model
         self.max_new_tokens, self.max_draft, self.forced = max_new_tokens, max_draft, forced
         self.min_draft = min(min_draft, max_draft)
-        ids = grammar.ids
-        self.integers = IntegerDrafter(ids, grammar.num_integers, action_dim, grammar.num_bins)
-        # The only ids a numeric position may choose between: digits, space and end of turn (sorted, so that a tie
-        # breaks towards the lower id exactly as argmax over the full masked vocabulary does).
-        self.numeric_ids = sorted({*ids.digits, ids.space, ids.eos})
+        # Every id a position outside free text may choose between (digits, space, literals, end of turn), sorted
+        # so that a tie breaks towards the lower id exactly as argmax over the full masked vocabulary does.
+        self.closed_ids = sorted(grammar.vocabulary())
+        self._column = {t: i for i, t in enumerate(self.closed_ids)}
+        # The most tokens one row feeds per pass: a chosen token, the run the grammar forces after it, drafts.
+        self.feed_limit = max_draft + grammar.longest_literal() + 3
         self.stats = DecodeStats()
 
     # -- the loop ---------------------------------------------------------------------------------------
@@ -149,7 +151,7 @@ class ConstrainedDecoder:
             RowHistory(
                 prompt=input_ids[b][attention[b].bool()].tolist(),
                 reference=list(ref) if ref else None,
-                reference_integers=integers_of(grammar.ids, list(ref)) if ref else None,
+                reference_states=grammar.walk(list(ref)) if ref else None,
             )
             for b, ref in enumerate(references)
         ]
@@ -158,7 +160,7 @@ class ConstrainedDecoder:
         positions = self._prompt_positions(inputs)
         out = model(**inputs, position_ids=positions, cache=cache, use_cache=True, logits_to_keep=1)
         stats.forward_passes += 1
-        keep = self.max_draft + len(grammar.ids.after_think) + 3  # the most tokens one row feeds per pass
+        keep = self.feed_limit
         cache.activate_past_recording(recurrent_states_to_keep=keep)
         next_position = positions[..., -1] + 1  # (B,) or (planes, B)
 
@@ -259,18 +261,14 @@ class ConstrainedDecoder:
         """
         fed = []
         for _ in range(self.max_new_tokens):
-            state = self.grammar.rows[b]
-            current, phase = state.current, state.phase
             self.grammar.advance(b, token)
             row.tokens.append(token)
-            if phase == "numbers" and token in (self.grammar.ids.space, self.eos) and current:
-                row.integers.append(int(current))
             if token == self.eos or len(row.tokens) >= self.max_new_tokens:
                 done[b] = True
                 return []
             fed.append(token)
             allowed = self.grammar.allowed(b)
-            if not (chain and self.forced and allowed is not None and len(allowed) == 1):
+            if not (chain and self.forced and isinstance(allowed, list) and len(allowed) == 1):
                 break
             token = allowed[0]
             self.stats.forced_tokens += 1
@@ -278,36 +276,11 @@ class ConstrainedDecoder:
 
     def _draft(self, b: int, row: RowHistory, pending: int) -> list[int]:
         budget = min(self._draft_length[b], self.max_new_tokens - len(row.tokens) - 1)
-        if budget <= 0:
-            return []
-        state = self.grammar.rows[b]
-        if state.phase == "numbers":
-            proposal = self.integers.draft(row, state.current, budget)
-        else:
-            sequences = [s for s in (row.reference, row.tokens, row.prompt) if s]
-            if row.reference and not row.tokens:
-                proposal = row.reference[:budget]
-            else:
-                proposal = lookup_draft(sequences, row.tokens, budget)
-        return self._valid_prefix(b, proposal)
-
-    def _valid_prefix(self, b: int, tokens: list[int]) -> list[int]:
-        """The longest prefix of a draft the grammar allows (a draft past end of turn is cut there)."""
-        probe = dataclasses.replace(self.grammar, rows=[dataclasses.replace(self.grammar.rows[b])])
-        valid = []
-        for token in tokens:
-            allowed = probe.allowed(0)
-            if (allowed is None and token == self.eos) or (allowed is not None and token not in allowed):
-                break
-            valid.append(token)
-            if token == self.eos:
-                break
-            probe.advance(0, token)
-        return valid
+        return self.grammar.draft(b, row, budget) if budget > 0 else []
 
     def _states_along(self, b: int, draft: list[int]) -> list:
         """The allowed sets at the row's current state and after each draft prefix (len(draft) + 1 of them)."""
-        probe = dataclasses.replace(self.grammar, rows=[dataclasses.replace(self.grammar.rows[b])])
+        probe = self.grammar.probe(b)
         sets = [probe.allowed(0)]
         for token in draft:
             probe.advance(0, token)
@@ -315,30 +288,29 @@ class ConstrainedDecoder:
         return sets
 
     def _choose(self, logits: torch.Tensor, reads: list[list]) -> list[list[int]]:
-        """Grammar-masked argmax at the requested (position, allowed set) pairs of each row.
+        """Grammar-masked argmax at the requested (position, allowed) pairs of each row.
 
-        ``allowed`` None means any token but end of turn (the think span); a single allowed token needs no logits.
-        Only (B, L) indices leave the device: the full-vocabulary argmax and the argmax over the numeric ids.
+        A single allowed token needs no logits; a list is chosen among the grammar's closed vocabulary, whose
+        logits leave the device once per pass; ``Free`` (a text span) is the argmax without its banned ids.
         """
-        free = logits.clone()
-        free[..., self.eos] = float("-inf")
-        free_best = free.argmax(-1).tolist()
-        numeric = logits[..., self.numeric_ids]
-        numeric_ids, numeric_set = self.numeric_ids, set(self.numeric_ids)
+        closed = logits[..., self.closed_ids].float().cpu()
+        free_best: dict[tuple[int, ...], list] = {}
         out: list[list[int]] = []
         for b, row_reads in enumerate(reads):
             chosen = []
             for position, allowed in row_reads:
-                if allowed is None:
-                    chosen.append(free_best[b][position])
+                if isinstance(allowed, Free):
+                    if allowed.banned not in free_best:
+                        free = logits.clone()
+                        free[..., list(allowed.banned)] = float("-inf")
+                        free_best[allowed.banned] = free.argmax(-1).tolist()
+                    chosen.append(free_best[allowed.banned][b][position])
                 elif len(allowed) == 1:
                     chosen.append(allowed[0])
-                elif all(t in numeric_set for t in allowed):
-                    columns = [numeric_ids.index(t) for t in sorted(allowed)]
-                    chosen.append(numeric_ids[columns[int(numeric[b, position, columns].argmax())]])
                 else:
-                    options = sorted(allowed)
-                    chosen.append(options[int(logits[b, position, options].argmax())])
+                    columns = sorted(self._column[t] for t in allowed)
+                    best = int(closed[b, position, columns].argmax())
+                    chosen.append(self.closed_ids[columns[best]])
             out.append(chosen)
         return out
 

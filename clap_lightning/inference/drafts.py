@@ -15,8 +15,10 @@ Two sources:
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
-from clap_lightning.representations.base import TokenIds
+if TYPE_CHECKING:
+    from clap_lightning.representations.base import TokenIds
 
 
 @dataclass
@@ -24,27 +26,9 @@ class RowHistory:
     """What one row has written so far, as the drafters need it."""
 
     tokens: list[int] = field(default_factory=list)
-    integers: list[int] = field(default_factory=list)  # completed integers of the numeric tail
     prompt: list[int] = field(default_factory=list)  # prompt ids (prompt lookup)
     reference: list[int] | None = None  # the previous query's generated ids for this stream
-    reference_integers: list[int] | None = None
-
-
-def integers_of(ids: TokenIds, tokens: list[int]) -> list[int]:
-    """The integers of a generated numeric tail (after ``</think>`` when present)."""
-    if ids.think_end is not None and ids.think_end in tokens:
-        tokens = tokens[len(tokens) - tokens[::-1].index(ids.think_end) :]
-    digit = {t: str(d) for d, t in enumerate(ids.digits)}
-    values, current = [], ""
-    for token in tokens:
-        if token in digit:
-            current += digit[token]
-        elif current:
-            values.append(int(current))
-            current = ""
-    if current:
-        values.append(int(current))
-    return values
+    reference_states: list | None = None  # each grammar segment's final state over ``reference``
 
 
 class IntegerDrafter:
@@ -60,16 +44,19 @@ class IntegerDrafter:
     def __init__(self, ids: TokenIds, num_integers: int, action_dim: int, num_bins: int) -> None:
         self.ids, self.num_integers, self.action_dim, self.num_bins = ids, num_integers, action_dim, num_bins
 
-    def predict(self, row: RowHistory, count: int) -> list[float] | None:
-        """Predicted values of the next ``count`` integers (the current one first), or None without a basis."""
-        done, d = row.integers, self.action_dim
+    def predict(self, done: list[int], reference: list[int] | None, count: int) -> list[float] | None:
+        """Predicted values of the next ``count`` integers (the current one first), or None without a basis.
+
+        ``done`` are the integers written so far, ``reference`` the previous query's integers (or None).
+        """
+        d = self.action_dim
         k = len(done)
         sources = []
         if k >= d:
             sources.append(("constant", None))
             if k >= 2 * d:
                 sources.append(("linear", None))
-        ref = row.reference_integers or []
+        ref = reference or []
         if ref:
             steps = self.num_integers // d
             sources += [("reference", s) for s in range(steps)]
@@ -106,15 +93,16 @@ class IntegerDrafter:
             return values[j - d] if j >= d else None
         return min(max(2 * values[j - d] - values[j - 2 * d], 0), self.num_bins)
 
-    def draft(self, row: RowHistory, current: str, limit: int) -> list[int]:
-        """Tokens completing the current integer (digits so far ``current``) and the ones after it."""
+    def draft(self, done: list[int], reference: list[int] | None, current: str, limit: int) -> list[int]:
+        """Tokens completing the current integer (digits so far ``current``) and the ones after it, up to the
+        last integer's last digit (what follows it is the next segment's)."""
         if limit <= 0:
             return []
-        predicted = self.predict(row, count=limit // 2 + 2)
+        predicted = self.predict(done, reference, count=limit // 2 + 2)
         if not predicted:
             return []
         tokens: list[int] = []
-        k = len(row.integers)
+        k = len(done)
         for offset, value in enumerate(predicted):
             if offset == 0:
                 text = self._complete(current, value)
@@ -124,9 +112,10 @@ class IntegerDrafter:
             else:
                 text = str(int(round(value)))
             tokens += [self.ids.digits[int(c)] for c in text]
-            last = k + offset + 1 == self.num_integers
-            tokens.append(self.ids.eos if last else self.ids.space)
-            if last or len(tokens) >= limit:
+            if k + offset + 1 == self.num_integers:
+                break
+            tokens.append(self.ids.space)
+            if len(tokens) >= limit:
                 break
         return tokens[:limit]
 

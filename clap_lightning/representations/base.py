@@ -8,6 +8,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from clap_lightning.representations.segments import FreeText, Integers, Literal, RenderContext, Segment
 from clap_lightning.template import ActionUnits
 
 IGNORE_INDEX = -100
@@ -50,7 +51,6 @@ class TokenIds:
     question: int
     eos: int
     think_end: int | None
-    after_think: tuple[int, ...]
 
     @classmethod
     def from_tokenizer(cls, tokenizer, eos_token: str) -> TokenIds:
@@ -78,21 +78,23 @@ class TokenIds:
             question=single("?"),
             eos=single(eos_token),
             think_end=think_end,
-            after_think=tuple(tokenizer.encode("\n\n", add_special_tokens=False)),
         )
 
 
 class Representation(ABC):
-    """An output representation: system prompt, assistant text, masking, parsing and generation grammar.
+    """An output representation: the system prompt and the action format, as a list of segments.
 
-    Implementations are small: they say what the assistant writes for a chunk of bins. Tokenization is
-    shared so that masked inputs and labels stay aligned token by token.
+    Implementations are small: a system prompt, the reasoning text for a chunk (if any) and the segments the
+    assistant writes (``segments.py``). The training tokens, the generation grammar, the fast decoder's forced
+    tokens and drafts, and the parsing of generated text all follow from the segments.
     """
 
     horizon: int
     action_dim: int
     num_bins: int
     enable_thinking: bool
+    mask_p_max: float = 0.0
+    unmasked_prob: float = 0.4
 
     @abstractmethod
     def system_prompt(self) -> str:
@@ -100,9 +102,12 @@ class Representation(ABC):
 
     @abstractmethod
     def reasoning(self, chunk: np.ndarray, units: ActionUnits) -> str | None:
-        """The text inside ``<think>...</think>`` for a physical chunk, or None when the format has none."""
+        """The free text for a physical chunk (CLAP's description), or None when the format has none."""
 
     @abstractmethod
+    def segments(self) -> list[Segment]:
+        """What the assistant writes after the generation prompt, in order (the end of turn is added)."""
+
     def completion(
         self,
         tokenizer,
@@ -112,7 +117,22 @@ class Representation(ABC):
         units: ActionUnits,
         rng: np.random.Generator | None,
     ) -> Completion:
-        """Token ids of the assistant turn after the generation prompt, up to and including EOS."""
+        """Token ids of the assistant turn after the generation prompt, up to and including end of turn."""
+        from clap_lightning.representations.grammar import bind_segments
+
+        reasoning = self.reasoning(chunk, units)
+        context = RenderContext(bins, reasoning, self.mask_p_max, self.unmasked_prob, rng)
+        inputs: list[int] = []
+        labels: list[int] = []
+        action_mask: list[bool] = []
+        text = ""
+        for segment in bind_segments(self.segments(), tokenizer, ids):
+            part = segment.render(tokenizer, context)
+            inputs += part.input_ids
+            labels += part.labels
+            action_mask += [part.actions] * len(part.labels)
+            text += part.text
+        return Completion(inputs, labels, action_mask, text)
 
     def numbers_text(self, bins: np.ndarray) -> str:
         return " ".join(str(int(b)) for b in np.asarray(bins).reshape(-1))
@@ -120,6 +140,30 @@ class Representation(ABC):
     @property
     def num_integers(self) -> int:
         return self.horizon * self.action_dim
+
+    def spans(self, text: str) -> list[tuple[Segment, str | None]]:
+        """Generated text cut into its segments' spans, leniently (a missing literal is skipped)."""
+        segments = self.segments()
+        if "</think>" in text and not any(isinstance(s, Literal) and "</think>" in s.text for s in segments):
+            # a thinking block the format does not write (an engine's chat template added it): skipped
+            text = text.rpartition("</think>")[2]
+        out = []
+        pos = 0
+        for i, segment in enumerate(segments):
+            following = next((s for s in segments[i + 1 :] if isinstance(s, Literal)), None)
+            span, pos = segment.take(text, pos, following.anchor if following is not None else None)
+            out.append((segment, span))
+        return out
+
+    def split(self, text: str) -> tuple[str | None, str]:
+        """(reasoning, numeric span) of a generated text."""
+        reasoning, numbers = None, ""
+        for segment, span in self.spans(text):
+            if isinstance(segment, FreeText):
+                reasoning = span
+            elif isinstance(segment, Integers):
+                numbers = span or ""
+        return reasoning, numbers
 
     def parse(self, text: str) -> ParsedChunk:
         """Generated text → (horizon, action_dim) bins with VLA-0's layered fallbacks.
@@ -159,41 +203,9 @@ class Representation(ABC):
                 np.full(shape, self.num_bins // 2, dtype=np.int64), "failed", problems, reasoning
             )
 
-    def split(self, text: str) -> tuple[str | None, str]:
-        """(reasoning, numeric tail) of a generated text; the tail follows the last ``</think>``."""
-        if "</think>" in text:
-            head, _, tail = text.rpartition("</think>")
-            return head.replace("<think>", "").strip(), tail
-        return None, text
-
     def messages(self, instruction: str) -> list[dict]:
         """The chat messages of a prompt: system text, then one image and the instruction."""
         return [
             {"role": "system", "content": [{"type": "text", "text": self.system_prompt()}]},
             {"role": "user", "content": [{"type": "image"}, {"type": "text", "text": instruction}]},
         ]
-
-    def numeric_tokens(
-        self,
-        ids: TokenIds,
-        bins: np.ndarray,
-        mask_p_max: float,
-        unmasked_prob: float,
-        rng: np.random.Generator | None,
-    ) -> tuple[list[int], list[int]]:
-        """(input ids, label ids) of the integers; with masking some integers' digits read ``?`` in the input."""
-        integers = [int(b) for b in np.asarray(bins).reshape(-1)]
-        masked: set[int] = set()
-        if mask_p_max > 0 and rng is not None and rng.random() >= unmasked_prob:
-            count = int(round(rng.uniform(0.0, mask_p_max) * len(integers)))
-            masked = set(rng.choice(len(integers), size=count, replace=False).tolist()) if count else set()
-        inputs: list[int] = []
-        labels: list[int] = []
-        for index, value in enumerate(integers):
-            if index:
-                inputs.append(ids.space)
-                labels.append(ids.space)
-            digits = [ids.digits[int(c)] for c in str(value)]
-            labels.extend(digits)
-            inputs.extend([ids.question] * len(digits) if index in masked else digits)
-        return inputs, labels

@@ -6,6 +6,7 @@ import numpy as np
 
 from clap_lightning.plugins import records_init_args
 from clap_lightning.representations.base import Completion, Representation, TokenIds
+from clap_lightning.representations.segments import FreeText, Integers, Literal, Segment
 from clap_lightning.representations.vla0 import _check
 from clap_lightning.template import ActionUnits, check_template_options, describe_chunk
 
@@ -45,12 +46,9 @@ class ClapRepresentation(Representation):
         template_order: str = "xyz",
         template_units: str = "physical",
     ) -> None:
-        _check(horizon, action_dim, num_bins, mask_p_max, unmasked_prob)
-        check_template_options(template_order, template_units)
-        if action_dim != 7:
-            raise ValueError(
-                f"the CLAP template describes 7-D actions (xyz, rpy, gripper), got action_dim={action_dim}"
-            )
+        check_clap_options(
+            horizon, action_dim, num_bins, mask_p_max, unmasked_prob, template_order, template_units
+        )
         if max_think_tokens < 1:
             raise ValueError(f"max_think_tokens must be positive, got {max_think_tokens}")
         self.horizon, self.action_dim, self.num_bins = horizon, action_dim, num_bins
@@ -73,13 +71,33 @@ class ClapRepresentation(Representation):
     def reasoning(self, chunk: np.ndarray, units: ActionUnits) -> str:
         return describe_chunk(chunk, units, self.template_order, self.template_units)
 
+    def segments(self) -> list[Segment]:
+        # The generation prompt already ends in "<think>\n"; the chat template closes the span this way.
+        return [
+            FreeText(self.max_think_tokens, format="{}\n", strip=("<think>",)),
+            Literal("</think>\n\n"),
+            Integers(self.num_integers, self.num_bins, self.action_dim),
+        ]
+
     def completion(self, tokenizer, ids: TokenIds, bins, chunk, units, rng) -> Completion:
         if ids.think_end is None:
             raise ValueError("the CLAP representation needs a tokenizer with a '</think>' token")
-        # The generation prompt already ends in "<think>\n"; the chat template closes the span this way.
-        head = f"{self.reasoning(chunk, units)}\n</think>\n\n"
-        head_ids = tokenizer.encode(head, add_special_tokens=False)
-        inputs, labels = self.numeric_tokens(ids, bins, self.mask_p_max, self.unmasked_prob, rng)
-        action_mask = [False] * len(head_ids) + [True] * len(labels) + [False]
-        text = head + self.numbers_text(bins) + tokenizer.decode([ids.eos])
-        return Completion(head_ids + inputs + [ids.eos], head_ids + labels + [ids.eos], action_mask, text)
+        return super().completion(tokenizer, ids, bins, chunk, units, rng)
+
+
+def check_clap_options(
+    horizon: int,
+    action_dim: int,
+    num_bins: int,
+    mask_p_max: float,
+    unmasked_prob: float,
+    template_order: str,
+    template_units: str,
+) -> None:
+    """The options every representation writing the CLAP template shares, checked."""
+    _check(horizon, action_dim, num_bins, mask_p_max, unmasked_prob)
+    check_template_options(template_order, template_units)
+    if action_dim != 7:
+        raise ValueError(
+            f"the CLAP template describes 7-D actions (xyz, rpy, gripper), got action_dim={action_dim}"
+        )

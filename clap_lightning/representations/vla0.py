@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 
 from clap_lightning.plugins import records_init_args
-from clap_lightning.representations.base import Completion, Representation, TokenIds
+from clap_lightning.representations.base import Representation
+from clap_lightning.representations.segments import Integers, Segment
 from clap_lightning.template import ActionUnits
 
 
@@ -46,11 +47,8 @@ class Vla0Representation(Representation):
     def reasoning(self, chunk: np.ndarray, units: ActionUnits) -> None:
         return None
 
-    def completion(self, tokenizer, ids: TokenIds, bins, chunk, units, rng) -> Completion:
-        inputs, labels = self.numeric_tokens(ids, bins, self.mask_p_max, self.unmasked_prob, rng)
-        action_mask = [True] * len(labels) + [False]
-        text = self.numbers_text(bins) + tokenizer.decode([ids.eos])
-        return Completion(inputs + [ids.eos], labels + [ids.eos], action_mask, text)
+    def segments(self) -> list[Segment]:
+        return [Integers(self.num_integers, self.num_bins, self.action_dim)]
 
 
 def _check(horizon: int, action_dim: int, num_bins: int, mask_p_max: float, unmasked_prob: float) -> None:

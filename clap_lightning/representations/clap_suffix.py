@@ -1,0 +1,72 @@
+"""CLAP's causal-order control: the same integers first, the same language description after them."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from clap_lightning.plugins import records_init_args
+from clap_lightning.representations.base import Representation
+from clap_lightning.representations.clap import check_clap_options
+from clap_lightning.representations.segments import FreeText, Integers, Literal, Segment
+from clap_lightning.template import ActionUnits, describe_chunk
+
+
+@records_init_args
+class ClapSuffixRepresentation(Representation):
+    """The integers, a newline, then the CLAP template's description of the chunk, then end of turn.
+
+    The ablation the paper's claim implies: the same targets as ``ClapRepresentation`` in the other order, so
+    the description cannot condition the actions (it is written after them) and only shapes what the model
+    learns. Thinking is disabled in the chat template, as for VLA-0.
+
+    Args:
+        horizon: action steps per chunk (h).
+        action_dim: dimensions per action step (7: the template describes xyz, rpy, gripper).
+        num_bins: largest bin index K (integers 0..K).
+        mask_p_max: action masking: the largest fraction of input integers replaced by ``?`` (0 disables).
+        unmasked_prob: action masking: probability that a sample is left unmasked.
+        max_description_tokens: generation: end of turn is forced after this many description tokens.
+        template_order: phrase order of the description (see ``ClapRepresentation``).
+        template_units: ``physical`` or ``raw`` (see ``ClapRepresentation``).
+    """
+
+    enable_thinking = False
+
+    def __init__(
+        self,
+        horizon: int = 8,
+        action_dim: int = 7,
+        num_bins: int = 1000,
+        mask_p_max: float = 0.0,
+        unmasked_prob: float = 0.4,
+        max_description_tokens: int = 96,
+        template_order: str = "xyz",
+        template_units: str = "physical",
+    ) -> None:
+        check_clap_options(
+            horizon, action_dim, num_bins, mask_p_max, unmasked_prob, template_order, template_units
+        )
+        if max_description_tokens < 1:
+            raise ValueError(f"max_description_tokens must be positive, got {max_description_tokens}")
+        self.horizon, self.action_dim, self.num_bins = horizon, action_dim, num_bins
+        self.mask_p_max, self.unmasked_prob = mask_p_max, unmasked_prob
+        self.max_description_tokens = max_description_tokens
+        self.template_order, self.template_units = template_order, template_units
+
+    def system_prompt(self) -> str:
+        return (
+            f"Analyze the input image and predict robot actions for the next {self.horizon} timesteps. "
+            f"Each action has {self.action_dim} dimensions. First output exactly {self.num_integers} integers "
+            f"(0-{self.num_bins} each), space-separated, for the discretized actions in timestep order. Then, on "
+            "a new line, describe the motion in natural language. Nothing else."
+        )
+
+    def reasoning(self, chunk: np.ndarray, units: ActionUnits) -> str:
+        return describe_chunk(chunk, units, self.template_order, self.template_units)
+
+    def segments(self) -> list[Segment]:
+        return [
+            Integers(self.num_integers, self.num_bins, self.action_dim),
+            Literal("\n"),
+            FreeText(self.max_description_tokens),
+        ]
