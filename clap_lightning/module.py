@@ -2,9 +2,7 @@
 
 from __future__ import annotations
 
-import json
 import warnings
-from dataclasses import asdict
 from typing import Any
 
 import lightning as L
@@ -15,15 +13,18 @@ from lightning.pytorch.cli import LRSchedulerCallable, OptimizerCallable
 from torchmetrics import MeanMetric
 
 from backbones.base import Backbone
-from clap_lightning.actions import ActionStats, Discretizer
+from clap_lightning.actions import Discretizer
 from clap_lightning.collate import Collator
-from clap_lightning.data.datamodule import DataMetadata
-from clap_lightning.observation import ImagePreprocessing
-from clap_lightning.plugins import spec
 from clap_lightning.representations.base import IGNORE_INDEX, Representation
-from clap_lightning.template import ActionUnits
+from clap_lightning.spec import (
+    CHECKPOINT_KEY,
+    NONFINITE_STEPS_KEY,
+    DataMetadata,
+    PolicySpec,
+    spec_of_checkpoint,
+    store_in_checkpoint,
+)
 
-CHECKPOINT_KEY = "clap_lightning"
 _MODEL_INPUTS = (
     "input_ids",
     "attention_mask",
@@ -62,33 +63,6 @@ def supervised_cross_entropy(
         loss, right = checkpoint(_chunk_cross_entropy, head, states[part], targets[part], use_reentrant=False)
         total, correct = total + loss, correct + [right]
     return total, torch.cat(correct)
-
-
-def metadata_to_dict(metadata: DataMetadata) -> dict:
-    image = {k: v for k, v in asdict(metadata.image).items() if not k.startswith("_")}
-    return {
-        "stats": metadata.stats.to_dict(),
-        "units": asdict(metadata.units),
-        "image": image,
-        "horizon": metadata.horizon,
-        "instruction": metadata.instruction,
-        "state_stats": None if metadata.state_stats is None else metadata.state_stats.to_dict(),
-    }
-
-
-def metadata_from_dict(data: dict) -> DataMetadata:
-    image = dict(data["image"])
-    # Checkpoints from before orientation moved into the sources: whatever the flag said, the model was
-    # trained on upright frames (the flag turned LIBERO's upside-down ones upright), which is what sources give now.
-    image.pop("rotate_180", None)
-    return DataMetadata(
-        ActionStats.from_dict(data["stats"]),
-        ActionUnits(**data["units"]),
-        ImagePreprocessing(**image),
-        int(data["horizon"]),
-        data.get("instruction"),
-        ActionStats.from_dict(data["state_stats"]) if data.get("state_stats") else None,
-    )
 
 
 class VLAModule(L.LightningModule):
@@ -288,23 +262,11 @@ class VLAModule(L.LightningModule):
 
     # -- checkpoints ---------------------------------------------------------------------------------
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
-        checkpoint[CHECKPOINT_KEY] = json.dumps(
-            {
-                "backbone": spec(self.backbone),
-                "representation": spec(self.representation),
-                "metadata": metadata_to_dict(self._require_metadata()),
-            },
-            default=_jsonable,
-        )
-        checkpoint[f"{CHECKPOINT_KEY}_nonfinite_steps"] = self.nonfinite_steps
+        spec = PolicySpec.of(self.backbone, self.representation, self._require_metadata())
+        store_in_checkpoint(checkpoint, spec)
+        checkpoint[NONFINITE_STEPS_KEY] = self.nonfinite_steps
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         if CHECKPOINT_KEY in checkpoint:
-            self.metadata = metadata_from_dict(json.loads(checkpoint[CHECKPOINT_KEY])["metadata"])
-        self.nonfinite_steps = int(checkpoint.get(f"{CHECKPOINT_KEY}_nonfinite_steps", 0))
-
-
-def _jsonable(value: Any) -> Any:
-    if hasattr(value, "__dataclass_fields__"):
-        return {k: v for k, v in asdict(value).items() if not k.startswith("_")}
-    raise TypeError(f"cannot store {type(value).__name__} in a checkpoint spec")
+            self.metadata = spec_of_checkpoint(checkpoint, "the checkpoint being loaded").metadata
+        self.nonfinite_steps = int(checkpoint.get(NONFINITE_STEPS_KEY, 0))

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import time
 from collections.abc import Hashable, Sequence
 from pathlib import Path
@@ -14,10 +13,10 @@ from transformers import LogitsProcessorList
 from backbones.base import Backbone
 from clap_lightning.actions import Discretizer
 from clap_lightning.collate import PromptBuilder, pad_rows
-from clap_lightning.data.datamodule import DataMetadata
 from clap_lightning.observation import Observation
 from clap_lightning.representations.base import ParsedChunk, Representation, TokenIds
 from clap_lightning.representations.grammar import ActionGrammar, bind_segments
+from clap_lightning.spec import DataMetadata, PolicySpec, read_checkpoint, read_export_config
 
 
 class Policy:
@@ -63,6 +62,10 @@ class Policy:
         self._segments = bind_segments(representation.segments(), tokenizer, self.ids)
         self.pad_id = tokenizer.pad_token_id if tokenizer.pad_token_id is not None else self.ids.eos
 
+    def spec(self) -> PolicySpec:
+        """What this policy is, minus its weights (what checkpoints and exports store)."""
+        return PolicySpec.of(self.backbone, self.representation, self.metadata)
+
     @property
     def horizon(self) -> int:
         return self.representation.horizon
@@ -71,30 +74,18 @@ class Policy:
     def from_checkpoint(cls, path: str, device: str | None = None, **options) -> Policy:
         """Load from a Lightning checkpoint written by ``fit`` (the backbone is rebuilt from its spec), or from a
         folder written by ``export`` (see ``from_pretrained``). ``options`` are the constructor's decoding options."""
-        from clap_lightning.module import CHECKPOINT_KEY, metadata_from_dict
-        from clap_lightning.plugins import instantiate
-
-        file = Path(path)
-        if file.is_dir():
+        if Path(path).is_dir():
             return cls.from_pretrained(path, device=device, **options)
-        if not file.is_file():
-            raise FileNotFoundError(f"checkpoint {path!r} does not exist")
-        checkpoint = torch.load(file, map_location="cpu", weights_only=False)
-        if CHECKPOINT_KEY not in checkpoint:
-            raise ValueError(f"{path}: not a clap_lightning checkpoint (no {CHECKPOINT_KEY!r} entry)")
-        saved = json.loads(checkpoint[CHECKPOINT_KEY])
-        backbone = instantiate(saved["backbone"], pretrained=False)
-        representation = instantiate(saved["representation"])
-        state = {
-            k[len("backbone.") :]: v for k, v in checkpoint["state_dict"].items() if k.startswith("backbone.")
-        }
+        spec, state = read_checkpoint(path)
+        backbone = spec.build_backbone()
+        representation = spec.build_representation()
         missing, unexpected = backbone.load_state_dict(state, strict=False)
         missing = [k for k in missing if "rotary" not in k and "inv_freq" not in k]
         if missing or unexpected:
             raise ValueError(
                 f"{path}: checkpoint weights do not fit the backbone (missing {missing[:5]}, unexpected {unexpected[:5]})"
             )
-        policy = cls(backbone, representation, metadata_from_dict(saved["metadata"]), **options)
+        policy = cls(backbone, representation, spec.metadata, **options)
         backbone.eval()
         if device is not None:
             backbone.to(device)
@@ -103,13 +94,12 @@ class Policy:
     @classmethod
     def from_pretrained(cls, folder: str, device: str | None = None, **options) -> Policy:
         """Load a folder written by ``python -m clap_lightning export`` (a plain HF model + ``action_config.json``)."""
-        from clap_lightning.inference.export import load_action_config
-
-        config = load_action_config(folder)
         from backbones.hf import HFBackbone
 
+        spec, config = read_export_config(folder)
+        representation = spec.build_representation()
         backbone = HFBackbone(str(folder), dtype=config.get("dtype", "float32"))
-        policy = cls(backbone, config["representation_instance"], config["metadata_instance"], **options)
+        policy = cls(backbone, representation, spec.metadata, **options)
         backbone.eval()
         if device is not None:
             backbone.to(device)

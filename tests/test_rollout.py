@@ -399,9 +399,8 @@ def test_callback_prompts_with_the_training_datas_convention():
 
 def test_checkpoint_metadata_records_instruction_tiling_and_state_and_reads_old_orientation_flags():
     from clap_lightning.actions import ActionStats
-    from clap_lightning.data.datamodule import DataMetadata
-    from clap_lightning.module import metadata_from_dict, metadata_to_dict
     from clap_lightning.observation import ImagePreprocessing
+    from clap_lightning.spec import DataMetadata
     from clap_lightning.template import ActionUnits
 
     metadata = DataMetadata(
@@ -412,17 +411,17 @@ def test_checkpoint_metadata_records_instruction_tiling_and_state_and_reads_old_
         "task_language",
         ActionStats((0.0,) * 8, (2.0,) * 8),
     )
-    saved = metadata_to_dict(metadata)
+    saved = metadata.to_dict()
     assert saved["instruction"] == "task_language" and saved["image"]["tiling"] == "side_by_side"
     assert saved["state_stats"] == {"min": [0.0] * 8, "max": [2.0] * 8}
-    assert metadata_from_dict(json.loads(json.dumps(saved))) == metadata
+    assert DataMetadata.from_dict(json.loads(json.dumps(saved))) == metadata
     # a checkpoint from before orientation moved into the sources: either flag meant upright model inputs
     for old_flag in (True, False):
         old = {**saved, "image": {**saved["image"], "rotate_180": old_flag}}
         old.pop("instruction")
         old.pop("state_stats")
         old["image"].pop("tiling")
-        loaded = metadata_from_dict(old)
+        loaded = DataMetadata.from_dict(old)
         assert loaded.image == ImagePreprocessing() and loaded.instruction is None
         assert loaded.state_stats is None
 

@@ -5,7 +5,6 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
-from dataclasses import dataclass
 from pathlib import Path
 
 import lightning as L
@@ -16,24 +15,9 @@ from clap_lightning.actions import ActionStats
 from clap_lightning.data.dataset import ChunkDataset
 from clap_lightning.data.source import EpisodeSource
 from clap_lightning.observation import ImagePreprocessing
-from clap_lightning.template import ActionUnits
+from clap_lightning.spec import DataMetadata
 
 log = logging.getLogger(__name__)
-
-
-@dataclass(frozen=True)
-class DataMetadata:
-    """What a policy needs from its training data to act: statistics, units, image preprocessing, horizon,
-    the instruction convention of its texts (``task_language`` / ``bddl``; None when not declared) and, when
-    the prompt carries the robot state, its statistics."""
-
-    stats: ActionStats
-    units: ActionUnits
-    image: ImagePreprocessing
-    horizon: int
-    instruction: str | None = None
-    state_stats: ActionStats | None = None
-    """Per-dimension min/max of the robot state when the prompt carries it (``data.state: true``), else None."""
 
 
 class ActionChunkDataModule(L.LightningDataModule):

@@ -11,8 +11,9 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-ACTION_CONFIG = "action_config.json"
-FORMAT_VERSION = 1
+from clap_lightning.spec import ACTION_CONFIG, read_export_config, write_export_config
+
+__all__ = ["ACTION_CONFIG", "export", "load_action_config"]
 
 
 def export(
@@ -38,8 +39,6 @@ def export(
     """
     import torch
 
-    from clap_lightning.module import metadata_to_dict
-    from clap_lightning.plugins import spec
     from clap_lightning.policy import Policy
 
     out = Path(output)
@@ -74,18 +73,16 @@ def export(
     model.save_pretrained(out)
     policy.backbone.processor.save_pretrained(out)
     weight_dtype = str(next(model.parameters()).dtype).removeprefix("torch.")
-    config = {
-        "format_version": FORMAT_VERSION,
-        "representation": spec(policy.representation),
-        "backbone": spec(policy.backbone),  # what it was trained as (informative; loading uses this folder)
-        "metadata": metadata_to_dict(policy.metadata),
-        "horizon": policy.horizon,
-        "action_dim": policy.representation.action_dim,
-        "end_of_turn_token": policy.backbone.end_of_turn_token,
-        "dtype": weight_dtype,
-        "source_checkpoint": str(checkpoint),
-    }
-    (out / ACTION_CONFIG).write_text(json.dumps(config, indent=2, default=_jsonable))
+    # the spec's backbone is what it was trained as (informative: loading uses this folder's HF model)
+    write_export_config(
+        out,
+        policy.spec(),
+        horizon=policy.horizon,
+        action_dim=policy.representation.action_dim,
+        end_of_turn_token=policy.backbone.end_of_turn_token,
+        dtype=weight_dtype,
+        source_checkpoint=str(checkpoint),
+    )
     from clap_lightning.inference.model_card import model_card
 
     # memory-mapped: the card needs the training counters, not a second read of the weights
@@ -104,30 +101,5 @@ def export(
 
 
 def load_action_config(folder: str | Path) -> dict:
-    """Read an export's ``action_config.json``; adds the built ``representation_instance`` and ``metadata_instance``."""
-    from clap_lightning.module import metadata_from_dict
-    from clap_lightning.plugins import instantiate
-
-    path = Path(folder) / ACTION_CONFIG
-    if not path.is_file():
-        raise FileNotFoundError(
-            f"{folder}: no {ACTION_CONFIG} (not a folder written by `python -m clap_lightning export`)"
-        )
-    try:
-        config = json.loads(path.read_text())
-        version = config.get("format_version")
-        if version != FORMAT_VERSION:
-            raise ValueError(f"format_version {version!r}, this code reads {FORMAT_VERSION}")
-        config["representation_instance"] = instantiate(config["representation"])
-        config["metadata_instance"] = metadata_from_dict(config["metadata"])
-    except (KeyError, TypeError, ValueError) as error:
-        raise ValueError(f"{path}: invalid action config ({error})") from error
-    return config
-
-
-def _jsonable(value):
-    from dataclasses import asdict
-
-    if hasattr(value, "__dataclass_fields__"):
-        return asdict(value)
-    raise TypeError(f"cannot store {type(value).__name__} in {ACTION_CONFIG}")
+    """Read an export's ``action_config.json`` (the policy spec and the export's own fields)."""
+    return read_export_config(folder)[1]

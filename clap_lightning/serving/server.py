@@ -151,13 +151,8 @@ def parse_request(body: dict, state_dim: int | None = None):
 
 
 def policy_info(policy, fingerprint: str) -> dict:
-    from clap_lightning.module import metadata_to_dict
-    from clap_lightning.plugins import spec
-
     return {
-        "backbone": spec(policy.backbone),
-        "representation": spec(policy.representation),
-        "metadata": metadata_to_dict(policy.metadata),
+        **policy.spec().to_dict(),
         "horizon": policy.horizon,
         "action_dim": policy.representation.action_dim,
         "fast_decoding": policy.fast_decoding,

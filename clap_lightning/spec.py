@@ -1,0 +1,168 @@
+"""What a checkpoint is: the backbone and representation specs and the data's metadata, in one place.
+
+``fit`` stores a ``PolicySpec`` in every Lightning checkpoint (under ``CHECKPOINT_KEY``), ``export`` writes it
+into the folder's ``action_config.json``, the server reports it, and ``Policy`` is built from it. Nothing else
+reads or writes these documents.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+from clap_lightning.actions import ActionStats
+from clap_lightning.observation import ImagePreprocessing
+from clap_lightning.template import ActionUnits
+
+CHECKPOINT_KEY = "clap_lightning"
+"""The Lightning checkpoint entry holding the spec (a JSON string)."""
+NONFINITE_STEPS_KEY = f"{CHECKPOINT_KEY}_nonfinite_steps"
+ACTION_CONFIG = "action_config.json"
+"""The file of an exported folder holding the spec and what loading needs beyond the HF model."""
+EXPORT_FORMAT_VERSION = 1
+
+
+@dataclass(frozen=True)
+class DataMetadata:
+    """What a policy needs from its training data to act: statistics, units, image preprocessing, horizon,
+    the instruction convention of its texts (``task_language`` / ``bddl``; None when not declared) and, when
+    the prompt carries the robot state, its statistics."""
+
+    stats: ActionStats
+    units: ActionUnits
+    image: ImagePreprocessing
+    horizon: int
+    instruction: str | None = None
+    state_stats: ActionStats | None = None
+    """Per-dimension min/max of the robot state when the prompt carries it (``data.state: true``), else None."""
+
+    def to_dict(self) -> dict:
+        image = {k: v for k, v in asdict(self.image).items() if not k.startswith("_")}
+        return {
+            "stats": self.stats.to_dict(),
+            "units": asdict(self.units),
+            "image": image,
+            "horizon": self.horizon,
+            "instruction": self.instruction,
+            "state_stats": None if self.state_stats is None else self.state_stats.to_dict(),
+        }
+
+    @classmethod
+    def from_dict(cls, data: dict) -> DataMetadata:
+        image = dict(data["image"])
+        # Checkpoints from before orientation moved into the sources: whatever the flag said, the model was
+        # trained on upright frames (the flag turned LIBERO's upside-down ones upright), which sources give now.
+        image.pop("rotate_180", None)
+        return cls(
+            ActionStats.from_dict(data["stats"]),
+            ActionUnits(**data["units"]),
+            ImagePreprocessing(**image),
+            int(data["horizon"]),
+            data.get("instruction"),
+            ActionStats.from_dict(data["state_stats"]) if data.get("state_stats") else None,
+        )
+
+
+@dataclass(frozen=True)
+class PolicySpec:
+    """A policy minus its weights: the plugin specs (``class_path`` + ``init_args``) and the data metadata."""
+
+    backbone: dict
+    representation: dict
+    metadata: DataMetadata
+
+    @classmethod
+    def of(cls, backbone, representation, metadata: DataMetadata) -> PolicySpec:
+        """The spec of live plugins."""
+        from clap_lightning.plugins import spec
+
+        return cls(spec(backbone), spec(representation), metadata)
+
+    def to_dict(self) -> dict:
+        return {
+            "backbone": self.backbone,
+            "representation": self.representation,
+            "metadata": self.metadata.to_dict(),
+        }
+
+    def to_json(self, **options) -> str:
+        return json.dumps(self.to_dict(), default=jsonable, **options)
+
+    @classmethod
+    def from_dict(cls, data: dict, where: str) -> PolicySpec:
+        """Read a spec; a malformed one is refused naming ``where`` (the file) and what is wrong."""
+        try:
+            return cls(
+                dict(data["backbone"]), dict(data["representation"]), DataMetadata.from_dict(data["metadata"])
+            )
+        except (KeyError, TypeError, ValueError) as error:
+            raise ValueError(f"{where}: invalid policy spec ({error!r})") from error
+
+    def build_representation(self):
+        from clap_lightning.plugins import instantiate
+
+        return instantiate(self.representation)
+
+    def build_backbone(self, pretrained: bool = False):
+        """The backbone as trained (random weights unless ``pretrained``: the checkpoint's replace them)."""
+        from clap_lightning.plugins import instantiate
+
+        return instantiate(self.backbone, pretrained=pretrained)
+
+
+def store_in_checkpoint(checkpoint: dict[str, Any], spec: PolicySpec) -> None:
+    """Write the spec into a Lightning checkpoint dict (``on_save_checkpoint``)."""
+    checkpoint[CHECKPOINT_KEY] = spec.to_json()
+
+
+def spec_of_checkpoint(checkpoint: dict[str, Any], where: str) -> PolicySpec:
+    """The spec stored in a loaded Lightning checkpoint dict."""
+    if CHECKPOINT_KEY not in checkpoint:
+        raise ValueError(f"{where}: not a clap_lightning checkpoint (no {CHECKPOINT_KEY!r} entry)")
+    return PolicySpec.from_dict(json.loads(checkpoint[CHECKPOINT_KEY]), where)
+
+
+def read_checkpoint(path: str | Path) -> tuple[PolicySpec, dict]:
+    """(spec, the backbone's state dict) of a Lightning checkpoint written by ``fit``."""
+    import torch
+
+    file = Path(path)
+    if not file.is_file():
+        raise FileNotFoundError(f"checkpoint {str(path)!r} does not exist")
+    checkpoint = torch.load(file, map_location="cpu", weights_only=False)
+    spec = spec_of_checkpoint(checkpoint, str(path))
+    prefix = "backbone."
+    state = {k[len(prefix) :]: v for k, v in checkpoint["state_dict"].items() if k.startswith(prefix)}
+    return spec, state
+
+
+def write_export_config(folder: Path, spec: PolicySpec, **extra) -> None:
+    """Write an export's ``action_config.json``: the spec, the format version and ``extra`` fields."""
+    config = {"format_version": EXPORT_FORMAT_VERSION, **spec.to_dict(), **extra}
+    (folder / ACTION_CONFIG).write_text(json.dumps(config, indent=2, default=jsonable))
+
+
+def read_export_config(folder: str | Path) -> tuple[PolicySpec, dict]:
+    """(spec, the whole config) of a folder written by ``export``."""
+    path = Path(folder) / ACTION_CONFIG
+    if not path.is_file():
+        raise FileNotFoundError(
+            f"{folder}: no {ACTION_CONFIG} (not a folder written by `python -m clap_lightning export`)"
+        )
+    try:
+        config = json.loads(path.read_text())
+        version = config.get("format_version")
+        if version != EXPORT_FORMAT_VERSION:
+            raise ValueError(f"format_version {version!r}, this code reads {EXPORT_FORMAT_VERSION}")
+    except (TypeError, ValueError) as error:
+        raise ValueError(f"{path}: invalid action config ({error})") from error
+    return PolicySpec.from_dict(config, str(path)), config
+
+
+def jsonable(value: Any) -> Any:
+    """``json.dumps`` default for the dataclasses a plugin's arguments may hold (e.g. a LoRA config)."""
+    if hasattr(value, "__dataclass_fields__"):
+        return {k: v for k, v in asdict(value).items() if not k.startswith("_")}
+    raise TypeError(f"cannot store {type(value).__name__} in a policy spec")
