@@ -47,6 +47,7 @@ def bench_learning(
     """
     from clap_lightning.lightning_cli import build_cli
     from clap_lightning.sim.evaluate import evaluate, wilson_interval
+    from clap_lightning.sim.protocol import RolloutProtocol
     from clap_lightning.sim.record import record_demos
 
     if not demos or not steps or held_out < 1:
@@ -89,7 +90,7 @@ def bench_learning(
                 task_ids=[task_id],
                 episodes_per_task=held_out,
                 num_workers=num_workers,
-                camera_size=camera_size,
+                protocol=RolloutProtocol(camera_size=camera_size),
                 progress=False,
             )
             successes = sum(e["success"] for e in results["episodes"])

@@ -6,7 +6,6 @@ rank runs its own shard of the episodes (rank r takes episodes r, r + W, ...) an
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 
 import lightning.pytorch as pl
@@ -34,18 +33,11 @@ class LiberoRolloutCallback(Callback):
         num_workers: simulator worker processes per rank (≈ 2 GB RAM each); 0 runs in the trainer process.
         record_video: record and log videos of up to ``max_videos`` episodes (renders every step: slow).
         max_videos: videos logged per rollout (rank 0's first episodes of distinct tasks).
-        seed: env seed (protocol).
-        num_wait_steps: no-op steps before the policy acts (protocol).
-        max_steps: policy step limit for all suites; None uses the published per-suite limits.
-        action_horizon: chunk steps executed open-loop per policy query.
-        replan_steps: override of ``action_horizon``.
-        ensemble: temporal ensembling's weight of the older chunks (queries every step; see ``evaluate``).
-        camera_size: camera resolution (square).
-        hard_reset: rebuild the MuJoCo model on every reset (the protocol's default, ≈ 5.5 s each); false (the
-            default here, a training-time signal) reuses it: same placements and first frames, physics equal
-            up to the contact solver's last bits.
-        instruction: the instruction convention (``task_language`` or ``bddl``); None takes the one the
-            training data declares (the module's metadata), ``task_language`` when it declares none.
+        protocol: how episodes are run (``RolloutProtocol``, the one ``evaluate`` takes: seed, step limits,
+            camera size, hard reset, ...); None is the standard protocol. For a cheaper training-time signal set
+            ``hard_reset: false`` (≈ 0.3 s instead of ≈ 5.5 s per reset: same placements and first frames,
+            physics equal up to the contact solver's last bits) and a smaller ``camera_size`` the data was
+            recorded at. Its instruction convention, when not given, is the one the training data declares.
         worker_timeout_s: a worker silent this long while working is killed and its episode retried once.
         env_factory: advanced / tests: ``(suite, task_id, protocol) -> env`` instead of the LIBERO env.
     """
@@ -59,15 +51,7 @@ class LiberoRolloutCallback(Callback):
         num_workers: int = 1,
         record_video: bool = False,
         max_videos: int = 4,
-        seed: int = 7,
-        num_wait_steps: int = 10,
-        max_steps: int | None = None,
-        action_horizon: int = 8,
-        replan_steps: int | None = None,
-        ensemble: float | None = None,
-        camera_size: int = 256,
-        hard_reset: bool = False,
-        instruction: str | None = None,
+        protocol: RolloutProtocol | None = None,
         worker_timeout_s: float = 600.0,
         env_factory: EnvFactory | None = None,
     ):
@@ -79,18 +63,8 @@ class LiberoRolloutCallback(Callback):
         self.suites, self.task_ids, self.episodes_per_task = list(suites), task_ids, episodes_per_task
         self.every_n_epochs, self.num_workers = every_n_epochs, num_workers
         self.record_video, self.max_videos = record_video, max_videos
-        self.protocol = RolloutProtocol(
-            seed=seed,
-            num_wait_steps=num_wait_steps,
-            max_steps=max_steps,
-            action_horizon=action_horizon,
-            replan_steps=replan_steps,
-            ensemble=ensemble,
-            camera_size=camera_size,
-            hard_reset=hard_reset,
-            instruction=instruction or "task_language",
-        )
-        self.instruction = instruction
+        self.configured = protocol if protocol is not None else RolloutProtocol()
+        self.protocol = self.configured.for_policy(None)  # settled per rollout from the module's metadata
         self.worker_timeout_s = worker_timeout_s
         self.env_factory = env_factory or libero_env
         self.last_results: list[EpisodeResult] = []
@@ -132,8 +106,7 @@ class LiberoRolloutCallback(Callback):
         from clap_lightning.sim.evaluate import check_instruction_convention
 
         trained = getattr(getattr(policy, "metadata", None), "instruction", None)
-        if self.instruction is None and trained is not None:
-            self.protocol = dataclasses.replace(self.protocol, instruction=trained)
+        self.protocol = self.configured.for_policy(trained)
         check_instruction_convention(policy, self.protocol)
 
     def _video_keys(self, keys: list[tuple[str, int, int]]) -> set:

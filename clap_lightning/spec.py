@@ -138,6 +138,18 @@ def read_checkpoint(path: str | Path) -> tuple[PolicySpec, dict]:
     return spec, state
 
 
+def read_spec(path: str | Path) -> PolicySpec:
+    """The spec of a checkpoint file or an export folder, without reading the weights."""
+    import torch
+
+    if Path(path).is_dir():
+        return read_export_config(path)[0]
+    if not Path(path).is_file():
+        raise FileNotFoundError(f"checkpoint {str(path)!r} does not exist")
+    checkpoint = torch.load(path, map_location="cpu", weights_only=False, mmap=True)
+    return spec_of_checkpoint(checkpoint, str(path))
+
+
 def write_export_config(folder: Path, spec: PolicySpec, **extra) -> None:
     """Write an export's ``action_config.json``: the spec, the format version and ``extra`` fields."""
     config = {"format_version": EXPORT_FORMAT_VERSION, **spec.to_dict(), **extra}

@@ -86,5 +86,8 @@ trainer:
         task_ids: [0]
         episodes_per_task: 3
         every_n_epochs: 60
-        camera_size: 128
         num_workers: 0
+        # the demos' camera size; the fast reset (same placements and first frames) for a cheap signal
+        protocol:
+          camera_size: 128
+          hard_reset: false

@@ -70,5 +70,5 @@ trainer:
         episodes_per_task: 2
         every_n_epochs: 1
         num_workers: 4
-        camera_size: 256
-        hard_reset: true
+        protocol:
+          camera_size: 256

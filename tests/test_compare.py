@@ -11,6 +11,7 @@ from clap_lightning.cli import main
 from clap_lightning.sim.compare import compare_results, mcnemar_exact, paired_difference_interval
 from clap_lightning.sim.evaluate import evaluate
 from clap_lightning.sim.fake_env import FakeChunkPolicy, fake_env_factory
+from clap_lightning.sim.protocol import RolloutProtocol
 
 
 def _run(path, speed: float, episodes: int, max_steps: int) -> str:
@@ -19,7 +20,7 @@ def _run(path, speed: float, episodes: int, max_steps: int) -> str:
         suites=["libero_goal"],
         task_ids=[0],
         episodes_per_task=episodes,
-        max_steps=max_steps,
+        protocol=RolloutProtocol(max_steps=max_steps),
         num_workers=0,
         progress=False,
         env_factory=fake_env_factory(),

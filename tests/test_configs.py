@@ -111,3 +111,15 @@ def test_clap_suffix_example_swaps_only_the_representation(base, tiny_model_dir,
     cli = build_cli([*args, *overrides(config, tiny_model_dir, data_dir)], run=False)
     assert type(cli.model.representation) is ClapSuffixRepresentation
     assert cli.model.representation.horizon == 8 and not cli.model.representation.enable_thinking
+
+
+def test_the_rollout_protocol_is_one_nested_option(tiny_model_dir, data_dir, tmp_path, capsys):
+    from clap_lightning.cli import main
+
+    cli = build_cli(["--config", str(CONFIGS / "quickstart.yaml")], run=False)
+    (callback,) = [c for c in cli.trainer.callbacks if type(c).__name__ == "LiberoRolloutCallback"]
+    assert (callback.protocol.camera_size, callback.protocol.hard_reset, callback.protocol.seed) == (128, False, 7)
+    with pytest.raises(SystemExit):
+        main(["evaluate", "--protocol.camera_size", "64", "--protocol.ensemble", "0.5", "--print_config"])
+    printed = capsys.readouterr().out
+    assert "protocol:\n  seed: 7" in printed and "camera_size: 64" in printed and "ensemble: 0.5" in printed

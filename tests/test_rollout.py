@@ -198,14 +198,14 @@ def test_evaluate_writes_results_and_resumes(tmp_path):
     with pytest.raises(ValueError, match="different protocol"):
         evaluate(
             output=str(output),
-            seed=8,
+            protocol=RolloutProtocol(seed=8),
             env_factory=fake_env_factory(),
             policy_factory=policy_factory,
             **common,
         )
     data = evaluate(
         output=str(output),
-        seed=8,
+        protocol=RolloutProtocol(seed=8),
         overwrite=True,
         episodes_per_task=1,
         env_factory=fake_env_factory(),
@@ -355,7 +355,7 @@ def test_evaluate_refuses_a_checkpoint_trained_on_another_instruction_convention
     with pytest.raises(
         ValueError,
         match="trained on instructions following the 'bddl' convention but the "
-        "evaluation prompts with 'task_language'; pass --instruction bddl",
+        "evaluation prompts with 'task_language'; pass --protocol.instruction bddl",
     ):
         evaluate(
             output=str(tmp_path / "a.json"),
@@ -365,7 +365,7 @@ def test_evaluate_refuses_a_checkpoint_trained_on_another_instruction_convention
         )
     data = evaluate(
         output=str(tmp_path / "b.json"),
-        instruction="bddl",
+        protocol=RolloutProtocol(instruction="bddl"),
         env_factory=fake_env_factory(),
         policy_factory=trained_with("bddl"),
         **common,
@@ -380,7 +380,7 @@ def test_evaluate_refuses_a_checkpoint_trained_on_another_instruction_convention
             policy_factory=trained_with("task_language"),
             **common,
         )
-    with pytest.raises(ValueError, match="instruction='BDDL' is not an instruction convention"):
+    with pytest.raises(ValueError, match="protocol.instruction='BDDL' is not an instruction convention"):
         RolloutProtocol(instruction="BDDL")
 
 
@@ -391,7 +391,10 @@ def test_callback_prompts_with_the_training_datas_convention():
     callback._set_instruction(SimpleNamespace(metadata=SimpleNamespace(instruction="bddl")))
     assert callback.protocol.instruction == "bddl"
     pinned = LiberoRolloutCallback(
-        suites=["libero_goal"], task_ids=[0], num_workers=0, instruction="task_language"
+        suites=["libero_goal"],
+        task_ids=[0],
+        num_workers=0,
+        protocol=RolloutProtocol(instruction="task_language"),
     )
     with pytest.raises(ValueError, match="'bddl' convention"):
         pinned._set_instruction(SimpleNamespace(metadata=SimpleNamespace(instruction="bddl")))
@@ -459,7 +462,7 @@ def test_evaluate_record_video_writes_one_captioned_mp4_per_episode(tmp_path):
         num_workers=0,
         progress=False,
         record_video=True,
-        camera_size=16,
+        protocol=RolloutProtocol(camera_size=16),
         env_factory=fake_env_factory(),
         policy_factory=FakeChunkPolicy,
     )

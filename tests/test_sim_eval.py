@@ -17,6 +17,7 @@ pytestmark = pytest.mark.sim
 pytest.importorskip("libero.libero")
 
 from clap_lightning.sim.evaluate import evaluate  # noqa: E402
+from clap_lightning.sim.protocol import RolloutProtocol  # noqa: E402
 
 torch.set_num_threads(1)
 STILL = np.array([0, 0, 0, 0, 0, 0, -1], dtype=np.float64)
@@ -48,8 +49,7 @@ def test_still_policy_step_count_distinct_init_states_and_resume(tmp_path):
         output=str(output),
         suites=["libero_spatial"],
         task_ids=[0],
-        max_steps=LIMIT,
-        camera_size=128,
+        protocol=RolloutProtocol(max_steps=LIMIT, camera_size=128),
         progress=False,
     )
     data = evaluate(policy_factory=lambda: policy, episodes_per_task=2, **common)
@@ -77,8 +77,7 @@ def test_pro_suite_uses_env_instruction(tmp_path):
         suites=["libero_goal_lan"],
         task_ids=[0],
         episodes_per_task=1,
-        max_steps=8,
-        camera_size=128,
+        protocol=RolloutProtocol(max_steps=8, camera_size=128),
         progress=False,
     )
     record = data["episodes"][0]
@@ -100,8 +99,7 @@ def test_killed_worker_is_retried_and_the_run_finishes(tmp_path):
         suites=["libero_spatial"],
         task_ids=[1],
         episodes_per_task=1,
-        max_steps=LIMIT,
-        camera_size=128,
+        protocol=RolloutProtocol(max_steps=LIMIT, camera_size=128),
         progress=False,
     )
     record = data["episodes"][0]

@@ -14,6 +14,7 @@ pytest.importorskip("libero.libero")
 
 from clap_lightning.sim.env import NUM_WAIT_STEPS, WAIT_ACTION, LiberoEnv  # noqa: E402
 from clap_lightning.sim.evaluate import evaluate  # noqa: E402
+from clap_lightning.sim.protocol import RolloutProtocol  # noqa: E402
 
 torch.set_num_threads(1)
 SIZE = 64
@@ -152,8 +153,7 @@ def _first_frames(tmp_path, name: str, episodes: int, num_workers: int, output=N
         task_ids=[0],
         episodes_per_task=episodes,
         num_workers=num_workers,
-        max_steps=1,
-        camera_size=SIZE,
+        protocol=RolloutProtocol(max_steps=1, camera_size=SIZE),
         progress=False,
     )
     return sorted(frame.tobytes() for frame in policy.frames)

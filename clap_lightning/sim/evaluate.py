@@ -111,13 +111,13 @@ def check_instruction_convention(policy, protocol: RolloutProtocol) -> None:
     if trained is None:
         warnings.warn(
             f"the checkpoint does not record the instruction convention it was trained with; evaluating with "
-            f"--instruction {protocol.instruction}",
+            f"--protocol.instruction {protocol.instruction}",
             stacklevel=2,
         )
     elif trained != protocol.instruction:
         raise ValueError(
             f"the checkpoint was trained on instructions following the {trained!r} convention but the evaluation "
-            f"prompts with {protocol.instruction!r}; pass --instruction {trained} (or retrain)"
+            f"prompts with {protocol.instruction!r}; pass --protocol.instruction {trained} (or retrain)"
         )
 
 
@@ -186,15 +186,7 @@ def evaluate(
     task_ids: list[int] | None = None,
     episodes_per_task: int = 50,
     num_workers: int = 1,
-    seed: int = 7,
-    num_wait_steps: int = 10,
-    max_steps: int | None = None,
-    action_horizon: int = 8,
-    replan_steps: int | None = None,
-    ensemble: float | None = None,
-    camera_size: int = 256,
-    hard_reset: bool = True,
-    instruction: str = "task_language",
+    protocol: RolloutProtocol | None = None,
     record_video: bool = False,
     overwrite: bool = False,
     device: str | None = None,
@@ -219,20 +211,10 @@ def evaluate(
         task_ids: task indices to run in every suite; None runs all.
         episodes_per_task: episodes per task (1..50; 50 is the comparable protocol).
         num_workers: parallel simulator processes (≈ 2 GB RAM each); 0 runs in this process.
-        seed: env seed (part of the protocol).
-        num_wait_steps: no-op steps before the policy acts.
-        max_steps: policy step limit for all suites; None uses the published per-suite limits.
-        action_horizon: chunk steps executed open-loop per policy query.
-        replan_steps: override of ``action_horizon`` (e.g. 5 as openpi).
-        ensemble: temporal ensembling (VLA-0): query every step and act on the weighted mean of the chunks
-            covering it, the newest with weight 1 and each older one with this weight (VLA-0: 0.5); None
-            executes the chunks open-loop.
-        camera_size: camera resolution (square).
-        hard_reset: rebuild the MuJoCo model on every reset (LIBERO's default, ≈ 5.5 s); false reuses it (≈ 0.3 s:
-            same placements and first frames, physics equal only up to the solver's last bits).
-        instruction: ``task_language`` (the standard scripts' ``task.language``; the perturbed BDDL text for
-            LIBERO-PRO ``_lan`` / ``_task`` suites) or ``bddl`` (the BDDL text); must be the convention the
-            checkpoint was trained with (checked) and is recorded in the fingerprint.
+        protocol: how episodes are run and judged (``RolloutProtocol``: seed, wait steps, step limits, chunk
+            execution or temporal ensembling, camera size, hard reset, instruction convention), given as
+            ``--protocol.camera_size 128`` etc. (``--protocol.help RolloutProtocol`` lists them); None is the
+            standard protocol. Every field goes into the results file's fingerprint.
         record_video: render every step (slow) and write one captioned mp4 per episode (upright agentview and
             wrist camera; each query's think text or integers, the executed action and the latency) to
             ``<output stem>_videos/<suite>_task<id>_ep<episode>.mp4``; its path goes into the episode's record.
@@ -271,17 +253,14 @@ def evaluate(
             raise FileNotFoundError(f"checkpoint {checkpoint!r} does not exist")
     if num_workers < 0:
         raise ValueError(f"num_workers must be >= 0, got {num_workers}")
-    protocol = RolloutProtocol(
-        seed=seed,
-        num_wait_steps=num_wait_steps,
-        max_steps=max_steps,
-        action_horizon=action_horizon,
-        replan_steps=replan_steps,
-        ensemble=ensemble,
-        camera_size=camera_size,
-        hard_reset=hard_reset,
-        instruction=instruction,
-    )
+    protocol = protocol if protocol is not None else RolloutProtocol()
+    if protocol.instruction is None:  # the checkpoint's convention (read from its spec, not its weights)
+        trained = None
+        if policy == "model" and policy_factory is None:
+            from clap_lightning.spec import read_spec
+
+            trained = read_spec(checkpoint).metadata.instruction
+        protocol = protocol.for_policy(trained)
     keys = episode_keys(list(suites), task_ids, episodes_per_task)
     renderer = None
     if env_factory is None:
@@ -318,7 +297,7 @@ def evaluate(
         if horizon is not None and horizon < protocol.steps_per_query:
             raise ValueError(
                 f"the policy predicts {horizon} steps per query but the protocol executes "
-                f"{protocol.steps_per_query}; lower --action_horizon / --replan_steps"
+                f"{protocol.steps_per_query}; lower --protocol.action_horizon / --protocol.replan_steps"
             )
     else:
         from clap_lightning.sim.rollout import scripted_expert

@@ -87,7 +87,11 @@ class RolloutProtocol:
             apart after the wait steps), so it is not the protocol default.
         instruction: the text the policy is prompted with: ``task_language`` (the standard scripts'
             ``task.language``; the perturbed BDDL text for the LIBERO-PRO ``_lan`` / ``_task`` suites) or ``bddl``
-            (the BDDL file's text everywhere). Must match the checkpoint's training data.
+            (the BDDL file's text everywhere). Must match the checkpoint's training data; None takes the
+            convention the checkpoint declares (``task_language`` when it declares none).
+
+    ``evaluate`` and ``LiberoRolloutCallback`` take it whole (``--protocol.camera_size 128``, or a
+    ``protocol:`` mapping in YAML); the results file records every field.
     """
 
     seed: int = 7
@@ -99,7 +103,7 @@ class RolloutProtocol:
     ensemble: float | None = None
     camera_size: int = 256
     hard_reset: bool = True
-    instruction: str = TASK_LANGUAGE
+    instruction: str | None = None
 
     def __post_init__(self) -> None:
         if self.num_wait_steps < 0:
@@ -116,7 +120,8 @@ class RolloutProtocol:
             raise ValueError(f"ensemble (the older chunks' weight) must be >= 0 or None, got {self.ensemble}")
         if self.camera_size < 8:
             raise ValueError(f"camera_size must be >= 8, got {self.camera_size}")
-        check_convention(self.instruction, "instruction")
+        if self.instruction is not None:
+            check_convention(self.instruction, "protocol.instruction")
         self.wait_action = [float(a) for a in self.wait_action]
 
     @property
@@ -129,6 +134,13 @@ class RolloutProtocol:
     def step_limit(self, suite: str) -> int:
         """Policy step limit of ``suite`` (wait steps not included)."""
         return self.max_steps if self.max_steps is not None else STEP_LIMITS[base_suite(suite)]
+
+    def for_policy(self, trained: str | None) -> RolloutProtocol:
+        """This protocol with its instruction convention settled: the one given, else the one the policy's
+        training data declares (``trained``), else ``task_language``."""
+        if self.instruction is not None:
+            return self
+        return dataclasses.replace(self, instruction=trained or TASK_LANGUAGE)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
