@@ -118,7 +118,8 @@ def test_the_rollout_protocol_is_one_nested_option(tiny_model_dir, data_dir, tmp
 
     cli = build_cli(["--config", str(CONFIGS / "quickstart.yaml")], run=False)
     (callback,) = [c for c in cli.trainer.callbacks if type(c).__name__ == "LiberoRolloutCallback"]
-    assert (callback.protocol.camera_size, callback.protocol.hard_reset, callback.protocol.seed) == (128, False, 7)
+    protocol = callback.protocol
+    assert (protocol.camera_size, protocol.hard_reset, protocol.seed) == (128, False, 7)
     with pytest.raises(SystemExit):
         main(["evaluate", "--protocol.camera_size", "64", "--protocol.ensemble", "0.5", "--print_config"])
     printed = capsys.readouterr().out
