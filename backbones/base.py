@@ -1,4 +1,5 @@
-"""The backbone interface: a HF vision-language model, its processor, and the two calls training needs."""
+"""The backbone interface: a HF vision-language model, its processor, and everything model-specific the
+training and decoding code asks of it (inputs, hidden states, LM head, image exchange, the decoding cache)."""
 
 from __future__ import annotations
 
@@ -8,11 +9,21 @@ import torch
 from torch import nn
 
 
+def vision_input_names(processor) -> tuple[str, ...]:
+    """The processor outputs that describe images (its image processor's ``model_input_names``)."""
+    names = getattr(getattr(processor, "image_processor", None), "model_input_names", None)
+    return tuple(names) if names else ("pixel_values",)
+
+
 class Backbone(nn.Module, ABC):
     """A vision-language model with its processor.
 
     Training calls ``hidden_states`` and applies ``output_embeddings`` only at supervised positions (full
-    logits over a 248k vocabulary are the largest tensor of a step); inference calls ``generate``.
+    logits over a 248k vocabulary are the largest tensor of a step); inference calls ``generate`` or the fast
+    decoder, which feeds the model through a cache from ``decoding_cache`` and rolls rejected drafts back with
+    ``rollback``. Which processor outputs the model takes (``input_names``) and which of them describe images
+    (``vision_input_names``) come from the processor (HF's ``model_input_names``). A new architecture family is
+    a subclass overriding what differs, plus a YAML.
     """
 
     model: nn.Module
@@ -39,6 +50,41 @@ class Backbone(nn.Module, ABC):
 
     def generate(self, **kwargs) -> torch.Tensor:
         return self.model.generate(**kwargs)
+
+    @property
+    def input_names(self) -> tuple[str, ...]:
+        """The processor outputs the model's forward takes."""
+        names = getattr(self.processor, "model_input_names", None)
+        return tuple(names) if names else ("input_ids", "attention_mask", "pixel_values")
+
+    @property
+    def vision_input_names(self) -> tuple[str, ...]:
+        """The inputs that describe images (per image, not per token: never padded with the text)."""
+        return vision_input_names(self.processor)
+
+    def model_inputs(self, batch: dict) -> dict:
+        """The entries of a batch the model takes."""
+        return {k: batch[k] for k in self.input_names if k in batch}
+
+    def decoding_cache(self):
+        """A fresh KV cache for the fast decoder's prefill (``transformers.DynamicCache`` of the model's config)."""
+        from transformers import DynamicCache
+
+        return DynamicCache(config=self.model.config)
+
+    def start_recording(self, cache, max_rollback: int) -> None:
+        """After the prefill: make ``cache`` keep what rolling back up to ``max_rollback`` tokens needs
+        (transformers' past recording: per-token recurrent states and conv windows of linear-attention layers)."""
+        cache.activate_past_recording(recurrent_states_to_keep=max_rollback)
+
+    def rollback(self, cache, rejected: list[int], contiguous: bool = False) -> None:
+        """Drop each row's last ``rejected[b]`` tokens from a recording cache (attention layers by the smallest
+        count: the decoder masks the rest out); ``contiguous`` copies views left by cropping (compiled decoding)."""
+        from backbones.cache import make_contiguous, rollback
+
+        rollback(cache, rejected)
+        if contiguous:
+            make_contiguous(cache)
 
     @property
     def tokenizer(self):

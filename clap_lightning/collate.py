@@ -5,12 +5,10 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from backbones.base import vision_input_names
 from clap_lightning.actions import ActionStats, Discretizer
 from clap_lightning.representations.base import IGNORE_INDEX, Representation, TokenIds
 from clap_lightning.template import ActionUnits
-
-# Keys the processor returns per token (padded like input_ids) as opposed to per image.
-_PER_TOKEN_KEYS = ("input_ids", "attention_mask", "mm_token_type_ids", "token_type_ids")
 
 
 class PromptBuilder:
@@ -73,11 +71,13 @@ class PromptBuilder:
             for r, (i, s) in enumerate(zip(instructions, states, strict=True))
         ]
         out = self.processor(text=texts, images=[[img] for img in images], padding=True, return_tensors="pt")
+        vision_names = vision_input_names(self.processor)  # per image; everything else is per token
+        per_token = [k for k in out if k not in vision_names]
         rows = []
         for r in range(len(texts)):
             keep = out["attention_mask"][r].bool()
-            rows.append({k: out[k][r][keep] for k in _PER_TOKEN_KEYS if k in out and k != "attention_mask"})
-        vision = {k: v for k, v in out.items() if k not in _PER_TOKEN_KEYS}
+            rows.append({k: out[k][r][keep] for k in per_token if k != "attention_mask"})
+        vision = {k: v for k, v in out.items() if k not in per_token}
         return rows, vision
 
 

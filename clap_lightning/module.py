@@ -25,15 +25,6 @@ from clap_lightning.spec import (
     store_in_checkpoint,
 )
 
-_MODEL_INPUTS = (
-    "input_ids",
-    "attention_mask",
-    "pixel_values",
-    "image_grid_thw",
-    "mm_token_type_ids",
-    "token_type_ids",
-)
-
 
 def paper_adamw(params) -> torch.optim.Optimizer:
     """The paper's optimizer: AdamW, lr 5e-6 (constant), weight decay 1e-10."""
@@ -166,7 +157,7 @@ class VLAModule(L.LightningModule):
 
         With ``image_order`` row ``i`` sees the image of row ``image_order[i]`` (None when the backbone cannot
         exchange its rows' images)."""
-        inputs = {k: batch[k] for k in _MODEL_INPUTS if k in batch}
+        inputs = self.backbone.model_inputs(batch)
         if image_order is not None:
             inputs = self.backbone.permute_images(inputs, image_order)
             if inputs is None:
@@ -228,7 +219,7 @@ class VLAModule(L.LightningModule):
         self._vision_gap(batch, loss, size)
         if batch_idx < self.val_generate_batches:
             prompt = {k[len("prompt_") :]: v for k, v in batch.items() if k.startswith("prompt_")}
-            vision = {k: batch[k] for k in ("pixel_values", "image_grid_thw") if k in batch}
+            vision = {k: batch[k] for k in self.backbone.vision_input_names if k in batch}
             chunks, parsed, _ = self.as_policy().generate_chunks({**prompt, **vision})
             target = batch["actions"].float().cpu().numpy()
             self.val_l1.update(torch.tensor(np.abs(chunks - target).mean(axis=(1, 2))))

@@ -192,7 +192,7 @@ class Policy:
         fast = self.fast_decoding if fast is None else fast
         if fast:
             decoder = ConstrainedDecoder(
-                model,
+                self.backbone,
                 self.grammar(),
                 self.ids.eos,
                 self.pad_id,

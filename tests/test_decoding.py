@@ -9,7 +9,7 @@ from clap_lightning.inference.drafts import IntegerDrafter, lookup_draft
 from clap_lightning.observation import Observation
 
 
-def _policy(representation: str, **options):
+def _policy(representation: str, architecture: str = "qwen3_5", **options):
     from backbones import TinyBackbone
     from clap_lightning.actions import ActionStats
     from clap_lightning.data.datamodule import DataMetadata
@@ -30,7 +30,7 @@ def _policy(representation: str, **options):
     metadata = DataMetadata(
         ActionStats((-1.0,) * 7, (1.0,) * 7), ActionUnits(), ImagePreprocessing(image_size=64), 8
     )
-    backbone = TinyBackbone()
+    backbone = TinyBackbone(architecture=architecture)
     backbone.eval()
     return Policy(backbone, rep, metadata, **options)
 
@@ -47,6 +47,25 @@ def policy(request):
 
 
 def test_fast_path_is_token_identical_single_and_batch(policy):
+    _check_token_identity(policy)
+
+
+@pytest.mark.parametrize("architecture", ["qwen2_5_vl", "qwen3_vl"])
+@pytest.mark.parametrize("representation", ["vla0", "clap_suffix"])
+def test_other_architecture_families_decode_through_the_backbone_contract(architecture, representation):
+    """Pure-attention families (no gated DeltaNet): the same decoder, cache and rollback, through the backbone."""
+    policy = _policy(representation, architecture)
+    classes = {
+        "qwen2_5_vl": "Qwen2_5_VLForConditionalGeneration",
+        "qwen3_vl": "Qwen3VLForConditionalGeneration",
+    }
+    assert type(policy.backbone.base_model).__name__ == classes[architecture]
+    _check_token_identity(policy)
+    chunks, parsed, _ = policy.act_with_details(_observations(2, seed=4))
+    assert chunks.shape == (2, 8, 7) and all(p.status == "ok" for p in parsed)
+
+
+def _check_token_identity(policy):
     observations = _observations(3)
     for rows in ([observations[0]], [observations[1]], observations):
         inputs = policy.prompt_inputs(rows)

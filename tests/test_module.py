@@ -176,18 +176,22 @@ def test_prompt_tokens_images_and_padding_are_not_supervised():
     assert (batch["labels"][batch["attention_mask"] == 0] == -100).all()
 
 
-def test_a_second_architecture_trains_through_the_same_code_path():
+@pytest.mark.parametrize(
+    ("architecture", "model_class"),
+    [("qwen2_5_vl", "Qwen2_5_VLForConditionalGeneration"), ("qwen3_vl", "Qwen3VLForConditionalGeneration")],
+)
+def test_other_architecture_families_train_through_the_same_code_path(architecture, model_class):
     torch.manual_seed(0)
     episodes = make_episodes()
     source = InMemorySource(episodes)
     stats = ActionStats.from_actions(np.concatenate([e["actions"] for e in episodes]))
     module = VLAModule(
-        TinyBackbone(architecture="qwen2_5_vl"),
+        TinyBackbone(architecture=architecture),
         Vla0Representation(),
         optimizer=lambda p: torch.optim.AdamW(p, lr=3e-3),
     )
     module.metadata = DataMetadata(stats, source.units, ImagePreprocessing(), 8)
-    assert type(module.backbone.base_model).__name__ == "Qwen2_5_VLForConditionalGeneration"
+    assert type(module.backbone.base_model).__name__ == model_class
     dataset = ChunkDataset(source, [0, 1], 8, module.metadata.image, train=True)
     losses = overfit(module, [dataset[0], dataset[8]], steps=8)
     assert losses[-1] < losses[0]

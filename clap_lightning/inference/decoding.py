@@ -85,7 +85,7 @@ class ConstrainedDecoder:
     between all come from the grammar (the representation's segments).
 
     Args:
-        model: the transformers model (``Qwen3_5ForConditionalGeneration`` or another image-text-to-text model).
+        backbone: the backbone (its transformers model, its decoding cache and how that rolls back).
         grammar: the representation's grammar (reset per call).
         eos: the end-of-turn id.
         pad: the padding id.
@@ -101,7 +101,7 @@ class ConstrainedDecoder:
 
     def __init__(
         self,
-        model: torch.nn.Module,
+        backbone,
         grammar: ActionGrammar,
         eos: int,
         pad: int,
@@ -111,9 +111,10 @@ class ConstrainedDecoder:
         forced: bool = True,
         compile: bool = False,
     ) -> None:
-        self.model, self.grammar, self.eos, self.pad = model, grammar, eos, pad
+        self.backbone, self.model = backbone, backbone.model
+        self.grammar, self.eos, self.pad = grammar, eos, pad
         self.compile = compile
-        self._forward = compiled_forward(model) if compile else model
+        self._forward = compiled_forward(self.model) if compile else self.model
         self.max_new_tokens, self.max_draft, self.forced = max_new_tokens, max_draft, forced
         self.min_draft = min(min_draft, max_draft)
         # Every id a position outside free text may choose between (digits, space, literals, end of turn), sorted
@@ -135,8 +136,6 @@ class ConstrainedDecoder:
             inputs: processor outputs, left-padded (``input_ids``, ``attention_mask``, vision tensors).
             references: per row, ids generated for the previous observation of the same stream (drafts), or None.
         """
-        from transformers import DynamicCache
-
         start = time.perf_counter()
         stats = self.stats = DecodeStats()
         model, grammar = self.model, self.grammar
@@ -156,12 +155,12 @@ class ConstrainedDecoder:
             for b, ref in enumerate(references)
         ]
 
-        cache = DynamicCache(config=model.config)
+        cache = self.backbone.decoding_cache()
         positions = self._prompt_positions(inputs)
         out = model(**inputs, position_ids=positions, cache=cache, use_cache=True, logits_to_keep=1)
         stats.forward_passes += 1
         keep = self.feed_limit
-        cache.activate_past_recording(recurrent_states_to_keep=keep)
+        self.backbone.start_recording(cache, keep)
         next_position = positions[..., -1] + 1  # (B,) or (planes, B)
 
         choices = self._choose(out.logits[:, -1:], [[(0, grammar.allowed(b))] for b in range(batch)])
@@ -230,9 +229,8 @@ class ConstrainedDecoder:
                     self._draft_length[b] = min(self.max_draft, max(self.min_draft, grown))
             pending = pending_next
             rejected = [length - k for k in kept]
-            rollback(cache, rejected)
-            if self.compile:
-                _make_contiguous(cache)  # strides are guarded: views left by crops would recompile
+            # compiled: strides are guarded, so views left by crops would recompile
+            self.backbone.rollback(cache, rejected, contiguous=self.compile)
             # The attention layers dropped the last min(rejected) entries; the rest of each row's become holes.
             low = min(rejected)
             attention = attention[:, : attention.shape[1] - low].clone()
@@ -313,53 +311,3 @@ class ConstrainedDecoder:
                     chosen.append(self.closed_ids[columns[best]])
             out.append(chosen)
         return out
-
-
-def rollback(cache, rejected: list[int]) -> None:
-    """Drop each row's last ``rejected[b]`` tokens from a cache that records its past.
-
-    Equal counts use transformers' ``Cache.crop``. Otherwise attention layers are cropped by the smallest count
-    (the caller masks the rest out) and linear-attention layers are restored per row from their recorded
-    history: the conv window ending before the rejected tokens, and the recurrent state before the first of them.
-    """
-    from transformers.cache_utils import DynamicLayer, LinearAttentionCacheLayerMixin
-
-    low = min(rejected)
-    if low == max(rejected):
-        cache.crop(-low)
-        return
-    for layer in cache.layers:
-        if isinstance(layer, LinearAttentionCacheLayerMixin):
-            _restore_linear_rows(layer, rejected, low)
-        if isinstance(layer, DynamicLayer):
-            DynamicLayer.crop(layer, -low)
-
-
-def _make_contiguous(cache) -> None:
-    """Replace the cache's non-contiguous tensors (views left by cropping) with contiguous copies."""
-    for layer in cache.layers:
-        for name in ("keys", "values"):
-            tensor = getattr(layer, name, None)
-            if isinstance(tensor, torch.Tensor) and not tensor.is_contiguous():
-                setattr(layer, name, tensor.contiguous())
-        for states in (getattr(layer, "conv_states", None), getattr(layer, "recurrent_states", None)):
-            for i, tensor in (states or {}).items():
-                if isinstance(tensor, torch.Tensor) and not tensor.is_contiguous():
-                    states[i] = tensor.contiguous()
-
-
-def _restore_linear_rows(layer, rejected: list[int], low: int) -> None:
-    layer.cumulative_length_linear.sub_(low)
-    for i in range(layer.number_of_states):
-        if layer.is_conv_states_initialized[i]:
-            full, width = layer.conv_states[i], layer.conv_kernel_size[i]
-            end = full.shape[-1]
-            layer.conv_states[i] = torch.stack(
-                [full[b, :, end - r - width : end - r] for b, r in enumerate(rejected)]
-            )
-        if layer.is_recurrent_states_initialized[i]:
-            history, current = layer.recurrent_states_history[i], layer.recurrent_states[i]
-            layer.recurrent_states[i] = torch.stack(
-                [history[-r][b] if r else current[b] for b, r in enumerate(rejected)]
-            )
-            layer.recurrent_states_history[i] = []
