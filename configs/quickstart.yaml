@@ -47,6 +47,8 @@ data:
       # the binned chunks leave the robot a fraction of a millimetre off the demo, where the memorised model
       # has never been (README, "What the quickstart learns").
       replay_bins: 1000
+      # two processes render the replays (rendering dominates recording)
+      num_workers: 2
   val_episodes: 1
   horizon: 8
   # The observations the policy is queried with when it replays a demo: steps 0, 8, 16, ...

@@ -33,6 +33,8 @@ class SimulatorDemoSource(LiberoHdf5Source):
         replay_bins: K > 0 re-records each demo by executing its actions binned to K bins (see
             ``record_demos``), so a policy writing K-bin integers (the representation's ``num_bins``) that
             reproduces them meets exactly the recorded observations; 0 stores the expert's actions.
+        num_workers: processes recording the rendered replays (see ``record_demos``); not part of the
+            recording's identity.
     """
 
     def __init__(
@@ -48,6 +50,7 @@ class SimulatorDemoSource(LiberoHdf5Source):
         action_noise: float = 0.0,
         after_success: int = 0,
         replay_bins: int = 0,
+        num_workers: int = 1,
     ) -> None:
         self.root, self.suite, self.task_ids, self.init_states = (
             root,
@@ -57,6 +60,7 @@ class SimulatorDemoSource(LiberoHdf5Source):
         )
         self.camera_size, self.max_steps, self.seed = camera_size, max_steps, seed
         self.action_noise, self.after_success, self.replay_bins = action_noise, after_success, replay_bins
+        self.num_workers = num_workers
         super().__init__([str(Path(root) / suite)], units=ActionUnits(), instruction=instruction)
 
     def check(self) -> None:
@@ -88,5 +92,6 @@ class SimulatorDemoSource(LiberoHdf5Source):
             action_noise=self.action_noise,
             after_success=self.after_success,
             replay_bins=self.replay_bins,
+            num_workers=self.num_workers,
         )
         return [Path(p) for p in paths]

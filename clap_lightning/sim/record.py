@@ -272,6 +272,7 @@ def record_demos(
     action_noise: float = 0.0,
     after_success: int = 0,
     replay_bins: int = 0,
+    num_workers: int = 1,
     overwrite: bool = False,
 ) -> list[str]:
     """Record scripted-expert demonstrations in LIBERO, one LIBERO-format HDF5 file per task.
@@ -301,6 +302,9 @@ def record_demos(
             and the stored observations are the ones that policy meets when it reproduces them. A replay that
             has not succeeded by the end of its actions holds the last one (as a chunk padded with it does),
             within ``max_steps``; a demo whose binned replay fails is dropped.
+        num_workers: processes that record the rendered replays (each builds its own env; the demos of a task
+            are split between them, episode ``i`` keeping its own placement). Rendering dominates recording, so
+            2 on a 2-core machine nearly halves it. Not part of the recording's identity (the cache key).
         overwrite: record again even when a matching file exists.
 
     Returns:
@@ -315,6 +319,8 @@ def record_demos(
         raise ValueError(f"after_success must be >= 0 (steps recorded after success), got {after_success}")
     if replay_bins < 0:
         raise ValueError(f"replay_bins must be >= 0 (0: store the expert's actions), got {replay_bins}")
+    if num_workers < 1:
+        raise ValueError(f"num_workers must be >= 1 (processes recording the replays), got {num_workers}")
     tasks = _task_info(suite, list(task_ids), list(init_states))
     paths, configs = [], []
     for task_id, task in zip(task_ids, tasks, strict=True):
@@ -377,6 +383,7 @@ def record_demos(
             seed=seed,
             after_success=after_success,
             replay_bins=replay_bins,
+            num_workers=num_workers,
         )
     return paths
 
@@ -395,8 +402,10 @@ def _record_replays(
     seed: int,
     after_success: int,
     replay_bins: int,
+    num_workers: int = 1,
 ) -> None:
-    """Record every expert demo again by executing its binned actions (see ``record_demos``'s ``replay_bins``)."""
+    """Record every expert demo again by executing its binned actions (see ``record_demos``'s ``replay_bins``);
+    with ``num_workers`` > 1 the other processes replay their share of each task while this one replays its own."""
     from clap_lightning.actions import ActionStats, Discretizer
 
     every = [arrays["actions"] for demos in expert_demos.values() for _, _, arrays in demos]
@@ -406,26 +415,59 @@ def _record_replays(
             episode: grid.decode(grid.encode(arrays["actions"])).astype(np.float64)
             for episode, _, arrays in expert_demos[task_id]
         }
-        with _closing(LiberoEnv(suite, task_id, camera_size=camera_size, seed=seed, hard_reset=False)) as env:
-            demos = _run_episodes(
-                env,
-                lambda episode, binned=binned: ChunkReplay(binned[episode]),
-                suite,
-                task_id,
-                [(episode, max_steps) for episode in binned],
-                0.0,
-                None,
-                after_success,
-                render=True,
-            )
-            if not demos:
-                raise RuntimeError(
-                    f"no demo of {suite!r} task {task_id} ({task.name}) succeeds with its actions binned to "
-                    f"{replay_bins} bins"
-                )
-            _write(path, env, demos, config)
+        episodes = sorted(binned)
+        shares = [episodes[w::num_workers] for w in range(min(num_workers, len(episodes)))]
+        settings = (suite, task_id, camera_size, seed, max_steps, after_success)
+        with _replay_pool(len(shares) - 1) as pool:
+            others = [pool.submit(_replay_share, settings, {e: binned[e] for e in s}) for s in shares[1:]]
+            with _closing(
+                LiberoEnv(suite, task_id, camera_size=camera_size, seed=seed, hard_reset=False)
+            ) as env:
+                demos = _replay(env, settings, {e: binned[e] for e in shares[0]})
+                for future in others:
+                    demos += future.result()
+                demos.sort(key=lambda demo: demo[0])  # the file's demo order does not depend on the workers
+                if not demos:
+                    raise RuntimeError(
+                        f"no demo of {suite!r} task {task_id} ({task.name}) succeeds with its actions binned "
+                        f"to {replay_bins} bins"
+                    )
+                _write(path, env, demos, config)
         print(
             f"[record] {suite} task {task_id}: {len(demos)}/{num_init_states} demos (actions on the "
             f"{replay_bins}-bin grid) -> {path}",
             flush=True,
         )
+
+
+def _replay(env, settings: tuple, binned: dict) -> list:
+    suite, task_id, _, _, max_steps, after_success = settings
+    return _run_episodes(
+        env,
+        lambda episode: ChunkReplay(binned[episode]),
+        suite,
+        task_id,
+        [(episode, max_steps) for episode in binned],
+        0.0,
+        None,
+        after_success,
+        render=True,
+    )
+
+
+def _replay_share(settings: tuple, binned: dict) -> list:
+    """A worker process's share of the replays of one task, in its own env."""
+    suite, task_id, camera_size, seed, _, _ = settings
+    with _closing(LiberoEnv(suite, task_id, camera_size=camera_size, seed=seed, hard_reset=False)) as env:
+        return _replay(env, settings, binned)
+
+
+def _replay_pool(workers: int):
+    """Spawned worker processes (or nothing to wait for when there are none)."""
+    from concurrent.futures import ProcessPoolExecutor
+    from contextlib import nullcontext
+    from multiprocessing import get_context
+
+    if workers < 1:
+        return nullcontext(None)  # no other shares: nothing is submitted
+    return ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn"))
