@@ -12,6 +12,7 @@ import lightning.pytorch as pl
 import torch
 from lightning.pytorch.callbacks import Callback
 
+from clap_lightning.progress import EpisodeProgress
 from clap_lightning.sim.protocol import RolloutProtocol, episode_keys, shard, validate_selection
 from clap_lightning.sim.rollout import EnvFactory, EpisodeResult, libero_env
 
@@ -87,16 +88,21 @@ class LiberoRolloutCallback(Callback):
 
             policy = pl_module.as_policy()
             self._set_instruction(policy)
-            self.last_results = run_episodes(
-                keys,
-                self.protocol,
-                policy=policy,
-                num_workers=self.num_workers,
-                env_factory=self.env_factory,
-                record_video=bool(video_keys),
-                video_keys=video_keys,
-                worker_timeout_s=self.worker_timeout_s,
-            )
+            # a bar where the trainer shows one (rank 0; not when its progress bar is off)
+            shown = getattr(trainer, "progress_bar_callback", None) is not None and trainer.global_rank == 0
+            title = f"rollout at epoch {trainer.current_epoch}"
+            with EpisodeProgress(len(keys), title, enabled=shown) as bar:
+                self.last_results = run_episodes(
+                    keys,
+                    self.protocol,
+                    policy=policy,
+                    num_workers=self.num_workers,
+                    env_factory=self.env_factory,
+                    record_video=bool(video_keys),
+                    video_keys=video_keys,
+                    on_result=lambda result: bar.update(result.success),
+                    worker_timeout_s=self.worker_timeout_s,
+                )
         finally:
             pl_module.train(was_training)
         self._log(trainer, pl_module, all_keys)

@@ -14,6 +14,7 @@ from collections.abc import Callable
 from datetime import datetime, timezone
 from pathlib import Path
 
+from clap_lightning.progress import EpisodeProgress
 from clap_lightning.sim.protocol import (
     DEFAULT_SUITES,
     RolloutProtocol,
@@ -304,7 +305,9 @@ def evaluate(
 
         step_policy_factory = policy_factory or scripted_expert
 
-    with _Progress(len(keys), len(keys) - len(todo), results, enabled=progress) as bar:
+    done = [results.episodes[key] for key in keys if key in results.episodes]
+    resumed = sum(bool(r["success"]) for r in done)
+    with EpisodeProgress(len(keys), "LIBERO eval", len(done), resumed, enabled=progress) as bar:
 
         def on_result(result: EpisodeResult) -> None:
             if result.video is not None:
@@ -315,7 +318,7 @@ def evaluate(
                 result.video_path = str(write_episode_video(result, str(path)))
                 result.video = result.notes = None  # the frames are in the file now
             results.add(result)
-            bar.update()
+            bar.update(result.success)
 
         run_episodes(
             todo,
@@ -337,49 +340,6 @@ def evaluate(
         _print_summary(data)
         print(f"results: {output}; chart: {chart_path(output)}")
     return data
-
-
-class _Progress:
-    """A rich progress bar: episodes done and success so far."""
-
-    def __init__(self, total: int, done: int, results: ResultsFile, enabled: bool):
-        self.total, self.done, self.results, self.enabled = total, done, results, enabled
-        self._bar = None
-
-    def _description(self) -> str:
-        records = list(self.results.episodes.values())
-        successes = sum(bool(r["success"]) for r in records)
-        rate = f"{100 * successes / len(records):.1f} %" if records else "-"
-        return f"LIBERO eval · success {successes}/{len(records)} ({rate})"
-
-    def __enter__(self) -> _Progress:
-        if self.enabled:
-            from rich.progress import (
-                BarColumn,
-                MofNCompleteColumn,
-                Progress,
-                TimeElapsedColumn,
-                TimeRemainingColumn,
-            )
-
-            self._bar = Progress(
-                "{task.description}",
-                BarColumn(),
-                MofNCompleteColumn(),
-                TimeElapsedColumn(),
-                TimeRemainingColumn(),
-            )
-            self._bar.start()
-            self._task = self._bar.add_task(self._description(), total=self.total, completed=self.done)
-        return self
-
-    def update(self) -> None:
-        if self._bar is not None:
-            self._bar.update(self._task, advance=1, description=self._description())
-
-    def __exit__(self, *exc) -> None:
-        if self._bar is not None:
-            self._bar.stop()
 
 
 def _print_summary(data: dict) -> None:

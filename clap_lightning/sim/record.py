@@ -10,6 +10,7 @@ from dataclasses import fields
 
 import numpy as np
 
+from clap_lightning.progress import EpisodeProgress
 from clap_lightning.sim.env import NUM_WAIT_STEPS, WAIT_ACTION, LiberoEnv, libero_benchmark, package_versions
 from clap_lightning.sim.expert import ScriptedExpert
 
@@ -237,9 +238,12 @@ class ChunkReplay:
         return action.copy()
 
 
-def _run_episodes(env, expert, suite, task_id, episodes, action_noise, rng, after_success, render) -> list:
+def _run_episodes(
+    env, expert, suite, task_id, episodes, action_noise, rng, after_success, render, progress=None, say=print
+) -> list:
     """Record each ``(init_state, step_limit)`` in turn with ``expert(init_state)``; return
-    ``(init_state, reset_index, arrays)`` of the successful episodes."""
+    ``(init_state, reset_index, arrays)`` of the successful episodes. Each episode is reported to ``progress``
+    (an ``EpisodeProgress``) and described by a line passed to ``say``."""
     demos = []
     for episode, limit in episodes:
         start = time.time()
@@ -248,14 +252,17 @@ def _run_episodes(env, expert, suite, task_id, episodes, action_noise, rng, afte
                 env, expert(episode), episode, limit, action_noise, rng, after_success, render
             )
         except Exception as error:  # an episode that crashes counts as a failure, like in evaluation
-            print(f"[record] {suite} task {task_id} episode {episode}: error {error!r}", flush=True)
+            say(f"[record] {suite} task {task_id} episode {episode}: error {error!r}")
+            if progress is not None:
+                progress.update(False)
             continue
         steps = len(arrays["actions"])
-        print(
+        say(
             f"[record] {suite} task {task_id} episode {episode}{'' if render else ' (expert pass)'}: "
-            f"steps={steps} success={success} ({time.time() - start:.0f} s)",
-            flush=True,
+            f"steps={steps} success={success} ({time.time() - start:.0f} s)"
         )
+        if progress is not None:
+            progress.update(success)
         if success:
             demos.append((episode, env.num_resets, arrays))
     return demos
@@ -274,6 +281,7 @@ def record_demos(
     replay_bins: int = 0,
     num_workers: int = 1,
     overwrite: bool = False,
+    progress: bool = True,
 ) -> list[str]:
     """Record scripted-expert demonstrations in LIBERO, one LIBERO-format HDF5 file per task.
 
@@ -306,6 +314,7 @@ def record_demos(
             are split between them, episode ``i`` keeping its own placement). Rendering dominates recording, so
             2 on a 2-core machine nearly halves it. Not part of the recording's identity (the cache key).
         overwrite: record again even when a matching file exists.
+        progress: show a progress bar over the episodes (expert passes and replays).
 
     Returns:
         The paths of the files, one per task.
@@ -340,10 +349,68 @@ def record_demos(
     ]
     if replay_bins > 0 and not all(cached):
         cached = [False] * len(paths)  # the binning grid depends on all of them
+    for task_id, path, is_cached in zip(task_ids, paths, cached, strict=True):
+        if is_cached:
+            print(f"[record] {suite} task {task_id}: reusing {path}", flush=True)
+    total = len(init_states) * sum(not c for c in cached)
+    with EpisodeProgress(total, f"recording {suite}", enabled=progress and total > 0) as bar:
+        expert_demos = _record_experts(
+            suite,
+            task_ids,
+            tasks,
+            paths,
+            configs,
+            cached,
+            init_states,
+            camera_size,
+            max_steps,
+            seed,
+            action_noise,
+            after_success,
+            replay_bins,
+            bar,
+        )
+        if replay_bins > 0 and expert_demos:
+            bar.extend(sum(len(demos) for demos in expert_demos.values()))
+            _record_replays(
+                expert_demos,
+                tasks,
+                paths,
+                configs,
+                suite=suite,
+                task_ids=list(task_ids),
+                num_init_states=len(init_states),
+                camera_size=camera_size,
+                max_steps=max_steps,
+                seed=seed,
+                after_success=after_success,
+                replay_bins=replay_bins,
+                num_workers=num_workers,
+                progress=bar,
+            )
+    return paths
+
+
+def _record_experts(
+    suite,
+    task_ids,
+    tasks,
+    paths,
+    configs,
+    cached,
+    init_states,
+    camera_size,
+    max_steps,
+    seed,
+    action_noise,
+    after_success,
+    replay_bins,
+    bar,
+) -> dict:
+    """The expert pass of every task not cached: written at once, or (``replay_bins``) kept for the replays."""
     expert_demos = {}
     for task_id, task, path, config, is_cached in zip(task_ids, tasks, paths, configs, cached, strict=True):
         if is_cached:
-            print(f"[record] {suite} task {task_id}: reusing {path}", flush=True)
             continue
         with _closing(LiberoEnv(suite, task_id, camera_size=camera_size, seed=seed, hard_reset=False)) as env:
             demos = _run_episodes(
@@ -356,6 +423,7 @@ def record_demos(
                 np.random.default_rng([seed, task_id]),
                 after_success,
                 render=replay_bins == 0,
+                progress=bar,
             )
             if not demos:
                 raise RuntimeError(
@@ -369,23 +437,7 @@ def record_demos(
                     flush=True,
                 )
             expert_demos[task_id] = demos
-    if replay_bins > 0 and expert_demos:
-        _record_replays(
-            expert_demos,
-            tasks,
-            paths,
-            configs,
-            suite=suite,
-            task_ids=list(task_ids),
-            num_init_states=len(init_states),
-            camera_size=camera_size,
-            max_steps=max_steps,
-            seed=seed,
-            after_success=after_success,
-            replay_bins=replay_bins,
-            num_workers=num_workers,
-        )
-    return paths
+    return expert_demos
 
 
 def _record_replays(
@@ -403,6 +455,7 @@ def _record_replays(
     after_success: int,
     replay_bins: int,
     num_workers: int = 1,
+    progress=None,
 ) -> None:
     """Record every expert demo again by executing its binned actions (see ``record_demos``'s ``replay_bins``);
     with ``num_workers`` > 1 the other processes replay their share of each task while this one replays its own."""
@@ -423,9 +476,15 @@ def _record_replays(
             with _closing(
                 LiberoEnv(suite, task_id, camera_size=camera_size, seed=seed, hard_reset=False)
             ) as env:
-                demos = _replay(env, settings, {e: binned[e] for e in shares[0]})
-                for future in others:
-                    demos += future.result()
+                demos = _replay(env, settings, {e: binned[e] for e in shares[0]}, progress)
+                for future in others:  # a worker's lines and outcomes are reported here, not over the bar
+                    share, lines, outcomes = future.result()
+                    demos += share
+                    for line in lines:
+                        print(line, flush=True)
+                    for outcome in outcomes:
+                        if progress is not None:
+                            progress.update(outcome)
                 demos.sort(key=lambda demo: demo[0])  # the file's demo order does not depend on the workers
                 if not demos:
                     raise RuntimeError(
@@ -440,7 +499,7 @@ def _record_replays(
         )
 
 
-def _replay(env, settings: tuple, binned: dict) -> list:
+def _replay(env, settings: tuple, binned: dict, progress=None, say=print) -> list:
     suite, task_id, _, _, max_steps, after_success = settings
     return _run_episodes(
         env,
@@ -452,14 +511,29 @@ def _replay(env, settings: tuple, binned: dict) -> list:
         None,
         after_success,
         render=True,
+        progress=progress,
+        say=say,
     )
 
 
-def _replay_share(settings: tuple, binned: dict) -> list:
-    """A worker process's share of the replays of one task, in its own env."""
+def _replay_share(settings: tuple, binned: dict) -> tuple[list, list[str], list[bool]]:
+    """A worker process's share of the replays of one task, in its own env: (demos, report lines, outcomes)."""
     suite, task_id, camera_size, seed, _, _ = settings
+    lines: list[str] = []
+    outcomes = _Outcomes()
     with _closing(LiberoEnv(suite, task_id, camera_size=camera_size, seed=seed, hard_reset=False)) as env:
-        return _replay(env, settings, binned)
+        demos = _replay(env, settings, binned, outcomes, lines.append)
+    return demos, lines, outcomes.seen
+
+
+class _Outcomes:
+    """Collects episode outcomes where a progress bar would show them (in a worker process)."""
+
+    def __init__(self) -> None:
+        self.seen: list[bool] = []
+
+    def update(self, success: bool) -> None:
+        self.seen.append(bool(success))
 
 
 def _replay_pool(workers: int):
