@@ -6,6 +6,7 @@ once per episode, then drives the end effector through waypoints from the poses 
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -337,48 +338,76 @@ class ScriptedExpert:
         self._steps_in_phase += 1
         timed_out = self._steps_in_phase > self.waypoint_timeout
 
-        def reached(target: np.ndarray, tolerance: float = self.tolerance) -> bool:
-            return bool(np.linalg.norm(target - eef) < tolerance) or timed_out
+        phase = PHASES.get(self.phase)
+        if phase is None:  # done: hold still, gripper open
+            return self._move(eef, eef, raw_obs, GRIPPER_OPEN)
+        target = phase.target(self, raw_obs)
+        if phase.steps is not None:
+            finished = self._steps_in_phase >= getattr(self, phase.steps)
+        else:
+            reach = phase.reach if phase.reach_absolute else phase.reach * self.tolerance
+            finished = bool(np.linalg.norm(target - eef) < reach) or timed_out
+        if finished:
+            self._finish(phase.name)
+        return self._move(eef, target, raw_obs, phase.gripper)
 
-        if self.phase == "above":
-            self._plan(raw_obs)  # the object may still be settling
-            target = np.array([*self._grasp[:2], max(self._travel_z, self._grasp[2] + 0.08)])
-            if reached(target, 2 * self.tolerance):
-                self._next("descend")
-            return self._move(eef, target, raw_obs, GRIPPER_OPEN)
-        if self.phase == "descend":
-            if reached(self._grasp, 0.006):
-                self._next("grasp")
-            return self._move(eef, self._grasp, raw_obs, GRIPPER_OPEN)
-        if self.phase == "grasp":
-            if self._steps_in_phase >= self.grasp_steps:
-                self._next("lift")
-            return self._move(eef, self._grasp, raw_obs, GRIPPER_CLOSE)
-        if self.phase == "lift":
-            target = np.array([*self._grasp[:2], self._travel_z])
-            if reached(target, 2 * self.tolerance):
-                self._next("carry")
-            return self._move(eef, target, raw_obs, GRIPPER_CLOSE)
-        if self.phase == "carry":
-            self._update_place(raw_obs)
-            target = np.array([*self._place[:2], self._travel_z])
-            if reached(target, 1.5 * self.tolerance):
-                self._next("lower")
-            return self._move(eef, target, raw_obs, GRIPPER_CLOSE)
-        if self.phase == "lower":
-            if reached(self._place):
-                self._next("release")
-            return self._move(eef, self._place, raw_obs, GRIPPER_CLOSE)
-        if self.phase == "release":
-            if self._steps_in_phase >= self.release_steps:
-                self._next("retreat")
-            return self._move(eef, self._place, raw_obs, GRIPPER_OPEN)
-        if self.phase == "retreat":
-            target = np.array([*self._place[:2], self._travel_z])
-            if reached(target, 2 * self.tolerance):
-                if self._index + 1 < len(self.tasks):
-                    self._start(self._index + 1)
-                else:
-                    self._next("done")
-            return self._move(eef, target, raw_obs, GRIPPER_OPEN)
-        return self._move(eef, eef, raw_obs, GRIPPER_OPEN)
+    def _finish(self, name: str) -> None:
+        """The phase after ``name``; after the last, the next pick-and-place goal or done."""
+        order = list(PHASES)
+        if name != order[-1]:
+            self._next(order[order.index(name) + 1])
+        elif self._index + 1 < len(self.tasks):
+            self._start(self._index + 1)
+        else:
+            self._next("done")
+
+    # -- the phases' targets (planning first where the poses may have moved) ------------------------------
+    def _above_object(self, raw_obs: dict) -> np.ndarray:
+        self._plan(raw_obs)  # the object may still be settling
+        return np.array([*self._grasp[:2], max(self._travel_z, self._grasp[2] + 0.08)])
+
+    def _at_grasp(self, raw_obs: dict) -> np.ndarray:
+        return self._grasp
+
+    def _lifted(self, raw_obs: dict) -> np.ndarray:
+        return np.array([*self._grasp[:2], self._travel_z])
+
+    def _above_target(self, raw_obs: dict) -> np.ndarray:
+        self._update_place(raw_obs)
+        return np.array([*self._place[:2], self._travel_z])
+
+    def _at_place(self, raw_obs: dict) -> np.ndarray:
+        return self._place
+
+    def _retreated(self, raw_obs: dict) -> np.ndarray:
+        return np.array([*self._place[:2], self._travel_z])
+
+
+@dataclass(frozen=True)
+class Phase:
+    """One waypoint phase of :class:`ScriptedExpert`: where the end effector goes, with which gripper command,
+    and when the phase ends: the target reached within ``reach`` (times the expert's ``tolerance``, or metres
+    when ``reach_absolute``), or after the expert's ``steps`` attribute many steps."""
+
+    name: str
+    target: Callable[[ScriptedExpert, dict], np.ndarray]
+    gripper: float
+    reach: float = 1.0
+    reach_absolute: bool = False
+    steps: str | None = None
+
+
+PHASES: dict[str, Phase] = {
+    phase.name: phase
+    for phase in (
+        Phase("above", ScriptedExpert._above_object, GRIPPER_OPEN, reach=2.0),
+        Phase("descend", ScriptedExpert._at_grasp, GRIPPER_OPEN, reach=0.006, reach_absolute=True),
+        Phase("grasp", ScriptedExpert._at_grasp, GRIPPER_CLOSE, steps="grasp_steps"),
+        Phase("lift", ScriptedExpert._lifted, GRIPPER_CLOSE, reach=2.0),
+        Phase("carry", ScriptedExpert._above_target, GRIPPER_CLOSE, reach=1.5),
+        Phase("lower", ScriptedExpert._at_place, GRIPPER_CLOSE),
+        Phase("release", ScriptedExpert._at_place, GRIPPER_OPEN, steps="release_steps"),
+        Phase("retreat", ScriptedExpert._retreated, GRIPPER_OPEN, reach=2.0),
+    )
+}
+"""The expert's phases in order (the table its ``act`` walks)."""

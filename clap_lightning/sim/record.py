@@ -6,7 +6,7 @@ import json
 import os
 import time
 from contextlib import closing as _closing
-from dataclasses import fields
+from dataclasses import dataclass, fields
 
 import numpy as np
 
@@ -353,129 +353,97 @@ def record_demos(
         if is_cached:
             print(f"[record] {suite} task {task_id}: reusing {path}", flush=True)
     total = len(init_states) * sum(not c for c in cached)
+    job = _Job(
+        suite, list(task_ids), tasks, paths, configs, list(init_states), camera_size, max_steps, seed,
+        action_noise, after_success, replay_bins, num_workers,
+    )  # fmt: skip
     with EpisodeProgress(total, f"recording {suite}", enabled=progress and total > 0) as bar:
-        expert_demos = _record_experts(
-            suite,
-            task_ids,
-            tasks,
-            paths,
-            configs,
-            cached,
-            init_states,
-            camera_size,
-            max_steps,
-            seed,
-            action_noise,
-            after_success,
-            replay_bins,
-            bar,
-        )
+        expert_demos = _record_experts(job, cached, bar)
         if replay_bins > 0 and expert_demos:
             bar.extend(sum(len(demos) for demos in expert_demos.values()))
-            _record_replays(
-                expert_demos,
-                tasks,
-                paths,
-                configs,
-                suite=suite,
-                task_ids=list(task_ids),
-                num_init_states=len(init_states),
-                camera_size=camera_size,
-                max_steps=max_steps,
-                seed=seed,
-                after_success=after_success,
-                replay_bins=replay_bins,
-                num_workers=num_workers,
-                progress=bar,
-            )
+            _record_replays(job, expert_demos, bar)
     return paths
 
 
-def _record_experts(
-    suite,
-    task_ids,
-    tasks,
-    paths,
-    configs,
-    cached,
-    init_states,
-    camera_size,
-    max_steps,
-    seed,
-    action_noise,
-    after_success,
-    replay_bins,
-    bar,
-) -> dict:
+@dataclass(frozen=True)
+class _Job:
+    """One ``record_demos`` call: its tasks, their files and configs, and its options."""
+
+    suite: str
+    task_ids: list[int]
+    tasks: list
+    paths: list[str]
+    configs: list[dict]
+    init_states: list[int]
+    camera_size: int
+    max_steps: int
+    seed: int
+    action_noise: float
+    after_success: int
+    replay_bins: int
+    num_workers: int
+
+    def env(self, task_id: int) -> LiberoEnv:
+        return LiberoEnv(self.suite, task_id, camera_size=self.camera_size, seed=self.seed, hard_reset=False)
+
+    def replay_settings(self, task_id: int) -> tuple:
+        """What a replay worker process needs (small and picklable)."""
+        return (self.suite, task_id, self.camera_size, self.seed, self.max_steps, self.after_success)
+
+
+def _record_experts(job: _Job, cached: list[bool], bar: EpisodeProgress) -> dict:
     """The expert pass of every task not cached: written at once, or (``replay_bins``) kept for the replays."""
     expert_demos = {}
-    for task_id, task, path, config, is_cached in zip(task_ids, tasks, paths, configs, cached, strict=True):
+    rows = zip(job.task_ids, job.tasks, job.paths, job.configs, cached, strict=True)
+    for task_id, task, path, config, is_cached in rows:
         if is_cached:
             continue
-        with _closing(LiberoEnv(suite, task_id, camera_size=camera_size, seed=seed, hard_reset=False)) as env:
+        with _closing(job.env(task_id)) as env:
             demos = _run_episodes(
                 env,
                 lambda _episode: ScriptedExpert(),
-                suite,
+                job.suite,
                 task_id,
-                [(episode, max_steps) for episode in init_states],
-                action_noise,
-                np.random.default_rng([seed, task_id]),
-                after_success,
-                render=replay_bins == 0,
+                [(episode, job.max_steps) for episode in job.init_states],
+                job.action_noise,
+                np.random.default_rng([job.seed, task_id]),
+                job.after_success,
+                render=job.replay_bins == 0,
                 progress=bar,
             )
             if not demos:
                 raise RuntimeError(
-                    f"the scripted expert solved no episode of {suite!r} task {task_id} ({task.name}) "
-                    f"from init states {list(init_states)} within {max_steps} steps"
+                    f"the scripted expert solved no episode of {job.suite!r} task {task_id} ({task.name}) "
+                    f"from init states {job.init_states} within {job.max_steps} steps"
                 )
-            if replay_bins == 0:
+            if job.replay_bins == 0:
                 _write(path, env, demos, config)
                 print(
-                    f"[record] {suite} task {task_id}: {len(demos)}/{len(init_states)} demos -> {path}",
+                    f"[record] {job.suite} task {task_id}: {len(demos)}/{len(job.init_states)} demos -> {path}",
                     flush=True,
                 )
             expert_demos[task_id] = demos
     return expert_demos
 
 
-def _record_replays(
-    expert_demos: dict,
-    tasks: list,
-    paths: list[str],
-    configs: list[dict],
-    *,
-    suite: str,
-    task_ids: list[int],
-    num_init_states: int,
-    camera_size: int,
-    max_steps: int,
-    seed: int,
-    after_success: int,
-    replay_bins: int,
-    num_workers: int = 1,
-    progress=None,
-) -> None:
+def _record_replays(job: _Job, expert_demos: dict, progress: EpisodeProgress) -> None:
     """Record every expert demo again by executing its binned actions (see ``record_demos``'s ``replay_bins``);
     with ``num_workers`` > 1 the other processes replay their share of each task while this one replays its own."""
     from clap_lightning.actions import ActionStats, Discretizer
 
     every = [arrays["actions"] for demos in expert_demos.values() for _, _, arrays in demos]
-    grid = Discretizer(ActionStats.from_actions(np.concatenate(every)), replay_bins)
-    for task_id, task, path, config in zip(task_ids, tasks, paths, configs, strict=True):
+    grid = Discretizer(ActionStats.from_actions(np.concatenate(every)), job.replay_bins)
+    for task_id, task, path, config in zip(job.task_ids, job.tasks, job.paths, job.configs, strict=True):
         binned = {
             episode: grid.decode(grid.encode(arrays["actions"])).astype(np.float64)
             for episode, _, arrays in expert_demos[task_id]
         }
         episodes = sorted(binned)
-        shares = [episodes[w::num_workers] for w in range(min(num_workers, len(episodes)))]
-        settings = (suite, task_id, camera_size, seed, max_steps, after_success)
+        shares = [episodes[w :: job.num_workers] for w in range(min(job.num_workers, len(episodes)))]
+        settings = job.replay_settings(task_id)
         with _replay_pool(len(shares) - 1) as pool:
             others = [pool.submit(_replay_share, settings, {e: binned[e] for e in s}) for s in shares[1:]]
-            with _closing(
-                LiberoEnv(suite, task_id, camera_size=camera_size, seed=seed, hard_reset=False)
-            ) as env:
+            with _closing(job.env(task_id)) as env:
                 demos = _replay(env, settings, {e: binned[e] for e in shares[0]}, progress)
                 for future in others:  # a worker's lines and outcomes are reported here, not over the bar
                     share, lines, outcomes = future.result()
@@ -483,18 +451,17 @@ def _record_replays(
                     for line in lines:
                         print(line, flush=True)
                     for outcome in outcomes:
-                        if progress is not None:
-                            progress.update(outcome)
+                        progress.update(outcome)
                 demos.sort(key=lambda demo: demo[0])  # the file's demo order does not depend on the workers
                 if not demos:
                     raise RuntimeError(
-                        f"no demo of {suite!r} task {task_id} ({task.name}) succeeds with its actions binned "
-                        f"to {replay_bins} bins"
+                        f"no demo of {job.suite!r} task {task_id} ({task.name}) succeeds with its actions binned "
+                        f"to {job.replay_bins} bins"
                     )
                 _write(path, env, demos, config)
         print(
-            f"[record] {suite} task {task_id}: {len(demos)}/{num_init_states} demos (actions on the "
-            f"{replay_bins}-bin grid) -> {path}",
+            f"[record] {job.suite} task {task_id}: {len(demos)}/{len(job.init_states)} demos (actions on the "
+            f"{job.replay_bins}-bin grid) -> {path}",
             flush=True,
         )
 
