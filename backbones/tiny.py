@@ -36,13 +36,21 @@ class TinyBackbone(HFBackbone):
         freeze_vision: bool = False,
         pretrained: bool = True,
     ) -> None:
+        from transformers.utils import logging as hf_logging
+
         from clap_lightning.tiny import tiny_model_path
 
-        super().__init__(
-            tiny_model_path(architecture, vocab_size, size),
-            dtype=dtype,
-            lora=lora,
-            gradient_checkpointing=gradient_checkpointing,
-            freeze_vision=freeze_vision,
-            pretrained=pretrained,
-        )
+        shown = hf_logging.is_progress_bar_enabled()
+        hf_logging.disable_progress_bar()  # "Loading weights" of a 1 M-parameter local model is only noise
+        try:
+            super().__init__(
+                tiny_model_path(architecture, vocab_size, size),
+                dtype=dtype,
+                lora=lora,
+                gradient_checkpointing=gradient_checkpointing,
+                freeze_vision=freeze_vision,
+                pretrained=pretrained,
+            )
+        finally:
+            if shown:
+                hf_logging.enable_progress_bar()

@@ -14,6 +14,7 @@ prints one table (success with its 95 % Wilson interval, training minutes) and w
 from __future__ import annotations
 
 import json
+import sys
 import time
 from math import gcd
 from pathlib import Path
@@ -78,6 +79,7 @@ def bench_learning(
             f"--trainer.callbacks.every_n_train_steps={every}",
         ]
         start = time.perf_counter()
+        sys.argv = sys.argv[:1]  # this script's own options are parsed: LightningCLI gets `args` only
         cli = build_cli(args)
         train_s = time.perf_counter() - start
         gap = cli.trainer.callback_metrics.get("val/vision_gap")

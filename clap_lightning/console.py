@@ -1,5 +1,6 @@
 """Third-party console noise, silenced or said once: robosuite's macro-file warnings, LIBERO's task-order line,
-transformers' kernel-fallback warnings (one line with the hint to install the ``gpu`` extra)."""
+transformers' kernel-fallback warnings (one line with the hint to install the ``gpu`` extra), Lightning's
+advertisement for its cloud logger and a deprecation inside Lightning that its users cannot act on."""
 
 from __future__ import annotations
 
@@ -14,6 +15,8 @@ ROBOSUITE_NOISE = (
     "setup_macros.py",
 )
 LIBERO_NOISE = "[info] Applying task order index"
+LIGHTNING_NOISE = ("try installing [litlogger]",)
+LIGHTNING_DEPRECATION = r"`isinstance\(treespec, LeafSpec\)` is deprecated"
 KERNEL_FALLBACK = "is falling back to its reference PyTorch implementation"
 KERNEL_HINT = (
     "Qwen3.5's DeltaNet layers run transformers' reference PyTorch path (flash-linear-attention / causal-conv1d "
@@ -57,6 +60,16 @@ def quiet_robosuite() -> None:
     logger = logging.getLogger("robosuite_logs")
     if not _has_filter(logger, _DropMessages):
         logger.addFilter(_DropMessages(ROBOSUITE_NOISE))
+
+
+def quiet_lightning() -> None:
+    """Drop Lightning's cloud-logger tip (printed by every fit) and its internal pytree deprecation warning."""
+    import warnings
+
+    logger = logging.getLogger("lightning.pytorch.utilities.rank_zero")
+    if not _has_filter(logger, _DropMessages):
+        logger.addFilter(_DropMessages(LIGHTNING_NOISE))
+    warnings.filterwarnings("ignore", message=LIGHTNING_DEPRECATION)
 
 
 def quiet_kernel_fallbacks() -> None:

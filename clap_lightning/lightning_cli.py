@@ -71,8 +71,11 @@ def check_data_sources(config) -> None:
 
 
 def build_cli(args: list[str] | None = None, run: bool = True) -> ClapLightningCLI:
+    from clap_lightning.console import quiet_lightning
+
     # Tokenizers' own threads fight DataLoader workers for the few cores.
     os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
+    quiet_lightning()
     return ClapLightningCLI(
         VLAModule,
         ActionChunkDataModule,

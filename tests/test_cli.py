@@ -60,7 +60,7 @@ def read_metrics(tmp_path: Path) -> list[dict]:
         return list(csv.DictReader(handle))
 
 
-def test_seeded_fit_logs_exact_losses_and_its_checkpoint_acts(tmp_path):
+def test_seeded_fit_logs_exact_losses_and_its_checkpoint_acts(tmp_path, capfd, recwarn):
     data = tmp_path / "data"
     data.mkdir()
     # named so that LIBERO's task.language (the default instruction convention) is the problem_info text
@@ -70,6 +70,10 @@ def test_seeded_fit_logs_exact_losses_and_its_checkpoint_acts(tmp_path):
     )
     config = write_config(tmp_path, str(data))
     main(["fit", "--config", str(config)])
+    printed = capfd.readouterr()
+    for noise in ("litlogger", "Loading weights"):  # said by every fit before, useless here
+        assert noise not in printed.out + printed.err, noise
+    assert not [w for w in recwarn if "LeafSpec" in str(w.message)]
     rows = read_metrics(tmp_path)
     losses = [float(r["train/loss"]) for r in rows if r.get("train/loss")]
     assert len(losses) == 3
