@@ -11,6 +11,7 @@ import os
 import tempfile
 from collections import defaultdict
 from collections.abc import Callable
+from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
 
@@ -21,8 +22,10 @@ from clap_lightning.sim.protocol import (
     base_suite,
     episode_keys,
     perturbation,
+    shard,
 )
 from clap_lightning.sim.rollout import EnvFactory, EpisodeResult, libero_env
+from clap_lightning.sim.shards import Shards
 
 RESULTS_VERSION = 1
 POLICIES = ("model", "expert")
@@ -232,7 +235,6 @@ def evaluate(
     Returns:
         The results file content.
     """
-    from clap_lightning.sim.workers import run_episodes
 
     if compare is not None:
         from clap_lightning.sim.compare import compare_results, print_comparison
@@ -275,61 +277,127 @@ def evaluate(
         "policy": {"kind": policy, "checkpoint": str(Path(checkpoint).resolve()) if checkpoint else None},
         "fingerprint": protocol_fingerprint(protocol, list(suites), renderer),
     }
+    shards = Shards.from_environment()
+    if shards.distributed:
+        if overwrite and shards.rank == 0:
+            for path in shards.part_paths(output):
+                path.unlink()
+        shards.join()  # the other ranks read the files only after rank 0 cleared them
     results = ResultsFile(output, header, overwrite=overwrite)
-    todo = [key for key in keys if key not in results.episodes]
-    results.write(complete=not todo)
-    if not todo:
-        return json.loads(results.path.read_text())
+    writer = results
+    if shards.distributed:  # this rank's shard goes to its own part file; rank 0 merges them at the end
+        writer = ResultsFile(shards.part_path(output), header, overwrite=overwrite)
+        for path in shards.part_paths(output):  # earlier runs' parts, whatever their rank count
+            results.episodes.update(ResultsFile(path, header).episodes)
+        keys_here = shard(keys, shards.rank, shards.size)
+    else:
+        keys_here = keys
+    todo = [key for key in keys_here if key not in results.episodes]
+    if not shards.distributed:
+        results.write(complete=not todo)
+        if not todo:
+            return _finish(results, keys, output, progress)
+    if todo:
+        job = _Job(
+            protocol, policy, checkpoint, policy_factory, device, num_workers, env_factory, record_video, output,
+            progress, shards,
+        )  # fmt: skip
+        _run(job, todo, keys_here, results, writer)
+    if shards.distributed:
+        shards.join()  # every shard is in its part file
+        if shards.rank == 0:
+            for path in shards.part_paths(output):
+                results.episodes.update(ResultsFile(path, header).episodes)
+            _finish(results, keys, output, progress)
+            for path in shards.part_paths(output):
+                path.unlink()
+        shards.join()  # the merged file is written
+        shards.leave()
+        return json.loads(Path(output).read_text())
+    return _finish(results, keys, output, progress)
+
+
+@dataclass(frozen=True)
+class _Job:
+    """What every process of one ``evaluate`` call runs with."""
+
+    protocol: RolloutProtocol
+    policy: str
+    checkpoint: str | None
+    policy_factory: Callable | None
+    device: str | None
+    num_workers: int
+    env_factory: EnvFactory
+    record_video: bool
+    output: str
+    progress: bool
+    shards: Shards
+
+
+def _run(job: _Job, todo: list, keys_here: list, results: ResultsFile, writer: ResultsFile) -> None:
+    """Load the policy and run this process's episodes ``todo`` into ``writer``."""
+    from clap_lightning.sim.workers import run_episodes
 
     chunk_policy = step_policy_factory = None
-    if policy == "model":
-        if policy_factory is not None:
-            chunk_policy = policy_factory()
+    if job.policy == "model":
+        if job.policy_factory is not None:
+            chunk_policy = job.policy_factory()
         else:
             from clap_lightning.policy import Policy
 
+            device = job.device
             if device is None:
                 import torch
 
-                device = "cuda" if torch.cuda.is_available() else None
-            chunk_policy = Policy.from_checkpoint(checkpoint, device=device)
-        check_instruction_convention(chunk_policy, protocol)
+                device = f"cuda:{job.shards.local_rank}" if torch.cuda.is_available() else None
+            chunk_policy = Policy.from_checkpoint(job.checkpoint, device=device)
+        check_instruction_convention(chunk_policy, job.protocol)
         horizon = getattr(chunk_policy, "horizon", None)
-        if horizon is not None and horizon < protocol.steps_per_query:
+        if horizon is not None and horizon < job.protocol.steps_per_query:
             raise ValueError(
                 f"the policy predicts {horizon} steps per query but the protocol executes "
-                f"{protocol.steps_per_query}; lower --protocol.action_horizon / --protocol.replan_steps"
+                f"{job.protocol.steps_per_query}; lower --protocol.action_horizon / --protocol.replan_steps"
             )
     else:
         from clap_lightning.sim.rollout import scripted_expert
 
-        step_policy_factory = policy_factory or scripted_expert
+        step_policy_factory = job.policy_factory or scripted_expert
 
-    done = [results.episodes[key] for key in keys if key in results.episodes]
+    done = [results.episodes[key] for key in keys_here if key in results.episodes]
     resumed = sum(bool(r["success"]) for r in done)
-    with EpisodeProgress(len(keys), "LIBERO eval", len(done), resumed, enabled=progress) as bar:
+    title = (
+        f"LIBERO eval (rank {job.shards.rank} of {job.shards.size})"
+        if job.shards.distributed
+        else "LIBERO eval"
+    )
+    shown = job.progress and job.shards.rank == 0
+    with EpisodeProgress(len(keys_here), title, len(done), resumed, enabled=shown) as bar:
 
         def on_result(result: EpisodeResult) -> None:
             if result.video is not None:
                 from clap_lightning.sim.video import write_episode_video
 
                 name = f"{result.suite}_task{result.task_id}_ep{result.episode}.mp4"
-                path = Path(output).with_name(Path(output).stem + "_videos") / name
+                path = Path(job.output).with_name(Path(job.output).stem + "_videos") / name
                 result.video_path = str(write_episode_video(result, str(path)))
                 result.video = result.notes = None  # the frames are in the file now
-            results.add(result)
+            writer.add(result)
             bar.update(result.success)
 
         run_episodes(
             todo,
-            protocol,
+            job.protocol,
             policy=chunk_policy,
             step_policy_factory=step_policy_factory,
-            num_workers=num_workers,
-            env_factory=env_factory,
-            record_video=record_video,
+            num_workers=job.num_workers,
+            env_factory=job.env_factory,
+            record_video=job.record_video,
             on_result=on_result,
         )
+
+
+def _finish(results: ResultsFile, keys: list, output: str, progress: bool) -> dict:
+    """Write the results file (complete when every selected episode is in it), its chart and the summary."""
     missing = [key for key in keys if key not in results.episodes]
     data = results.write(complete=not missing)
     if data["tasks"]:
@@ -337,6 +405,8 @@ def evaluate(
 
         success_chart(data, chart_path(output))
     if progress:
+        from clap_lightning.sim.chart import chart_path
+
         _print_summary(data)
         print(f"results: {output}; chart: {chart_path(output)}")
     return data
