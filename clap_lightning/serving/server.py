@@ -8,7 +8,6 @@ one model worker batches whatever is waiting (up to ``max_batch``), so concurren
 """
 
 # No `from __future__ import annotations`: FastAPI resolves the handlers' `Request` annotation at runtime.
-import asyncio
 import base64
 import binascii
 import contextlib
@@ -19,7 +18,6 @@ import io
 import json
 import logging
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -37,14 +35,6 @@ class RequestError(ValueError):
     def __init__(self, status: int, message: str) -> None:
         super().__init__(message)
         self.status = status
-
-
-@dataclass
-class _Job:
-    observation: object
-    stream: str | None
-    future: asyncio.Future
-    queued: float = field(default_factory=time.perf_counter)
 
 
 def decode_image(value, name: str) -> np.ndarray:
@@ -199,12 +189,11 @@ def create_app(
         websocket_host: interface of the websocket port.
         openpi_keys: an ``OpenpiKeys`` (where the images, state and prompt are in openpi observations).
     """
-    from concurrent.futures import ThreadPoolExecutor
-
     from fastapi import Depends, FastAPI, Request
     from fastapi.responses import JSONResponse
     from fastapi.security import HTTPBearer
 
+    from clap_lightning.serving.batching import BatchingQueue
     from clap_lightning.serving.schema import ERRORS, ActRequest, ActResponse, Health
 
     # Declared for the OpenAPI page (the lock on /act and /info); the check itself is `unauthorized` below,
@@ -213,66 +202,12 @@ def create_app(
 
     state_stats = getattr(getattr(policy, "metadata", None), "state_stats", None)
     state_dim = None if state_stats is None else state_stats.dim
-    if max_batch < 1:
-        raise ValueError(f"serve --max_batch must be at least 1, got {max_batch}")
+    batches = BatchingQueue(policy, max_batch)
     limit = int(max_body_mb * 2**20)
-    executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="policy")
-    state: dict = {"queue": None, "worker": None, "served": 0}
-
-    async def worker() -> None:
-        queue: asyncio.Queue = state["queue"]
-        loop = asyncio.get_running_loop()
-        while True:
-            jobs = [await queue.get()]
-            while len(jobs) < max_batch and not queue.empty():
-                jobs.append(queue.get_nowait())
-            started = time.perf_counter()
-            try:
-                observations, streams = [j.observation for j in jobs], [j.stream for j in jobs]
-                result = await loop.run_in_executor(executor, policy.act_with_details, observations, streams)
-            except Exception as error:  # noqa: BLE001 - every waiting client gets the failure, the worker lives on
-                log.exception("policy failed on a batch of %d", len(jobs))
-                for job in jobs:
-                    if not job.future.done():
-                        job.future.set_exception(error)
-                continue
-            inference = time.perf_counter() - started
-            chunks, parsed, texts = result
-            stats = policy.last_stats
-            for i, job in enumerate(jobs):
-                if job.future.done():  # the client went away
-                    continue
-                job.future.set_result(
-                    {
-                        "actions": chunks[i].tolist(),
-                        "text": texts[i],
-                        "status": parsed[i].status,
-                        "problems": parsed[i].problems,
-                        "timing": {
-                            "queue_s": started - job.queued,
-                            "inference_s": inference,
-                            "batch_size": len(jobs),
-                        },
-                        "decoding": None
-                        if stats is None
-                        else {
-                            "forward_passes": stats.forward_passes,
-                            "generated_tokens": stats.generated_tokens,
-                        },
-                    }
-                )
-            state["served"] += len(jobs)
-
-    async def submit(observation, stream) -> dict:
-        """Queue one observation for the batching worker and wait for its result."""
-        future = asyncio.get_running_loop().create_future()
-        await state["queue"].put(_Job(observation, stream, future))
-        return await future
 
     @contextlib.asynccontextmanager
     async def lifespan(app):
-        state["queue"] = asyncio.Queue()
-        state["worker"] = asyncio.create_task(worker())
+        batches.start()
         websocket = None
         if websocket_port is not None:
             from clap_lightning.serving.openpi import OpenpiKeys, serve_websocket
@@ -281,14 +216,13 @@ def create_app(
             keys = openpi_keys if openpi_keys is not None else OpenpiKeys()
             metadata["openpi_keys"] = dataclasses.asdict(keys)
             websocket = await serve_websocket(
-                submit, metadata, keys, state_dim, token, websocket_host, websocket_port
+                batches.submit, metadata, keys, state_dim, token, websocket_host, websocket_port
             )
         yield
         if websocket is not None:
             websocket.close()
             await websocket.wait_closed()
-        state["worker"].cancel()
-        executor.shutdown(wait=False, cancel_futures=True)
+        batches.stop()
 
     app = FastAPI(title="clap_lightning policy", lifespan=lifespan)
 
@@ -311,11 +245,7 @@ def create_app(
 
     @app.get("/health", response_model=Health)
     async def health() -> dict:
-        return {
-            "status": "ok",
-            "queued": state["queue"].qsize() if state["queue"] else 0,
-            "served": state["served"],
-        }
+        return {"status": "ok", "queued": batches.queued, "served": batches.served}
 
     @app.get("/info", responses={401: ERRORS[401]}, dependencies=[Depends(bearer)])
     async def info(request: Request):
@@ -356,7 +286,7 @@ def create_app(
         except RequestError as error:
             return refuse(error.status, str(error))
         try:
-            result = await submit(observation, stream)
+            result = await batches.submit(observation, stream)
         except Exception as error:  # noqa: BLE001
             return refuse(500, f"the policy failed: {type(error).__name__}: {error}")
         result["timing"]["total_s"] = time.perf_counter() - received
