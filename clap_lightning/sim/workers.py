@@ -213,120 +213,31 @@ class WorkerPool:
             raise ValueError(
                 "WorkerPool.run needs a chunk policy, or a step_policy_factory, not both or none"
             )
-        pending = [_Job(key) for key in keys]
-        results: list[EpisodeResult] = []
-        workers: list[_Worker] = []
-        startup_deaths = 0
-
-        def finish(result: EpisodeResult) -> None:
-            results.append(result)
-            if on_result is not None:
-                on_result(result)
-
-        def assign(worker: _Worker) -> None:
-            if not pending:
-                return
-            busy = {w.env_key for w in workers if w is not worker and w.job is not None}
-            index = next((i for i, j in enumerate(pending) if j.key[:2] == worker.env_key), None)
-            if index is None:  # prefer a task nobody is on, so each env is built once
-                index = next((i for i, j in enumerate(pending) if j.key[:2] not in busy), 0)
-            job = pending.pop(index)
-            job.attempts += 1
-            self._next_job_id += 1
-            worker.job, worker.job_id, worker.env_key = job, self._next_job_id, job.key[:2]
-            worker.env_ready, worker.query = False, None
-            worker.last_heard = time.monotonic()
-            video = self.record_video and (self.video_keys is None or job.key in self.video_keys)
-            worker.conn.send(("run", worker.job_id, *job.key, video))
-
-        def lost(worker: _Worker, reason: str) -> None:
-            nonlocal startup_deaths
-            workers.remove(worker)
-            _kill(worker)
-            job = worker.job
-            startup_deaths += not worker.heard
-            if job is not None:
-                log.warning(
-                    "worker lost (%s) on %s, attempt %d of %d",
-                    reason,
-                    job.key,
-                    job.attempts,
-                    self.max_attempts,
-                )
-                if job.attempts < self.max_attempts:
-                    pending.insert(0, job)
-                else:
-                    suite, task_id, episode = job.key
-                    finish(
-                        EpisodeResult(
-                            suite, task_id, episode, False, 0, error=f"worker {reason}", attempts=job.attempts
-                        )
-                    )
-            if startup_deaths > 2 + 2 * self.num_workers:  # a broken setup, not a bad episode
-                raise RuntimeError(
-                    f"{startup_deaths} rollout workers died before reporting anything (last: {reason}); "
-                    "run with num_workers=0 to see the error in this process"
-                )
-            if pending:
-                self.restarts += 1
-                workers.append(self._start_worker())
-                assign(workers[-1])
-
+        session = _Session(self, keys, on_result)
         try:
-            for _ in range(min(self.num_workers, len(pending))):
-                workers.append(self._start_worker())
-                assign(workers[-1])
+            session.start()
             first_query_at: float | None = None
-            while pending or any(w.job is not None for w in workers):
+            while session.pending or any(w.job is not None for w in session.workers):
+                workers = session.workers
                 ready = wait([w.conn for w in workers] + [w.process.sentinel for w in workers], timeout=0.5)
                 now = time.monotonic()
                 for worker in list(workers):
-                    if worker.conn in ready:
-                        try:
-                            while worker.conn.poll():
-                                message = worker.conn.recv()
-                                worker.last_heard, worker.heard = now, True
-                                if message[1] != worker.job_id:
-                                    continue
-                                if message[0] == "query":
-                                    worker.query, worker.env_ready = message[2], True
-                                    first_query_at = first_query_at or now
-                                elif message[0] == "ready":
-                                    worker.env_ready = True
-                                elif message[0] == "result":
-                                    result = message[2]
-                                    result.attempts = worker.job.attempts
-                                    worker.job = None
-                                    finish(result)
-                                    assign(worker)
-                        except (EOFError, OSError):
-                            lost(worker, f"died (exit code {_exitcode(worker)})")
-                            continue
-                    if (
-                        worker in workers
-                        and worker.process.sentinel in ready
-                        and not worker.process.is_alive()
-                    ):
-                        lost(worker, f"died (exit code {_exitcode(worker)})")
-                    elif worker in workers and worker.job is not None and worker.query is None:
-                        limit = (
-                            self.worker_timeout_s
-                            if worker.heard
-                            else max(self.worker_timeout_s, self.start_timeout_s)
-                        )
-                        if now - worker.last_heard > limit:
-                            lost(worker, f"made no progress for {limit:.0f} s and was killed")
-                querying = [w for w in workers if w.query is not None]
+                    if session.receive(worker, ready, now):
+                        first_query_at = first_query_at or now
+                    session.check(worker, ready, now)
+                querying = [w for w in session.workers if w.query is not None]
                 if querying and policy is not None:
                     # wait (up to batch_wait_s) for the workers whose env is ready, not those building one
-                    stepping = [w for w in workers if w.job is not None and w.query is None and w.env_ready]
+                    stepping = [
+                        w for w in session.workers if w.job is not None and w.query is None and w.env_ready
+                    ]
                     if not stepping or now - (first_query_at or now) >= self.batch_wait_s:
                         self._answer(policy, querying)
                         first_query_at = None
         finally:
-            for worker in workers:
+            for worker in session.workers:
                 _stop(worker)
-        return results
+        return session.results
 
     def _answer(self, policy: ChunkPolicy, querying: list[_Worker]) -> None:
         observations = [w.query for w in querying]
@@ -424,3 +335,112 @@ def run_episodes(
         if env is not None:
             env.close()
     return results
+
+
+class _Session:
+    """One ``WorkerPool.run``: the episodes still to run, the live workers, the results so far."""
+
+    def __init__(self, pool: WorkerPool, keys: list[Key], on_result) -> None:
+        self.pool, self.on_result = pool, on_result
+        self.pending = [_Job(key) for key in keys]
+        self.results: list[EpisodeResult] = []
+        self.workers: list[_Worker] = []
+        self.startup_deaths = 0
+
+    def start(self) -> None:
+        for _ in range(min(self.pool.num_workers, len(self.pending))):
+            self.workers.append(self.pool._start_worker())
+            self.assign(self.workers[-1])
+
+    def finish(self, result: EpisodeResult) -> None:
+        self.results.append(result)
+        if self.on_result is not None:
+            self.on_result(result)
+
+    def assign(self, worker: _Worker) -> None:
+        """Give an idle worker the next episode: one of its own env's task if any, else a task nobody is on."""
+        pending, pool = self.pending, self.pool
+        if not pending:
+            return
+        busy = {w.env_key for w in self.workers if w is not worker and w.job is not None}
+        index = next((i for i, j in enumerate(pending) if j.key[:2] == worker.env_key), None)
+        if index is None:  # prefer a task nobody is on, so each env is built once
+            index = next((i for i, j in enumerate(pending) if j.key[:2] not in busy), 0)
+        job = pending.pop(index)
+        job.attempts += 1
+        pool._next_job_id += 1
+        worker.job, worker.job_id, worker.env_key = job, pool._next_job_id, job.key[:2]
+        worker.env_ready, worker.query = False, None
+        worker.last_heard = time.monotonic()
+        video = pool.record_video and (pool.video_keys is None or job.key in pool.video_keys)
+        worker.conn.send(("run", worker.job_id, *job.key, video))
+
+    def receive(self, worker: _Worker, ready: list, now: float) -> bool:
+        """Read a worker's messages; True when it sent a query."""
+        if worker.conn not in ready:
+            return False
+        queried = False
+        try:
+            while worker.conn.poll():
+                message = worker.conn.recv()
+                worker.last_heard, worker.heard = now, True
+                if message[1] != worker.job_id:
+                    continue
+                if message[0] == "query":
+                    worker.query, worker.env_ready = message[2], True
+                    queried = True
+                elif message[0] == "ready":
+                    worker.env_ready = True
+                elif message[0] == "result":
+                    result = message[2]
+                    result.attempts = worker.job.attempts
+                    worker.job = None
+                    self.finish(result)
+                    self.assign(worker)
+        except (EOFError, OSError):
+            self.lost(worker, f"died (exit code {_exitcode(worker)})")
+        return queried
+
+    def check(self, worker: _Worker, ready: list, now: float) -> None:
+        """Replace a worker that died or made no progress for too long."""
+        if worker not in self.workers:
+            return
+        if worker.process.sentinel in ready and not worker.process.is_alive():
+            self.lost(worker, f"died (exit code {_exitcode(worker)})")
+        elif worker.job is not None and worker.query is None:
+            pool = self.pool
+            limit = (
+                pool.worker_timeout_s if worker.heard else max(pool.worker_timeout_s, pool.start_timeout_s)
+            )
+            if now - worker.last_heard > limit:
+                self.lost(worker, f"made no progress for {limit:.0f} s and was killed")
+
+    def lost(self, worker: _Worker, reason: str) -> None:
+        """A worker is gone: retry its episode (or record the failure) and start a replacement."""
+        pool = self.pool
+        self.workers.remove(worker)
+        _kill(worker)
+        job = worker.job
+        self.startup_deaths += not worker.heard
+        if job is not None:
+            log.warning(
+                "worker lost (%s) on %s, attempt %d of %d", reason, job.key, job.attempts, pool.max_attempts
+            )
+            if job.attempts < pool.max_attempts:
+                self.pending.insert(0, job)
+            else:
+                suite, task_id, episode = job.key
+                self.finish(
+                    EpisodeResult(
+                        suite, task_id, episode, False, 0, error=f"worker {reason}", attempts=job.attempts
+                    )
+                )
+        if self.startup_deaths > 2 + 2 * pool.num_workers:  # a broken setup, not a bad episode
+            raise RuntimeError(
+                f"{self.startup_deaths} rollout workers died before reporting anything (last: {reason}); "
+                "run with num_workers=0 to see the error in this process"
+            )
+        if self.pending:
+            pool.restarts += 1
+            self.workers.append(pool._start_worker())
+            self.assign(self.workers[-1])
