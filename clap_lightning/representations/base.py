@@ -122,11 +122,16 @@ class Representation(ABC):
 
         reasoning = self.reasoning(chunk, units)
         context = RenderContext(bins, reasoning, self.mask_p_max, self.unmasked_prob, rng)
+        bound = getattr(
+            self, "_bound", None
+        )  # binding tokenizes the literals: once per tokenizer, not per sample
+        if bound is None or bound[0] is not tokenizer or bound[1] != ids:
+            bound = self._bound = (tokenizer, ids, bind_segments(self.segments(), tokenizer, ids))
         inputs: list[int] = []
         labels: list[int] = []
         action_mask: list[bool] = []
         text = ""
-        for segment in bind_segments(self.segments(), tokenizer, ids):
+        for segment in bound[2]:
             part = segment.render(tokenizer, context)
             inputs += part.input_ids
             labels += part.labels

@@ -287,8 +287,7 @@ def evaluate(
     writer = results
     if shards.distributed:  # this rank's shard goes to its own part file; rank 0 merges them at the end
         writer = ResultsFile(shards.part_path(output), header, overwrite=overwrite)
-        for path in shards.part_paths(output):  # earlier runs' parts, whatever their rank count
-            results.episodes.update(ResultsFile(path, header).episodes)
+        _read_parts(results, shards, output, header)  # earlier runs' parts, whatever their rank count
         keys_here = shard(keys, shards.rank, shards.size)
     else:
         keys_here = keys
@@ -306,8 +305,7 @@ def evaluate(
     if shards.distributed:
         shards.join()  # every shard is in its part file
         if shards.rank == 0:
-            for path in shards.part_paths(output):
-                results.episodes.update(ResultsFile(path, header).episodes)
+            _read_parts(results, shards, output, header)
             _finish(results, keys, output, progress)
             for path in shards.part_paths(output):
                 path.unlink()
@@ -394,6 +392,12 @@ def _run(job: _Job, todo: list, keys_here: list, results: ResultsFile, writer: R
             record_video=job.record_video,
             on_result=on_result,
         )
+
+
+def _read_parts(results: ResultsFile, shards: Shards, output: str, header: dict) -> None:
+    """Add the episodes of every part file beside ``output`` (each checked against ``header``)."""
+    for path in shards.part_paths(output):
+        results.episodes.update(ResultsFile(path, header).episodes)
 
 
 def _finish(results: ResultsFile, keys: list, output: str, progress: bool) -> dict:
