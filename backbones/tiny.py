@@ -16,13 +16,17 @@ class TinyBackbone(HFBackbone):
     Args:
         architecture: ``qwen3_5`` (the default backbones' architecture), ``qwen3_vl`` or ``qwen2_5_vl``.
         size: ``micro`` (≈ 1 M parameters; fast, for unit tests, but its vision tower is too small to tell
-            camera frames apart) or ``small`` (a vision tower that learns to see on a CPU: the quickstart's).
-        vocab_size: embedding rows (e.g. 248320 to measure memory at Qwen3.5's real vocabulary size).
+            camera frames apart), ``small`` (a vision tower that learns to see on a CPU: the quickstart's), or a
+            released Qwen3.5 size, ``0.8B``, ``2B`` or ``4B`` (the checkpoints' config with random weights,
+            built from the config on every load: for speed and memory measurements at the sizes users train).
+        vocab_size: embedding rows (e.g. 248320 to measure memory at Qwen3.5's real vocabulary size; the
+            released sizes always have it).
         dtype: weight dtype.
         lora: LoRA settings; None trains all weights.
         gradient_checkpointing: recompute activations in the backward pass.
         freeze_vision: keep the vision tower's weights fixed.
-        pretrained: load the built (random) weights; False builds from the config only.
+        pretrained: load the built (random) weights; False builds from the config only (the released sizes
+            always are).
     """
 
     def __init__(
@@ -39,6 +43,7 @@ class TinyBackbone(HFBackbone):
         from transformers.utils import logging as hf_logging
 
         from clap_lightning.tiny import tiny_model_path
+        from clap_lightning.tiny.real_sizes import REAL_SIZES
 
         shown = hf_logging.is_progress_bar_enabled()
         hf_logging.disable_progress_bar()  # "Loading weights" of a 1 M-parameter local model is only noise
@@ -49,7 +54,7 @@ class TinyBackbone(HFBackbone):
                 lora=lora,
                 gradient_checkpointing=gradient_checkpointing,
                 freeze_vision=freeze_vision,
-                pretrained=pretrained,
+                pretrained=pretrained and size not in REAL_SIZES,  # no weights are written for those
             )
         finally:
             if shown:

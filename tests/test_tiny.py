@@ -269,3 +269,69 @@ def test_small_size_rotates_whole_heads_and_micro_keeps_qwen35s_share(processor)
     micro = model_config_for("qwen3_5", processor.tokenizer, size="micro").text_config.rope_parameters
     assert (small["partial_rotary_factor"], small["mrope_section"]) == (1.0, [8, 4, 4])
     assert (micro["partial_rotary_factor"], micro["mrope_section"]) == (0.25, [2, 1, 1])
+
+
+@pytest.mark.parametrize(
+    "size, hidden, layers, linear_value_heads, vision_depth, billions",
+    [
+        ("0.8B", 1024, 24, 16, 12, (0.8, 0.9)),
+        ("2B", 2048, 24, 16, 24, (2.0, 2.4)),
+        ("4B", 2560, 32, 32, 24, (4.3, 4.7)),
+    ],
+)
+def test_released_sizes_have_the_model_cards_shapes(
+    size, hidden, layers, linear_value_heads, vision_depth, billions
+):
+    """The released Qwen3.5 configs, built on the meta device (no memory): every fourth layer full attention,
+    248,320 tied vocabulary rows, and a parameter count within the model card's rounded size."""
+    from backbones.qwen3_5 import QWEN3_5_SIZES
+    from clap_lightning.tiny.real_sizes import REAL_SIZES, real_size_config
+    from clap_lightning.tiny.tokenizer import train_tokenizer
+
+    assert list(REAL_SIZES) == list(QWEN3_5_SIZES)  # the same names as the hub backbone's sizes
+    config = real_size_config(size, train_tokenizer("qwen3_5", seed=0))
+    text = config.text_config
+    assert (text.hidden_size, text.num_hidden_layers, text.linear_num_value_heads) == (
+        hidden,
+        layers,
+        linear_value_heads,
+    )
+    assert text.layer_types[:4] == ["linear_attention"] * 3 + ["full_attention"]
+    assert text.layer_types.count("full_attention") == layers // 4
+    assert (text.head_dim, text.vocab_size, text.rope_parameters["mrope_section"]) == (
+        256,
+        248320,
+        [11, 11, 10],
+    )
+    assert config.vision_config.depth == vision_depth and config.vision_config.out_hidden_size == hidden
+    with torch.device("meta"):
+        model = AutoModelForImageTextToText.from_config(config)
+    assert model.get_output_embeddings().weight is model.get_input_embeddings().weight  # tied
+    count = sum(p.numel() for p in model.parameters()) / 1e9
+    assert billions[0] <= count <= billions[1]
+
+
+def test_released_size_folder_holds_no_weights(tmp_path):
+    """A released size writes its config, tokenizer and the released processor's minimum, not gigabytes of
+    random weights (the backbone builds them from the config)."""
+    path = make_tiny_model(str(tmp_path / "real"), size="0.8B")
+    names = sorted(p.name for p in (tmp_path / "real").iterdir())
+    assert "config.json" in names and not any(n.endswith(".safetensors") for n in names)
+    register_processors()
+    processor = AutoProcessor.from_pretrained(path)
+    assert processor.image_processor.size["shortest_edge"] == 256 * 256
+    with open(os.path.join(path, "config.json")) as handle:
+        assert json.load(handle)["text_config"]["hidden_size"] == 1024
+
+
+def test_released_sizes_fail_clearly(tmp_path):
+    with pytest.raises(
+        ValueError, match="'0.8B' is a released Qwen3.5 size: it needs architecture 'qwen3_5'"
+    ):
+        make_tiny_model(str(tmp_path / "a"), architecture="qwen3_vl", size="0.8B")
+    with pytest.raises(
+        ValueError, match=r"'1B' is not a model size; choose a tiny one \(micro, small\) or a released"
+    ):
+        tiny_model_path(size="1B")
+    with pytest.raises(ValueError, match="248320 vocabulary rows, not 4096"):
+        make_tiny_model(str(tmp_path / "b"), size="2B", vocab_size=4096)

@@ -35,16 +35,16 @@ def make_tiny_model(
         vocab_size: Rows of the embedding and lm_head; defaults to the tokenizer size rounded up to 64. Give the real
             vocabulary size (248320 for Qwen3.5) to measure logits memory at real scale; extra ids are never produced
             by the tokenizer.
+        size: a tiny size (``micro``, ``small``) or a released Qwen3.5 size (``0.8B``, ``2B``, ``4B``: the
+            config, tokenizer and processor only, no weights; the model is built from the config with random
+            weights when loaded, for speed and memory measurements).
         seed: Seed of the weights and of the tokenizer corpus.
         overwrite: Replace `output` if it already holds files.
 
     Returns:
         The output folder.
     """
-    _check_architecture(architecture)
-    from clap_lightning.tiny.configs import tiny_size
-
-    tiny_size(size)  # an unknown size fails before anything is written
+    _check_size(architecture, size)  # an unknown size fails before anything is written
     out = Path(output)
     if out.exists() and any(out.iterdir()):
         if not overwrite:
@@ -57,21 +57,29 @@ def make_tiny_model(
 
     from backbones.processors import processor_class_for, register_processors
     from clap_lightning.tiny.configs import image_processor_for, model_config_for
+    from clap_lightning.tiny.real_sizes import REAL_SIZES, VOCAB_SIZE, real_size_config
     from clap_lightning.tiny.tokenizer import train_tokenizer
 
     tokenizer = train_tokenizer(architecture, seed=seed)
-    config = model_config_for(architecture, tokenizer, vocab_size, size)
-    with torch.random.fork_rng(devices=[]):  # seed the weights without touching the caller's generator
-        torch.manual_seed(seed)
-        model = AutoModelForImageTextToText.from_config(config, dtype=torch.float32)
     ids = _ids(tokenizer)
-    model.generation_config = GenerationConfig(
+    generation = GenerationConfig(
         eos_token_id=[ids["<|im_end|>"], ids["<|endoftext|>"]],
         pad_token_id=ids["<|endoftext|>"],
         do_sample=False,
         max_new_tokens=256,
     )
-    model.save_pretrained(out)
+    if size in REAL_SIZES:  # gigabytes of random weights are not worth writing: built from the config instead
+        if vocab_size not in (None, VOCAB_SIZE):
+            raise ValueError(f"size {size!r} has Qwen3.5's {VOCAB_SIZE} vocabulary rows, not {vocab_size}")
+        real_size_config(size, tokenizer).save_pretrained(out)
+        generation.save_pretrained(out)
+    else:
+        config = model_config_for(architecture, tokenizer, vocab_size, size)
+        with torch.random.fork_rng(devices=[]):  # seed the weights without touching the caller's generator
+            torch.manual_seed(seed)
+            model = AutoModelForImageTextToText.from_config(config, dtype=torch.float32)
+        model.generation_config = generation
+        model.save_pretrained(out)
 
     register_processors()
     chat_template = (_TEMPLATES / f"{architecture}.jinja").read_text()
@@ -96,14 +104,11 @@ def tiny_model_path(architecture: str = "qwen3_5", vocab_size: int | None = None
         vocab_size: As in `make_tiny_model`.
         size: As in `make_tiny_model`.
     """
-    _check_architecture(architecture)
-    from clap_lightning.tiny.configs import tiny_size
-
-    tiny_size(size)
+    dims = _check_size(architecture, size)
     root = Path(os.environ.get("CLAP_LIGHTNING_CACHE") or Path.home() / ".cache" / "clap_lightning")
     # The micro size keeps the folder name it had before sizes existed, so existing caches stay valid; other sizes
     # carry a digest of their dimensions, so that changing a size's definition builds a new folder.
-    suffix = "" if size == "micro" else f"-{size}-{_digest(tiny_size(size).to_dict())}"
+    suffix = "" if size == "micro" else f"-{size}-{_digest(dims.to_dict())}"
     name = (
         f"tiny-{architecture}{suffix}"
         + (f"-vocab{vocab_size}" if vocab_size else "")
@@ -137,6 +142,24 @@ def _digest(value: dict) -> str:
     import json
 
     return hashlib.sha256(json.dumps(value, sort_keys=True).encode()).hexdigest()[:8]
+
+
+def _check_size(architecture: str, size: str):
+    """The dimensions of ``size`` (a tiny or a released size) for ``architecture``; a clear error otherwise."""
+    _check_architecture(architecture)
+    from clap_lightning.tiny.configs import SIZES, tiny_size
+    from clap_lightning.tiny.real_sizes import REAL_SIZES
+
+    if size in REAL_SIZES:
+        if architecture != "qwen3_5":
+            raise ValueError(f"size {size!r} is a released Qwen3.5 size: it needs architecture 'qwen3_5'")
+        return REAL_SIZES[size]
+    if size not in SIZES:
+        raise ValueError(
+            f"{size!r} is not a model size; choose a tiny one ({', '.join(SIZES)}) or a released Qwen3.5 "
+            f"size ({', '.join(REAL_SIZES)})"
+        )
+    return tiny_size(size)
 
 
 def _check_architecture(architecture: str) -> None:

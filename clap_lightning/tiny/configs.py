@@ -180,9 +180,12 @@ def image_processor_for(architecture: str, size: str = "micro"):
 
     Args:
         architecture: "qwen3_5", "qwen3_vl" or "qwen2_5_vl".
-        size: a name in `SIZES` (its ``min_image_side``; Qwen2.5-VL keeps its own minimum).
+        size: a name in `SIZES` (its ``min_image_side``; Qwen2.5-VL keeps its own minimum) or in
+            ``real_sizes.REAL_SIZES`` (the released processor's minimum).
     """
-    side = tiny_size(size).min_image_side
+    from clap_lightning.tiny.real_sizes import MIN_IMAGE_SIDE, REAL_SIZES
+
+    side = MIN_IMAGE_SIDE if size in REAL_SIZES else tiny_size(size).min_image_side
     from transformers.models.qwen2_vl.image_processing_pil_qwen2_vl import Qwen2VLImageProcessorPil
 
     if architecture == "qwen2_5_vl":
