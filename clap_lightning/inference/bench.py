@@ -60,13 +60,42 @@ def bench(
             Graphs compile on first use of each chunk width: use enough ``warmup`` queries to meet them all, or
             the compilation lands in measured queries.
     """
-    from transformers import LogitsProcessorList
-
     from clap_lightning.policy import Policy
 
     if threads is not None:
         torch.set_num_threads(threads)
     policy = Policy.from_checkpoint(checkpoint, device=device, max_draft=max_draft, compile=compile)
+    return bench_policy(
+        policy, data, episode, queries, warmup, batch_size, output=output, label=str(checkpoint)
+    )
+
+
+def bench_policy(
+    policy,
+    data: str | None = None,
+    episode: int = 0,
+    queries: int = 10,
+    warmup: int = 1,
+    batch_size: int = 1,
+    methods: list[str] | None = None,
+    equal_lengths: bool = False,
+    output: str | None = None,
+    label: str = "",
+) -> dict:
+    """``bench`` on a policy already built (on its device, with its decoding options).
+
+    Args:
+        policy: the ``Policy`` to measure.
+        data, episode, queries, warmup, batch_size, output: as in ``bench``.
+        methods: the decoding paths to run (names as printed); None runs all. ``generate+grammar`` always
+            runs: it is the reference of the identical column.
+        equal_lengths: plain ``generate`` writes at least as many tokens per query as the reference did (for
+            random weights, whose digits-only text ends anywhere); off, it ends where the model writes its end.
+        label: what the report names as the checkpoint.
+    """
+    from transformers import LogitsProcessorList
+
+    device = str(next(policy.backbone.model.parameters()).device)
     count = warmup + queries
     observations = _observations(policy, data, episode, count * batch_size)
     batches = [observations[i * batch_size : (i + 1) * batch_size] for i in range(count)]
@@ -75,12 +104,16 @@ def bench(
     ids = policy.ids
     digits = DigitsOnlyProcessor([*ids.digits, ids.space, ids.eos])
 
-    def plain_generate(x, processor):
+    reference_lengths: list[int] = []  # per query, from generate+grammar (which runs first)
+
+    def plain_generate(x, processor, query):
         model_inputs = _to_device(policy, x)
         output = policy.backbone.generate(
             **model_inputs,
             logits_processor=LogitsProcessorList([processor]),
             max_new_tokens=policy.max_new_tokens,
+            # random weights end a digits-only text anywhere: write as many tokens as the reference did
+            min_new_tokens=reference_lengths[query] if equal_lengths else None,
             do_sample=False,
             eos_token_id=ids.eos,
             pad_token_id=policy.pad_id,
@@ -88,28 +121,34 @@ def bench(
         rows = [policy._trim(r) for r in output[:, x["input_ids"].shape[1] :].tolist()]
         return rows, max(len(r) for r in rows)
 
-    def grammar_generate(x, previous):
+    def grammar_generate(x, previous, query):
         rows = policy.generate_tokens(x, fast=False)
+        reference_lengths.append(max(len(r) for r in rows))
         return rows, policy.last_stats.forward_passes
 
     def fast(x, previous, stream):
         rows = policy.generate_tokens(x, references=previous if stream else None, fast=True)
         return rows, policy.last_stats.forward_passes
 
-    methods = {
-        "generate+digits (VLA-0)": lambda x, prev: plain_generate(x, digits),
+    paths = {
         "generate+grammar": grammar_generate,
-        "fast (cold)": lambda x, prev: fast(x, prev, False),
-        "fast (stream)": lambda x, prev: fast(x, prev, True),
+        "generate+digits (VLA-0)": lambda x, prev, query: plain_generate(x, digits, query),
+        "fast (cold)": lambda x, prev, query: fast(x, prev, False),
+        "fast (stream)": lambda x, prev, query: fast(x, prev, True),
     }
+    if methods is not None:
+        unknown = sorted(set(methods) - set(paths))
+        if unknown:
+            raise ValueError(f"bench methods {unknown} are not among {list(paths)}")
+        paths = {n: run for n, run in paths.items() if n in methods or n == "generate+grammar"}
     results, outputs = {}, {}
-    for name, run in methods.items():
+    for name, run in paths.items():
         previous, latencies, passes, tokens, rows_out = None, [], [], [], []
         _reset_peak(device)
         for i, x in enumerate(inputs):
             _sync(device)
             start = time.perf_counter()
-            rows, forward_passes = run(x, previous)
+            rows, forward_passes = run(x, previous, i)
             _sync(device)
             elapsed = time.perf_counter() - start
             previous = rows
@@ -128,20 +167,19 @@ def bench(
         }
         outputs[name] = rows_out
     reference = outputs["generate+grammar"]
+    baseline = results.get("generate+digits (VLA-0)", results["generate+grammar"])
     for name, result in results.items():
         result["identical_to_grammar_generate"] = outputs[name] == reference
-        result["latency_ratio_vs_vla0_generate"] = (
-            result["latency_s"] / results["generate+digits (VLA-0)"]["latency_s"]
-        )
+        result["latency_ratio_vs_vla0_generate"] = result["latency_s"] / baseline["latency_s"]
         result["passes_per_token"] = result["forward_passes"] / max(result["generated_tokens"], 1)
     report = {
-        "checkpoint": str(checkpoint),
+        "checkpoint": label,
         "device": str(next(model.parameters()).device),
         "threads": torch.get_num_threads(),
         "queries": queries,
         "warmup": warmup,
         "batch_size": batch_size,
-        "compile": compile,
+        "compile": policy.compile,
         "representation": type(policy.representation).__name__,
         "methods": results,
     }

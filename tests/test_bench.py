@@ -1,0 +1,48 @@
+"""Tests of ``bench``: every decoding path measured on the same queries, the fast ones token-identical."""
+
+import json
+
+import pytest
+import torch
+
+from clap_lightning.inference.bench import bench, bench_policy
+from clap_lightning.policy import Policy
+from tests.inference_helpers import train_checkpoint
+
+torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    return train_checkpoint(tmp_path_factory.mktemp("bench"), "clap", steps=40)
+
+
+def test_bench_runs_every_path_on_the_same_queries(checkpoint, tmp_path):
+    out = tmp_path / "bench.json"
+    report = bench(checkpoint, queries=2, warmup=1, output=str(out))
+    methods = report["methods"]
+    assert list(methods) == ["generate+grammar", "generate+digits (VLA-0)", "fast (cold)", "fast (stream)"]
+    for name in ("fast (cold)", "fast (stream)"):
+        assert methods[name]["identical_to_grammar_generate"]
+        assert methods[name]["forward_passes"] < methods["generate+grammar"]["forward_passes"]
+    assert methods["generate+digits (VLA-0)"]["latency_ratio_vs_vla0_generate"] == 1.0
+    assert (
+        json.loads(out.read_text())["methods"]["fast (cold)"]["generated_tokens"]
+        == (methods["fast (cold)"]["generated_tokens"])
+    )
+
+
+def test_bench_policy_selects_methods_and_matches_lengths(checkpoint):
+    policy = Policy.from_checkpoint(checkpoint)
+    report = bench_policy(
+        policy, queries=1, warmup=0, methods=["generate+digits (VLA-0)"], equal_lengths=True
+    )
+    methods = report["methods"]
+    assert list(methods) == ["generate+grammar", "generate+digits (VLA-0)"]  # the reference always runs
+    # a digits-only text writes at least as many tokens as the reference query did
+    assert (
+        methods["generate+digits (VLA-0)"]["generated_tokens"]
+        >= methods["generate+grammar"]["generated_tokens"]
+    )
+    with pytest.raises(ValueError, match=r"bench methods \['fast'\] are not among"):
+        bench_policy(policy, queries=1, warmup=0, methods=["fast"])
