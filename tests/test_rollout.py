@@ -38,6 +38,27 @@ def test_success_ends_episode_at_once_and_replan_steps():
     assert (result.steps, result.queries) == (30, 4)
 
 
+def test_after_success_goes_on_that_many_steps_and_says_so():
+    """``record`` keeps the expert's release and retreat: the loop runs ``after_success`` more steps (one query
+    each at ``action_horizon`` 1), its queries flagged ``succeeded``, and every step's frames are rendered."""
+    from clap_lightning.sim.rollout import drive, episode_loop
+
+    env = FakeLiberoEnv("libero_goal", 1)
+    flags = []
+
+    def act(query):
+        flags.append((query.step, query.succeeded))
+        return np.array([[1.0, 0, 0, 0, 0, 0, -1]])
+
+    protocol = RolloutProtocol(action_horizon=1)
+    result = drive(episode_loop(env, 3, protocol, needs_images=True, after_success=4), act)
+    assert result.success and result.steps == 10 + 13 + 4  # success at the 13th policy step (goal 0.65)
+    assert [step for step, succeeded in flags if succeeded] == [23, 24, 25, 26]
+    assert len(flags) == 13 + 4 and env.renders == 13 + 4
+    result = drive(episode_loop(env, 3, protocol, needs_images=True), act)
+    assert result.steps == 10 + 13  # without after_success the episode ends at its success
+
+
 class CountingChunkPolicy:
     """The k-th query's chunk moves by k at every step of the chunk (horizon 3)."""
 

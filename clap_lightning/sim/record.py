@@ -92,41 +92,62 @@ def record_episode(
 ) -> tuple[dict, bool]:
     """Run one protocol episode with the expert, rendering every recorded step; return its arrays and success.
 
-    The protocol: reset, set init state ``episode``, :data:`NUM_WAIT_STEPS` unrecorded wait steps, then up to
-    ``max_steps`` expert steps, stopping ``after_success`` steps after success (the expert goes on with its plan:
-    release, retreat). Step ``t`` stores the observation the action was chosen from; ``arrays["success_step"]``
-    is the step whose action reached success. Without ``render`` nothing is rendered and the arrays have no
-    camera frames (the physics, and so the expert's actions, are the same).
-    """
-    from clap_lightning.sim.env import quat_to_axis_angle
+    The episode is the shared loop's (``rollout.episode_loop``, as ``evaluate`` runs it): reset, set init state
+    ``episode``, :data:`NUM_WAIT_STEPS` unrecorded wait steps, then up to ``max_steps`` expert steps, one action
+    per query, stopping ``after_success`` steps after success (the expert goes on with its plan: release,
+    retreat). Step ``t`` stores the observation the action was chosen from; ``arrays["success_step"]`` is the
+    step whose action reached success. Without ``render`` nothing is rendered and the arrays have no camera
+    frames (the physics, and so the expert's actions, are the same).
 
-    obs = env.reset(episode, render=False)
-    expert.reset(env)
-    for i in range(NUM_WAIT_STEPS):
-        obs, _, _, _ = env.step(WAIT_ACTION, render=render and i == NUM_WAIT_STEPS - 1)
-    cameras = ("agentview_rgb", "eye_in_hand_rgb") if render else ()
-    keys = (
-        "actions",
-        *cameras,
-        "gripper_states",
-        "joint_states",
-        "ee_states",
-        "states",
+    Raises:
+        RuntimeError: the episode raised (the expert, the env); the message names the step.
+    """
+    from clap_lightning.sim.protocol import RolloutProtocol
+    from clap_lightning.sim.rollout import drive, episode_loop
+
+    protocol = RolloutProtocol(
+        num_wait_steps=NUM_WAIT_STEPS, wait_action=list(WAIT_ACTION), max_steps=max_steps, action_horizon=1
     )
-    steps = {key: [] for key in keys}
-    steps["robot_states"] = []
-    done, success_step, remaining = False, None, after_success
-    for t in range(max_steps + after_success):
-        if success_step is None and t >= max_steps:
-            break
-        action = expert.act(obs)
+    recorder = _Recorder(env, expert, action_noise, rng, render)
+    loop = episode_loop(
+        env, episode, protocol, needs_images=render, after_success=after_success, on_reset=recorder.reset
+    )
+    result = drive(loop, recorder.act)
+    if result.error is not None:
+        raise RuntimeError(f"{result.error} (after {result.steps} steps)")
+    return recorder.arrays(result.success), result.success
+
+
+class _Recorder:
+    """Answers an episode loop's queries with the expert, one action each, and keeps what LIBERO's demo files
+    store of every step: the observation the action was chosen from, the robot and simulator states, and the
+    expert's action. With ``action_noise`` (DART) the env executes a perturbed translation and the file stores
+    the expert's own action, so the demo visits states just off the nominal path, labelled with its correction."""
+
+    def __init__(self, env, expert, action_noise: float, rng, render: bool) -> None:
+        self.env, self.expert, self.action_noise, self.rng = env, expert, action_noise, rng
+        cameras = ("agentview_rgb", "eye_in_hand_rgb") if render else ()
+        keys = ("actions", *cameras, "gripper_states", "joint_states", "ee_states", "states", "robot_states")
+        self.steps: dict[str, list] = {key: [] for key in keys}
+        self.render, self.success_step = render, None
+
+    def reset(self, raw_obs: dict) -> None:
+        """The expert reads its sub-tasks and the fixtures' geometry from the env just reset."""
+        self.expert.reset(self.env)
+
+    def act(self, query) -> np.ndarray:
+        from clap_lightning.sim.env import quat_to_axis_angle
+
+        obs = query.raw_obs
+        if query.succeeded and self.success_step is None:
+            self.success_step = len(self.steps["actions"]) - 1  # the previous action reached success
+        action = self.expert.act(obs)
         executed = action
-        if action_noise > 0:
-            # DART-style: the env executes a perturbed action, the file stores the expert's own, so the demo
-            # visits states just off the nominal path and labels them with the expert's correction.
+        if self.action_noise > 0:
             executed = action.copy()
-            executed[:3] = np.clip(executed[:3] + rng.normal(0.0, action_noise, 3), -1.0, 1.0)
-        if render:
+            executed[:3] = np.clip(executed[:3] + self.rng.normal(0.0, self.action_noise, 3), -1.0, 1.0)
+        steps = self.steps
+        if self.render:
             steps["agentview_rgb"].append(obs["agentview_image"])
             steps["eye_in_hand_rgb"].append(obs["robot0_eye_in_hand_image"])
         steps["gripper_states"].append(obs["robot0_gripper_qpos"])
@@ -137,19 +158,17 @@ def record_episode(
         steps["robot_states"].append(
             np.hstack([obs["robot0_gripper_qpos"], obs["robot0_eef_pos"], obs["robot0_eef_quat"]])
         )
-        steps["states"].append(env.env.get_sim_state())
+        steps["states"].append(self.env.env.get_sim_state())
         steps["actions"].append(action)
-        obs, _, done, _ = env.step(executed, render=render)
-        if success_step is None and done:
-            success_step = t
-        elif success_step is not None:
-            remaining -= 1
-        if success_step is not None and remaining == 0:
-            break
-    arrays = {key: np.stack(values) for key, values in steps.items()}
-    arrays["actions"] = arrays["actions"].astype(np.float64)
-    arrays["success_step"] = success_step
-    return arrays, success_step is not None
+        return np.asarray(executed, dtype=np.float64)[None]
+
+    def arrays(self, success: bool) -> dict:
+        arrays = {key: np.stack(values) for key, values in self.steps.items()}
+        arrays["actions"] = arrays["actions"].astype(np.float64)
+        if success and self.success_step is None:  # the episode ended at its success (no after_success)
+            self.success_step = len(self.steps["actions"]) - 1
+        arrays["success_step"] = self.success_step
+        return arrays
 
 
 def _write(path: str, env: LiberoEnv, demos: list[tuple[int, dict]], config: dict) -> None:

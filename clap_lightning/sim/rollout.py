@@ -71,6 +71,8 @@ class Query:
     """The env's raw observation (object poses etc., for privileged policies)."""
     step: int
     """Env steps taken so far in the episode (wait steps included)."""
+    succeeded: bool = False
+    """The task succeeded at an earlier step (the loop goes on only with ``after_success``)."""
 
 
 @dataclass
@@ -181,15 +183,20 @@ def episode_loop(
     needs_images: bool = True,
     record_video: bool = False,
     on_step: Callable[[int], None] | None = None,
+    after_success: int = 0,
+    on_reset: Callable[[dict], None] | None = None,
 ) -> EpisodeLoop:
     """Run episode ``episode`` of ``env``'s task under ``protocol``; yields queries, returns the result.
 
     ``env.reset(episode)`` starts from init state ``episode``; ``num_wait_steps`` wait actions follow, then
     the policy is queried every ``protocol.steps_per_query`` steps (or earlier if its chunk is shorter; with
     ``protocol.ensemble`` every step, acting on the ensemble of the chunks that cover it) until the env
-    reports success (``done``) or ``step_limit + num_wait_steps`` env steps ran. Camera
-    frames are rendered only for the steps whose observation the policy will see, unless a video is
-    recorded. Any exception ends the episode as a failure with its message in ``error``.
+    reports success (``done``) or ``step_limit + num_wait_steps`` env steps ran; with ``after_success`` the
+    episode goes on that many steps after the success (queries then say ``succeeded``: ``record`` keeps the
+    expert's release and retreat). Camera frames are rendered only for the steps whose observation the policy
+    will see, unless a video is recorded. ``on_reset`` is called with the reset observation, before the wait
+    steps; ``on_step`` with the env steps taken after each step. Any exception ends the episode as a failure
+    with its message in ``error``.
     """
     start = time.perf_counter()
     wait, per_query = protocol.num_wait_steps, protocol.steps_per_query
@@ -201,12 +208,15 @@ def episode_loop(
     try:
         raw = env.reset(episode, render=record_video or (needs_images and wait == 0))
         result.instruction = env.instruction
+        if on_reset is not None:
+            on_reset(raw)
         if record_video:
             frames.append(_video_frame(env, raw))
             result.notes = []
         queue: list[np.ndarray] = []
         ensemble = TemporalEnsemble(protocol.ensemble) if protocol.ensemble is not None else None
-        while t < total:
+        extra = None  # once the task has succeeded: the steps still to run (after_success)
+        while t < total if extra is None else extra > 0:
             if t < wait:
                 action = wait_action
             else:
@@ -215,7 +225,7 @@ def episode_loop(
                     if needs_images and not _has_frames(raw):
                         raw = {**raw, **env.render_observation()}
                     observation = env.to_observation(raw) if needs_images else None
-                    answer = yield Query(observation, raw, t)
+                    answer = yield Query(observation, raw, t, succeeded=extra is not None)
                     note = None
                     if isinstance(answer, tuple):
                         answer, note = answer
@@ -228,16 +238,21 @@ def episode_loop(
                     if record_video:
                         result.notes.append({"step": t, "chunk": np.asarray(queue).tolist(), **(note or {})})
                 action = queue.pop(0)
-            next_is_query = t + 1 >= wait and not queue and t + 1 < total
+            going_on = t + 1 < total if extra is None else extra > 1
+            next_is_query = t + 1 >= wait and not queue and going_on
             raw, _, done, _ = env.step(action, render=record_video or (needs_images and next_is_query))
             t += 1
             if record_video:
                 frames.append(_video_frame(env, raw))
             if on_step is not None:
                 on_step(t)
-            if done:
+            if extra is not None:
+                extra -= 1
+            elif done:
                 result.success = True
-                break
+                if after_success == 0:
+                    break
+                extra = after_success
     except GeneratorExit:
         raise
     except Exception as error:  # an episode's exception is a failure, never the end of the evaluation
