@@ -111,7 +111,7 @@ def test_concurrent_requests_are_batched(server):
 
 
 def test_a_policy_trained_with_the_robot_state_requires_it_in_each_request():
-    from clap_lightning.serving.server import RequestError, parse_request
+    from clap_lightning.serving.requests import RequestError, parse_request
 
     body = {"agentview": _frame(0).tolist(), "wrist": _frame(1).tolist(), "instruction": "go"}
     assert parse_request(body)[0].state is None

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
-    from clap_lightning.representations.base import TokenIds
+    from clap_lightning.representations.tokens import TokenIds
 
 
 @dataclass

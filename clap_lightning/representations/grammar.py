@@ -14,8 +14,8 @@ from dataclasses import dataclass
 import torch
 
 from clap_lightning.inference.drafts import RowHistory
-from clap_lightning.representations.base import TokenIds
 from clap_lightning.representations.segments import EndOfTurn, Free, Segment
+from clap_lightning.representations.tokens import TokenIds
 
 
 def bind_segments(segments: list[Segment], tokenizer, ids: TokenIds) -> list[Segment]:

@@ -21,7 +21,7 @@ import numpy as np
 from clap_lightning.inference.drafts import IntegerDrafter, RowHistory, lookup_draft
 
 if TYPE_CHECKING:
-    from clap_lightning.representations.base import TokenIds
+    from clap_lightning.representations.tokens import TokenIds
 
 
 @dataclass(frozen=True)

@@ -95,7 +95,7 @@ def _key(obs: dict, key: str):
 
 
 def _image(value, key: str) -> np.ndarray:
-    from clap_lightning.serving.server import RequestError, check_image_shape
+    from clap_lightning.serving.requests import RequestError, check_image_shape
 
     array = np.asarray(value)
     if array.ndim == 3 and array.shape[0] == 3 and array.shape[-1] != 3:
@@ -109,7 +109,7 @@ def _image(value, key: str) -> np.ndarray:
 def observation_from_openpi(obs, keys: OpenpiKeys, state_dim: int | None):
     """An openpi observation dict → (Observation, stream); ``RequestError`` naming the key on anything wrong."""
     from clap_lightning.observation import Observation
-    from clap_lightning.serving.server import RequestError, check_instruction
+    from clap_lightning.serving.requests import RequestError, check_instruction
 
     if not isinstance(obs, dict):
         raise RequestError(422, f"the observation must be a dict, got {type(obs).__name__}")
@@ -180,7 +180,7 @@ async def serve_websocket(submit, metadata: dict, keys: OpenpiKeys, state_dim, t
     from websockets.asyncio.server import serve
     from websockets.exceptions import ConnectionClosed
 
-    from clap_lightning.serving.server import RequestError
+    from clap_lightning.serving.requests import RequestError
 
     def process_request(connection, request):
         if request.path == "/healthz":
