@@ -4,12 +4,15 @@ Three variants: ``model(**batch, labels=...)`` (full B×T×V logits, the library
 supervised positions only, and the same in chunks of 256 positions recomputed in the backward pass (the
 module's default, ``loss_chunk_size``).
 
-Runs both variants side by side at Qwen3.5's real vocabulary size (248,320 rows in the LM head, on the tiny
-architecture) and prints the ratios. Each variant runs in its own process so peak memory is its own: on
-CUDA ``torch.cuda.max_memory_allocated`` above the memory held before the step, on Linux CPUs the peak RSS
-(VmHWM, reset before the measured steps) above the RSS before them.
+Runs the variants side by side at Qwen3.5's real vocabulary size (248,320 rows in the LM head) and prints the
+ratios: on the tiny architecture by default, or at a released size with random weights (``--size 0.8B``, also
+``--dtype bfloat16`` and ``--gradient-checkpointing``). Each variant runs in its own process so peak memory is
+its own: on CUDA ``torch.cuda.max_memory_allocated`` above the memory held before the step, on Linux CPUs the
+peak RSS (VmHWM, reset before the measured steps) above the RSS before them. Tokens/s counts every token of the
+batch (image tokens included); MFU is 6 × parameters × tokens/s over ``--peak-tflops`` (given, or known for
+H100/H200 bf16), 8 × with gradient checkpointing.
 
-    python benchmarks/bench_logits.py [--batch-size 4] [--steps 3] [--vocab-size 248320]
+    python benchmarks/bench_logits.py [--batch-size 4] [--steps 3] [--vocab-size 248320] [--size 0.8B]
 """
 
 from __future__ import annotations
@@ -58,19 +61,32 @@ def _rss(field: str) -> int:
     raise RuntimeError(f"/proc/self/status has no {field}")
 
 
-def run_variant(variant: str, batch_size: int, steps: int, vocab_size: int) -> dict:
+def run_variant(
+    variant: str,
+    batch_size: int,
+    steps: int,
+    vocab_size: int,
+    size: str = "micro",
+    dtype: str = "float32",
+    gradient_checkpointing: bool = False,
+) -> dict:
     import torch
 
     from backbones import TinyBackbone
     from clap_lightning.module import VLAModule
     from clap_lightning.representations import ClapRepresentation
+    from clap_lightning.tiny.real_sizes import REAL_SIZES
 
     torch.manual_seed(0)
     device = "cuda" if torch.cuda.is_available() else "cpu"
     chunk = 256 if variant == "chunked" else None
-    module = VLAModule(TinyBackbone(vocab_size=vocab_size), ClapRepresentation(), loss_chunk_size=chunk).to(
-        device
+    backbone = TinyBackbone(
+        size=size,
+        vocab_size=None if size in REAL_SIZES else vocab_size,
+        dtype=dtype,
+        gradient_checkpointing=gradient_checkpointing,
     )
+    module = VLAModule(backbone, ClapRepresentation(), loss_chunk_size=chunk).to(device)
     batch = {k: v.to(device) for k, v in _batch(module, batch_size).items()}
     inputs = {
         k: batch[k]
@@ -109,6 +125,8 @@ def run_variant(variant: str, batch_size: int, steps: int, vocab_size: int) -> d
     supervised = int((batch["labels"] != -100).sum())
     return {
         "variant": variant,
+        "parameters": sum(p.numel() for p in module.parameters()),
+        "tokens_per_s": tokens / seconds,
         "seconds": seconds,
         "peak_bytes": peak,
         "loss": losses[-1],
@@ -118,41 +136,84 @@ def run_variant(variant: str, batch_size: int, steps: int, vocab_size: int) -> d
     }
 
 
+PEAK_TFLOPS = {"H100": 989.0, "H200": 989.0}
+"""Dense bf16 peak of the GPUs the suite is sized for (SXM), for MFU."""
+
+
+def peak_tflops(device_name: str, dtype: str) -> float | None:
+    """The dense peak for MFU, when the device and dtype are known (bf16 / fp16 on an H100 / H200)."""
+    if dtype not in ("bfloat16", "float16"):
+        return None
+    return next((v for k, v in PEAK_TFLOPS.items() if k in device_name), None)
+
+
+def compare(
+    batch_size: int = 4,
+    steps: int = 3,
+    vocab_size: int = 248320,
+    size: str = "micro",
+    dtype: str = "float32",
+    gradient_checkpointing: bool = False,
+    variants: tuple[str, ...] = ("full", "supervised", "chunked"),
+    peak: float | None = None,
+) -> dict:
+    """Run each variant in its own process; return their rows (and MFU where the peak is known)."""
+    results = {}
+    for variant in variants:
+        command = [
+            sys.executable, __file__, "--variant", variant, "--batch-size", str(batch_size),
+            "--steps", str(steps), "--vocab-size", str(vocab_size), "--size", size, "--dtype", dtype,
+        ]  # fmt: skip
+        if gradient_checkpointing:
+            command.append("--gradient-checkpointing")
+        done = subprocess.run(command, capture_output=True, text=True)
+        if done.returncode != 0:
+            raise RuntimeError(f"bench_logits variant {variant!r} failed:\n{done.stderr[-3000:]}")
+        row = json.loads(done.stdout.strip().splitlines()[-1])
+        if peak is None:
+            peak = peak_tflops(row.get("device_name", ""), dtype)
+        flops = (8 if gradient_checkpointing else 6) * row["parameters"] * row["tokens_per_s"]
+        row["mfu"] = None if peak is None else flops / (peak * 1e12)
+        results[variant] = row
+    return results
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--batch-size", type=int, default=4)
     parser.add_argument("--steps", type=int, default=3)
     parser.add_argument("--vocab-size", type=int, default=248320)
+    parser.add_argument("--size", default="micro", help="tiny size, or a released one: 0.8B, 2B, 4B")
+    parser.add_argument("--dtype", default="float32", choices=["float32", "bfloat16", "float16"])
+    parser.add_argument("--gradient-checkpointing", action="store_true")
+    parser.add_argument("--peak-tflops", type=float, default=None, help="device peak for MFU")
     parser.add_argument("--variant", choices=["supervised", "chunked", "full"], help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.variant:  # child process
         import torch
 
         torch.set_num_threads(max(1, torch.get_num_threads()))
-        print(json.dumps(run_variant(args.variant, args.batch_size, args.steps, args.vocab_size)))
+        row = run_variant(
+            args.variant, args.batch_size, args.steps, args.vocab_size, args.size, args.dtype,
+            args.gradient_checkpointing,
+        )  # fmt: skip
+        row["device_name"] = torch.cuda.get_device_name() if row["device"] == "cuda" else "cpu"
+        print(json.dumps(row))
         return
-    results = {}
-    for variant in ("full", "supervised", "chunked"):
-        command = [
-            sys.executable,
-            __file__,
-            "--variant",
-            variant,
-            "--batch-size",
-            str(args.batch_size),
-            "--steps",
-            str(args.steps),
-            "--vocab-size",
-            str(args.vocab_size),
-        ]
-        out = subprocess.run(command, check=True, capture_output=True, text=True).stdout
-        results[variant] = json.loads(out.strip().splitlines()[-1])
+    results = compare(
+        args.batch_size, args.steps, args.vocab_size, args.size, args.dtype, args.gradient_checkpointing,
+        peak=args.peak_tflops,
+    )  # fmt: skip
     f = results["full"]
     print(
-        f"device {f['device']}, vocab {args.vocab_size}, batch {args.batch_size}, {f['tokens']} tokens "
-        f"({f['supervised_tokens']} supervised), mean of {args.steps} steps"
+        f"device {f['device_name']}, size {args.size} ({f['parameters'] / 1e6:.1f} M parameters), {args.dtype}, "
+        f"vocab {args.vocab_size}, batch {args.batch_size}, {f['tokens']} tokens ({f['supervised_tokens']} "
+        f"supervised), gradient checkpointing {'on' if args.gradient_checkpointing else 'off'}, mean of "
+        f"{args.steps} steps"
     )
-    print(f"{'variant':<40}{'step time (s)':>14}{'peak memory (MiB)':>20}{'loss':>10}")
+    print(
+        f"{'variant':<40}{'step time (s)':>14}{'tokens/s':>10}{'MFU':>7}{'peak memory (MiB)':>20}{'loss':>10}"
+    )
     names = {
         "full": "model(**batch, labels=...)",
         "supervised": "logits at supervised positions",
@@ -160,12 +221,16 @@ def main() -> None:
     }
     for key, name in names.items():
         r = results[key]
-        print(f"{name:<40}{r['seconds']:>14.3f}{r['peak_bytes'] / 2**20:>20.1f}{r['loss']:>10.4f}")
+        mfu = "—" if r["mfu"] is None else f"{r['mfu']:.1%}"
+        print(
+            f"{name:<40}{r['seconds']:>14.3f}{r['tokens_per_s']:>10.0f}{mfu:>7}"
+            f"{r['peak_bytes'] / 2**20:>20.1f}{r['loss']:>10.4f}"
+        )
     for key in ("supervised", "chunked"):
         r = results[key]
         print(
-            f"ratio full / {key}: time {f['seconds'] / r['seconds']:.2f}x, "
-            f"peak memory {f['peak_bytes'] / max(r['peak_bytes'], 1):.2f}x"
+            f"ratio {key} / full: time {r['seconds'] / f['seconds']:.2f}x, "
+            f"peak memory {r['peak_bytes'] / max(f['peak_bytes'], 1):.2f}x"
         )
 
 
