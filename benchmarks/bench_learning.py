@@ -30,7 +30,8 @@ def bench_learning(
     task_id: int = 0,
     output: str = "runs/bench_learning",
     camera_size: int = 128,
-    num_workers: int = 1,
+    replay_bins: int = 1000,
+    num_workers: int = 2,
 ) -> list[dict]:
     """Train on N demos for each N, evaluate every ``steps`` checkpoint on held-out init states.
 
@@ -41,7 +42,10 @@ def bench_learning(
         task_id: libero_spatial task.
         output: folder of demos, runs and the results JSON.
         camera_size: camera resolution of the recordings and the rollouts.
-        num_workers: simulator workers of the evaluation.
+        replay_bins: ``record``'s option: the demos are re-recorded executing their 1000-bin chunks (the
+            observations a policy writing them meets); their rendering then runs in ``num_workers`` processes.
+            0 stores the expert's own actions, rendered in this process.
+        num_workers: simulator processes of the recording and of the evaluation.
 
     Returns:
         One row per (demos, steps).
@@ -62,7 +66,10 @@ def bench_learning(
         init_states = list(range(held_out, held_out + n))
         root = out / f"demos_{n}"
         start = time.perf_counter()
-        record_demos(str(root), "libero_spatial", [task_id], init_states, camera_size=camera_size)
+        record_demos(
+            str(root), "libero_spatial", [task_id], init_states, camera_size=camera_size,
+            replay_bins=replay_bins, num_workers=num_workers,
+        )  # fmt: skip
         record_s = time.perf_counter() - start
         run = out / f"run_{n}"
         args = ["fit", *(a for c in CONFIGS for a in ("--config", str(c)))]
@@ -71,6 +78,7 @@ def bench_learning(
             f"--data.source.init_args.task_ids=[{task_id}]",
             f"--data.source.init_args.init_states={json.dumps(init_states)}",
             f"--data.source.init_args.camera_size={camera_size}",
+            f"--data.source.init_args.replay_bins={replay_bins}",
             f"--trainer.max_steps={max(steps)}",
             f"--model.lr_scheduler.init_args.total_steps={max(steps)}",
             f"--trainer.default_root_dir={run}",

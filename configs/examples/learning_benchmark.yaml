@@ -16,9 +16,9 @@ data:
     init_args:
       root: data/bench_demos
       init_states: [10, 11, 12, 13, 14, 15, 16, 17, 18, 19]
-      # the expert's own actions (bench_learning.py records them so): the aim here is generalisation to
-      # unseen init states, not retracing the demos
-      replay_bins: 0
+      # the quickstart's binned replays (bench_learning.py --replay_bins sets it): the demos' actions on the
+      # policy's grid, their rendering in two processes
+      replay_bins: 1000
   val_source: null
   val_episodes: 0
   train_stride: 1
