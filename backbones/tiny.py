@@ -40,22 +40,30 @@ class TinyBackbone(HFBackbone):
         freeze_vision: bool = False,
         pretrained: bool = True,
     ) -> None:
+        import contextlib
+
+        import torch
         from transformers.utils import logging as hf_logging
 
         from clap_lightning.tiny import tiny_model_path
         from clap_lightning.tiny.real_sizes import REAL_SIZES
 
+        # A released size's random weights are drawn where they will run: on a GPU that takes seconds, on
+        # the CPU minutes (0.8B: ≈ 100 s here).
+        real = size in REAL_SIZES
+        place = torch.device("cuda") if real and torch.cuda.is_available() else contextlib.nullcontext()
         shown = hf_logging.is_progress_bar_enabled()
         hf_logging.disable_progress_bar()  # "Loading weights" of a 1 M-parameter local model is only noise
         try:
-            super().__init__(
-                tiny_model_path(architecture, vocab_size, size),
-                dtype=dtype,
-                lora=lora,
-                gradient_checkpointing=gradient_checkpointing,
-                freeze_vision=freeze_vision,
-                pretrained=pretrained and size not in REAL_SIZES,  # no weights are written for those
-            )
+            with place:
+                super().__init__(
+                    tiny_model_path(architecture, vocab_size, size),
+                    dtype=dtype,
+                    lora=lora,
+                    gradient_checkpointing=gradient_checkpointing,
+                    freeze_vision=freeze_vision,
+                    pretrained=pretrained and not real,  # no weights are written for those
+                )
         finally:
             if shown:
                 hf_logging.enable_progress_bar()

@@ -26,15 +26,16 @@ import time
 import numpy as np
 
 
-def _batch(module, batch_size: int):
+def random_batch(module, batch_size: int, image_size: int = 224, seed: int = 0):
+    """A collated training batch of random frames and chunks (one instruction); sets ``module.metadata``."""
     from clap_lightning.actions import ActionStats
     from clap_lightning.data.datamodule import DataMetadata
     from clap_lightning.observation import ImagePreprocessing
     from clap_lightning.template import ActionUnits
 
-    rng = np.random.default_rng(0)
+    rng = np.random.default_rng(seed)
     module.metadata = DataMetadata(
-        ActionStats((-1.0,) * 7, (1.0,) * 7), ActionUnits(), ImagePreprocessing(), 8
+        ActionStats((-1.0,) * 7, (1.0,) * 7), ActionUnits(), ImagePreprocessing(image_size=image_size), 8
     )
     prep = module.metadata.image
     samples = []
@@ -87,7 +88,7 @@ def run_variant(
         gradient_checkpointing=gradient_checkpointing,
     )
     module = VLAModule(backbone, ClapRepresentation(), loss_chunk_size=chunk).to(device)
-    batch = {k: v.to(device) for k, v in _batch(module, batch_size).items()}
+    batch = {k: v.to(device) for k, v in random_batch(module, batch_size).items()}
     inputs = {
         k: batch[k]
         for k in ("input_ids", "attention_mask", "pixel_values", "image_grid_thw", "mm_token_type_ids")
