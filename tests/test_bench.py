@@ -1,6 +1,8 @@
 """Tests of ``bench``: every decoding path measured on the same queries, the fast ones token-identical."""
 
+import dataclasses
 import json
+from pathlib import Path
 
 import pytest
 import torch
@@ -46,3 +48,31 @@ def test_bench_policy_selects_methods_and_matches_lengths(checkpoint):
     )
     with pytest.raises(ValueError, match=r"bench methods \['fast'\] are not among"):
         bench_policy(policy, queries=1, warmup=0, methods=["fast"])
+
+
+def test_bench_gives_a_state_prompted_policy_the_episodes_states(checkpoint):
+    """A policy trained with the robot state in its prompt (the quickstart's) is benched on the recorded
+    states of the episode (random frames: the middle of the state range)."""
+    from clap_lightning.actions import ActionStats
+    from clap_lightning.inference.bench import _observations
+    from tests.inference_helpers import write_smooth_data
+
+    policy = Policy.from_checkpoint(checkpoint)
+    assert all(o.state is None for o in _observations(policy, None, 0, 2))
+    policy.metadata = dataclasses.replace(policy.metadata, state_stats=ActionStats((0.0,) * 8, (2.0,) * 8))
+    random = _observations(policy, None, 0, 2)
+    assert all(list(o.state) == [1.0] * 8 for o in random)
+    import h5py
+    import numpy as np
+
+    from clap_lightning.data import LiberoHdf5Source
+
+    data = write_smooth_data(checkpoint.rsplit("/", 1)[0] + "/states", episodes=1, steps=5)
+    with h5py.File(next(Path(data).glob("*.hdf5")), "a") as handle:
+        obs = handle["data/demo_0/obs"]
+        obs["ee_states"] = np.arange(30, dtype=np.float32).reshape(5, 6)
+        obs["gripper_states"] = np.full((5, 2), 0.04, dtype=np.float32)
+
+    states = LiberoHdf5Source([data]).states(0)
+    walked = _observations(policy, data, 0, 7)  # a short episode is walked again from its start
+    assert [list(o.state) for o in walked] == [list(states[t % 5]) for t in range(7)]

@@ -190,14 +190,18 @@ def bench_policy(
 
 
 def _observations(policy, data: str | None, episode: int, count: int):
+    """The queries' observations: an episode's consecutive frames (and robot states, for a policy whose prompt
+    carries them), or random frames (and mid-range states)."""
     import numpy as np
 
     from clap_lightning.observation import Observation
 
+    stats = policy.metadata.state_stats
     if data is None:
         rng = np.random.default_rng(0)
         frame = lambda: rng.integers(0, 255, (128, 128, 3), dtype=np.uint8)  # noqa: E731
-        return [Observation(frame(), frame(), "pick up the black bowl") for _ in range(count)]
+        state = None if stats is None else (np.asarray(stats.min) + np.asarray(stats.max)) / 2
+        return [Observation(frame(), frame(), "pick up the black bowl", state) for _ in range(count)]
     from clap_lightning.data import LiberoHdf5Source
 
     source = LiberoHdf5Source([data])
@@ -205,8 +209,13 @@ def _observations(policy, data: str | None, episode: int, count: int):
     if not 0 <= episode < len(episodes):
         raise ValueError(f"bench --episode {episode}: {data} has {len(episodes)} episodes")
     info = episodes[episode]
+    states = None if stats is None else source.states(episode)
     # Walk the episode's frames; a short episode is walked again from its start.
-    return [Observation(*source.frames(episode, i % info.length), info.instruction) for i in range(count)]
+    steps = [i % info.length for i in range(count)]
+    return [
+        Observation(*source.frames(episode, t), info.instruction, None if states is None else states[t])
+        for t in steps
+    ]
 
 
 def _to_device(policy, inputs: dict) -> dict:
