@@ -76,3 +76,27 @@ def test_bench_gives_a_state_prompted_policy_the_episodes_states(checkpoint):
     states = LiberoHdf5Source([data]).states(0)
     walked = _observations(policy, data, 0, 7)  # a short episode is walked again from its start
     assert [list(o.state) for o in walked] == [list(states[t % 5]) for t in range(7)]
+    # stride 2: the frames a policy executing 2-step chunks is queried at, cycling over the 5 steps
+    strided = _observations(policy, data, 0, 4, stride=2)
+    assert [list(o.state) for o in strided] == [list(states[t]) for t in (0, 2, 4, 1)]
+    with pytest.raises(ValueError, match="bench --stride must be >= 1"):
+        bench_policy(policy, data, queries=1, warmup=0, stride=0)
+
+
+def test_integer_predictability_counts_exact_draft_hits():
+    """Constant actions: every integer after the first step is predicted exactly (49 of the 55 after the
+    first); with the previous query's identical chunk as reference, all 55."""
+    from types import SimpleNamespace
+
+    from clap_lightning.inference.bench import integer_predictability
+    from clap_lightning.representations import Vla0Representation
+
+    chunk = [100, 200, 300, 400, 500, 600, 1000] * 8
+    policy = SimpleNamespace(
+        representation=Vla0Representation(), ids=None, decode=lambda row: " ".join(map(str, row))
+    )
+    hits = integer_predictability(policy, [[chunk], [chunk]])
+    assert hits["cold"] == pytest.approx(49 / 55)
+    assert hits["stream"] == pytest.approx(1.0)
+    assert hits["cold_per_dim"][1] == pytest.approx(7 / 8) and hits["cold_per_dim"][0] == 1.0
+    assert hits["median_step_change_per_dim"] == [0.0] * 7

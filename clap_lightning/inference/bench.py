@@ -3,7 +3,8 @@
 Side by side on the same model and inputs: plain ``model.generate`` with a VLA-0 digits-only logits processor
 (what VLA-0 deploys), ``generate`` with the action grammar (constrained greedy, the reference output), and the
 fast decoder cold (forced tokens + in-chunk drafts) and streaming (drafts also from the previous query of the
-same episode, as a policy queried every step sees). Queries walk consecutive frames of one episode.
+same episode). Queries walk one episode's frames ``stride`` steps apart: 1 is a policy queried every step, the
+action horizon (8) is one executing whole chunks, as LIBERO's protocol does.
 """
 
 from __future__ import annotations
@@ -42,6 +43,7 @@ def bench(
     threads: int | None = 1,
     output: str | None = None,
     compile: bool = False,
+    stride: int = 1,
 ) -> dict:
     """Measure decoding latency, forward passes and tokens/s of each decoding path.
 
@@ -59,6 +61,9 @@ def bench(
         compile: the fast decoder's verification forwards through ``torch.compile`` (``generate`` stays eager).
             Graphs compile on first use of each chunk width: use enough ``warmup`` queries to meet them all, or
             the compilation lands in measured queries.
+        stride: steps between the episode frames of consecutive queries (and of a batch's rows): 1 queries
+            every step; the policy's action horizon queries where a policy executing whole chunks is queried.
+            Stream drafts come from the previous query, so acceptance depends on it.
     """
     from clap_lightning.policy import Policy
 
@@ -66,7 +71,15 @@ def bench(
         torch.set_num_threads(threads)
     policy = Policy.from_checkpoint(checkpoint, device=device, max_draft=max_draft, compile=compile)
     return bench_policy(
-        policy, data, episode, queries, warmup, batch_size, output=output, label=str(checkpoint)
+        policy,
+        data,
+        episode,
+        queries,
+        warmup,
+        batch_size,
+        output=output,
+        label=str(checkpoint),
+        stride=stride,
     )
 
 
@@ -81,12 +94,13 @@ def bench_policy(
     equal_lengths: bool = False,
     output: str | None = None,
     label: str = "",
+    stride: int = 1,
 ) -> dict:
     """``bench`` on a policy already built (on its device, with its decoding options).
 
     Args:
         policy: the ``Policy`` to measure.
-        data, episode, queries, warmup, batch_size, output: as in ``bench``.
+        data, episode, queries, warmup, batch_size, output, stride: as in ``bench``.
         methods: the decoding paths to run (names as printed); None runs all. ``generate+grammar`` always
             runs: it is the reference of the identical column.
         equal_lengths: plain ``generate`` writes at least as many tokens per query as the reference did (for
@@ -97,7 +111,9 @@ def bench_policy(
 
     device = str(next(policy.backbone.model.parameters()).device)
     count = warmup + queries
-    observations = _observations(policy, data, episode, count * batch_size)
+    if stride < 1:
+        raise ValueError(f"bench --stride must be >= 1, got {stride}")
+    observations = _observations(policy, data, episode, count * batch_size, stride)
     batches = [observations[i * batch_size : (i + 1) * batch_size] for i in range(count)]
     inputs = [policy.prompt_inputs(b) for b in batches]
     model = policy.backbone.model
@@ -179,9 +195,11 @@ def bench_policy(
         "queries": queries,
         "warmup": warmup,
         "batch_size": batch_size,
+        "stride": stride,
         "compile": policy.compile,
         "representation": type(policy.representation).__name__,
         "methods": results,
+        "integer_predictability": integer_predictability(policy, reference),
     }
     _print(report)
     if output:
@@ -189,9 +207,52 @@ def bench_policy(
     return report
 
 
-def _observations(policy, data: str | None, episode: int, count: int):
-    """The queries' observations: an episode's consecutive frames (and robot states, for a policy whose prompt
-    carries them), or random frames (and mid-range states)."""
+def integer_predictability(policy, queries: list[list[list[int]]]) -> dict | None:
+    """How many of the reference's integers the integer drafter predicts exactly, cold (from the chunk's
+    integers before it) and with the same row's previous query as its reference. A draft stops at its first
+    wrong digit, so this rate, set by how smoothly the model's chunks change from step to step, is what decides
+    the fast decoder's passes per token on this model and data.
+
+    ``queries`` are the reference rows of each query (token ids). None when there are no integers.
+    """
+    import numpy as np
+
+    from clap_lightning.inference.drafts import IntegerDrafter
+
+    bins = [[policy.representation.parse(policy.decode(row)).bins for row in rows] for rows in queries]
+    flat = [b for rows in bins for b in rows if b.size]
+    if not flat:
+        return None
+    horizon, dim = flat[0].shape
+    drafter = IntegerDrafter(policy.ids, horizon * dim, dim, policy.representation.num_bins)
+    cold, stream, per_dim = [], [], [[] for _ in range(dim)]
+    for q, rows in enumerate(bins):
+        for r, chunk in enumerate(rows):
+            if chunk.shape != (horizon, dim):
+                continue
+            values = [int(v) for v in chunk.reshape(-1)]
+            previous = bins[q - 1][r] if q > 0 and bins[q - 1][r].shape == chunk.shape else None
+            reference = None if previous is None else [int(v) for v in previous.reshape(-1)]
+            for k in range(1, len(values)):
+                guess = drafter.predict(values[:k], None, 1)
+                hit = bool(guess) and int(round(guess[0])) == values[k]
+                cold.append(hit)
+                per_dim[k % dim].append(hit)
+                if reference is not None:
+                    guess = drafter.predict(values[:k], reference, 1)
+                    stream.append(bool(guess) and int(round(guess[0])) == values[k])
+    steps = np.stack([c for c in flat if c.shape == (horizon, dim)]).astype(float)
+    return {
+        "cold": float(np.mean(cold)),
+        "stream": float(np.mean(stream)) if stream else None,
+        "cold_per_dim": [float(np.mean(h)) if h else None for h in per_dim],
+        "median_step_change_per_dim": np.median(np.abs(np.diff(steps, axis=1)), axis=(0, 1)).tolist(),
+    }
+
+
+def _observations(policy, data: str | None, episode: int, count: int, stride: int = 1):
+    """The queries' observations: an episode's frames ``stride`` steps apart (and robot states, for a policy
+    whose prompt carries them), or random frames (and mid-range states)."""
     import numpy as np
 
     from clap_lightning.observation import Observation
@@ -211,7 +272,7 @@ def _observations(policy, data: str | None, episode: int, count: int):
     info = episodes[episode]
     states = None if stats is None else source.states(episode)
     # Walk the episode's frames; a short episode is walked again from its start.
-    steps = [i % info.length for i in range(count)]
+    steps = [(i * stride) % info.length for i in range(count)]
     return [
         Observation(*source.frames(episode, t), info.instruction, None if states is None else states[t])
         for t in steps
@@ -256,4 +317,13 @@ def _print(report: dict) -> None:
             f"{name:26s} {r['latency_s']:10.3f} {r['latency_ratio_vs_vla0_generate']:6.2f} {r['generated_tokens']:7.1f} "
             f"{r['forward_passes']:7.1f} {r['passes_per_token']:8.2f} {r['tokens_per_s']:7.1f} {r['peak_memory_mb']:8.0f} "
             f"{r['identical_to_grammar_generate']}\n"
+        )
+    hits = report.get("integer_predictability")
+    if hits:
+        stream = "n/a" if hits["stream"] is None else f"{hits['stream']:.0%}"
+        dims = " ".join(f"{h:.0%}" if h is not None else "-" for h in hits["cold_per_dim"])
+        changes = " ".join(f"{c:g}" for c in hits["median_step_change_per_dim"])
+        out.write(
+            f"integers the drafter predicts exactly: cold {hits['cold']:.0%}, "
+            f"with the previous query {stream}; cold per dimension {dims}; median change per step (bins) {changes}\n"
         )
