@@ -4,11 +4,13 @@ number of demonstrations and of training steps.
 For each N the scripted expert records N demos of one libero_spatial task from init states ``held_out`` ..
 ``held_out + N - 1``; the small tiny Qwen3.5 is trained from scratch with CLAP
 (``configs/quickstart.yaml`` + ``configs/examples/learning_benchmark.yaml``) and each saved checkpoint is
-evaluated closed-loop through ``evaluate`` on the held-out init states ``0 .. held_out - 1``::
+evaluated closed-loop through ``evaluate`` on the held-out init states ``0 .. held_out - 1``, and open-loop on its
+own training demos (``chunk_error``: ≈ 0 when it memorised them, as large as on unseen demos when it underfits)::
 
     python benchmarks/bench_learning.py --demos '[10, 20]' --steps '[1000, 2000]' --held_out 10
 
-prints one table (success with its 95 % Wilson interval, training minutes) and writes it as JSON.
+prints one table (success with its 95 % Wilson interval, the training demos' chunk error, training minutes) and
+writes it as JSON.
 """
 
 from __future__ import annotations
@@ -50,7 +52,10 @@ def bench_learning(
     Returns:
         One row per (demos, steps).
     """
+    from clap_lightning.data import LiberoHdf5Source
+    from clap_lightning.inference.open_loop import chunk_error
     from clap_lightning.lightning_cli import build_cli
+    from clap_lightning.policy import Policy
     from clap_lightning.sim.evaluate import evaluate, wilson_interval
     from clap_lightning.sim.protocol import RolloutProtocol
     from clap_lightning.sim.record import record_demos
@@ -104,6 +109,9 @@ def bench_learning(
                 progress=False,
             )
             successes = sum(e["success"] for e in results["episodes"])
+            fit = chunk_error(
+                Policy.from_checkpoint(str(checkpoint)), LiberoHdf5Source([str(root)]), list(range(min(n, 5)))
+            )
             low, high = wilson_interval(successes, held_out)
             rows.append(
                 {
@@ -116,6 +124,7 @@ def bench_learning(
                     "train_minutes_total": round(train_s / 60, 1),
                     "record_minutes": round(record_s / 60, 1),
                     "val_vision_gap": None if gap is None else round(float(gap), 4),
+                    "train_chunk_l1": round(fit["mean"], 4),
                 }
             )
             _print(rows)
@@ -124,12 +133,14 @@ def bench_learning(
 
 
 def _print(rows: list[dict]) -> None:
-    print(f"{'demos':>5} {'steps':>6} {'success':>8} {'95% CI':>14} {'train min (run)':>16}")
+    print(
+        f"{'demos':>5} {'steps':>6} {'success':>8} {'95% CI':>14} {'train chunk L1':>15} {'train min (run)':>16}"
+    )
     for r in rows:
         ci = f"[{r['ci95'][0]:.2f}, {r['ci95'][1]:.2f}]"
         print(
             f"{r['demos']:>5} {r['steps']:>6} {r['successes']:>3}/{r['episodes']:<4} {ci:>14} "
-            f"{r['train_minutes_total']:>16}",
+            f"{r['train_chunk_l1']:>15.3f} {r['train_minutes_total']:>16}",
             flush=True,
         )
 
