@@ -2,8 +2,9 @@
 
 Stages, timed in one process with one torch thread (what each DataLoader worker does): reading a step's two
 camera frames from the file (gzip chunks), the image preprocessing of training (random crop, colour jitter,
-tiling) and the collation of a batch (the representation's text, tokenization, the image processor's patches).
-Prints samples/s of each stage and of the whole path, against the target of 200 samples/s per core::
+tiling), with each image backend side by side (``kornia``, the default, and ``torch``), and the collation of a
+batch (the representation's text, tokenization, the image processor's patches). Prints samples/s of each stage
+and of the whole path, against the target of 200 samples/s per core::
 
     python benchmarks/bench_data.py --files '[data/simulator_demos]' [--samples 256] [--batch_size 4]
 """
@@ -22,6 +23,7 @@ def bench_data(
     batch_size: int = 4,
     image_size: int = 128,
     state: bool = True,
+    backends: list[str] = ["kornia", "torch"],  # noqa: B006
 ) -> dict:
     """Time each stage of the data path over ``samples`` training samples; print and return samples/s.
 
@@ -31,6 +33,7 @@ def bench_data(
         batch_size: samples per collated batch.
         image_size: the preprocessing's output side (the quickstart's 128).
         state: put the robot state in the prompt (the quickstart's setting).
+        backends: the image preprocessing backends to time (``ImagePreprocessing.backend``).
     """
     import numpy as np
     import torch
@@ -45,9 +48,18 @@ def bench_data(
     torch.set_num_threads(1)
     source = LiberoHdf5Source(list(files))
     episodes = list(range(len(source.episodes())))
-    image = ImagePreprocessing(
-        image_size=image_size, crop_scale=0.875, brightness=0.2, contrast=0.2, saturation=0.2
-    )
+
+    def preprocessing(backend: str) -> ImagePreprocessing:
+        return ImagePreprocessing(
+            image_size=image_size,
+            crop_scale=0.875,
+            brightness=0.2,
+            contrast=0.2,
+            saturation=0.2,
+            backend=backend,
+        )
+
+    image = preprocessing(backends[0])
     dataset = ChunkDataset(source, episodes, 8, image, train=True, state=state)
     module = VLAModule(TinyBackbone(size="small"), ClapRepresentation())
     from clap_lightning.data.datamodule import ActionChunkDataModule
@@ -63,31 +75,35 @@ def bench_data(
     start = time.perf_counter()
     frames = [source.frames(*dataset.index[i]) for i in picks]
     read_s = time.perf_counter() - start
-    start = time.perf_counter()
-    images = [image(a, w, train=True) for a, w in frames]
-    preprocess_s = time.perf_counter() - start
-    items = [dataset[i] for i in picks]  # the whole __getitem__ (read + preprocess + chunk), timed next
-    start = time.perf_counter()
-    items = [dataset[i] for i in picks]
-    getitem_s = time.perf_counter() - start
+    rates = {"read frames": samples / read_s}
+    items = None
+    item_s = {}
+    for backend in backends:
+        prep = preprocessing(backend)
+        start = time.perf_counter()
+        for a, w in frames:
+            prep(a, w, train=True)
+        rates[f"preprocess (crop, jitter), {backend}"] = samples / (time.perf_counter() - start)
+        dataset.image = prep
+        items = [dataset[i] for i in picks[:8]]  # warm-up
+        start = time.perf_counter()
+        items = [dataset[i] for i in picks]
+        item_s[backend] = time.perf_counter() - start
+        rates[f"dataset item (read + preprocess), {backend}"] = samples / item_s[backend]
     start = time.perf_counter()
     for b in range(0, len(items), batch_size):
         collate(items[b : b + batch_size])
     collate_s = time.perf_counter() - start
-    del images
-    rates = {
-        "read frames": samples / read_s,
-        "preprocess (crop, jitter)": samples / preprocess_s,
-        "dataset item (read + preprocess)": samples / getitem_s,
-        f"collate (batches of {batch_size})": samples / collate_s,
-        "whole path (item + collate)": samples / (getitem_s + collate_s),
-    }
+    rates[f"collate (batches of {batch_size})"] = samples / collate_s
+    for backend in backends:
+        rates[f"whole path (item + collate), {backend}"] = samples / (item_s[backend] + collate_s)
     print(f"data path on one core, {samples} samples of {image_size} px frames ({files}):")
     for name, rate in rates.items():
         print(f"  {name:36s} {rate:8.1f} samples/s")
-    whole = rates["whole path (item + collate)"]
-    verdict = "met" if whole >= TARGET else "not met"
-    print(f"  target {TARGET:.0f} samples/s per core: {whole / TARGET:.2f}x of it ({verdict})")
+    for backend in backends:
+        whole = rates[f"whole path (item + collate), {backend}"]
+        verdict = "met" if whole >= TARGET else "not met"
+        print(f"  target {TARGET:.0f} samples/s per core, {backend}: {whole / TARGET:.2f}x of it ({verdict})")
     return rates
 
 

@@ -25,6 +25,9 @@ class Observation:
 TILINGS = ("squashed_halves", "side_by_side")
 """How the two cameras share the model's image."""
 
+BACKENDS = ("kornia", "torch")
+"""What crops, resizes and jitters the frames (`ImagePreprocessing.backend`)."""
+
 
 def upright(frame: np.ndarray) -> np.ndarray:
     """A frame (or B frames) rotated by 180°: LIBERO's raw OpenGL frames are upside down."""
@@ -50,6 +53,11 @@ class ImagePreprocessing:
         hue: colour-jitter hue factor in training.
         noise: std, in pixel levels (0–255), of Gaussian noise added to every pixel in training (renderers and
             cameras differ by a level here and there between two frames of the same scene).
+        backend: ``kornia`` (every checkpoint trained before the option existed: kornia's crops, antialiased
+            resize and colour jitter) or ``torch`` (plain tensor ops: slicing crops, ``interpolate`` with
+            antialias, jitter as per-image affine colour maps, hue a rotation about the grey axis; about 10× less
+            time per frame). The two resize to slightly different pixels (a mean difference of 0.03 on a 0–1
+            scale), so a checkpoint keeps the backend it was trained with: it is stored with its preprocessing.
     """
 
     image_size: int = 224
@@ -60,6 +68,7 @@ class ImagePreprocessing:
     saturation: float = 0.2
     hue: float = 0.05
     noise: float = 0.0
+    backend: str = "kornia"
     _jitter: object = field(default=None, init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
@@ -73,6 +82,8 @@ class ImagePreprocessing:
             raise ValueError(f"noise must be a pixel-level std in [0, 255), got {self.noise}")
         if self.tiling not in TILINGS:
             raise ValueError(f"tiling={self.tiling!r} is not one of {', '.join(TILINGS)}")
+        if self.backend not in BACKENDS:
+            raise ValueError(f"backend={self.backend!r} is not one of {', '.join(BACKENDS)}")
 
     def __call__(self, agentview: np.ndarray, wrist: np.ndarray, train: bool = False) -> torch.Tensor:
         """Preprocess one observation's upright frames (H×W×3 uint8 each) to a 3×S×S (or 3×S×2S) uint8 tensor."""
@@ -80,10 +91,11 @@ class ImagePreprocessing:
 
     def batch(self, agentview: np.ndarray, wrist: np.ndarray, train: bool = False) -> torch.Tensor:
         """Preprocess B upright frames per camera (B×H×W×3 uint8) to B×3×S×S uint8 (B×3×S×2S side by side)."""
-        tiles = [self._camera(frames, train) for frames in (agentview, wrist)]
+        camera = self._camera if self.backend == "kornia" else self._camera_torch
+        tiles = [camera(frames, train) for frames in (agentview, wrist)]
         image = torch.cat(tiles, dim=-1)
         if train and any((self.brightness, self.contrast, self.saturation, self.hue)):
-            image = self._color_jitter()(image)
+            image = self._color_jitter()(image) if self.backend == "kornia" else self._jitter_torch(image)
         if train and self.noise > 0:
             image = image + torch.randn_like(image) * (self.noise / 255.0)
         return (image.clamp(0, 1) * 255).round().to(torch.uint8)
@@ -92,12 +104,7 @@ class ImagePreprocessing:
         from kornia.augmentation import CenterCrop, RandomCrop
         from kornia.geometry.transform import resize
 
-        frames = np.asarray(frames)
-        if frames.ndim != 4 or frames.shape[-1] != 3 or frames.dtype != np.uint8:
-            raise ValueError(
-                f"camera frames must be B×H×W×3 uint8, got shape {frames.shape} dtype {frames.dtype}"
-            )
-        x = torch.from_numpy(np.ascontiguousarray(frames)).permute(0, 3, 1, 2).float() / 255.0
+        x = _as_float_frames(frames)
         h, w = x.shape[-2:]
         crop = (max(1, round(h * self.crop_scale)), max(1, round(w * self.crop_scale)))
         if crop != (h, w):
@@ -106,9 +113,65 @@ class ImagePreprocessing:
         size = (self.image_size, width)
         return resize(x, size, interpolation="bilinear", antialias=True)
 
+    def _camera_torch(self, frames: np.ndarray, train: bool) -> torch.Tensor:
+        import torch.nn.functional as F
+
+        x = _as_float_frames(frames)
+        h, w = x.shape[-2:]
+        ch, cw = max(1, round(h * self.crop_scale)), max(1, round(w * self.crop_scale))
+        if (ch, cw) != (h, w):
+            if train:  # one random window per frame
+                tops = torch.randint(0, h - ch + 1, (len(x),)).tolist()
+                lefts = torch.randint(0, w - cw + 1, (len(x),)).tolist()
+                x = torch.stack(
+                    [f[:, t : t + ch, s : s + cw] for f, t, s in zip(x, tops, lefts, strict=True)]
+                )
+            else:
+                top, left = (h - ch) // 2, (w - cw) // 2
+                x = x[..., top : top + ch, left : left + cw]
+        width = self.image_size // 2 if self.tiling == "squashed_halves" else self.image_size
+        return F.interpolate(
+            x, size=(self.image_size, width), mode="bilinear", antialias=True, align_corners=False
+        )
+
+    def _jitter_torch(self, image: torch.Tensor) -> torch.Tensor:
+        """Per-image random brightness, contrast, saturation and hue (B×3×H×W in 0–1), in that order."""
+        b = len(image)
+
+        def factors(amount: float) -> torch.Tensor:
+            return (1 + (torch.rand(b) * 2 - 1) * amount).clamp(min=0).view(b, 1, 1, 1)
+
+        weights = torch.tensor([0.299, 0.587, 0.114]).view(1, 3, 1, 1)
+        if self.brightness:
+            image = (image * factors(self.brightness)).clamp(0, 1)
+        if self.contrast:
+            mean = (image * weights).sum(1, keepdim=True).mean((2, 3), keepdim=True)
+            image = ((image - mean) * factors(self.contrast) + mean).clamp(0, 1)
+        if self.saturation:
+            grey = (image * weights).sum(1, keepdim=True)
+            image = ((image - grey) * factors(self.saturation) + grey).clamp(0, 1)
+        if self.hue:
+            # rotation by ±hue turns about the grey axis (Rodrigues' formula on the unit vector (1, 1, 1)/√3)
+            angle = (torch.rand(b) * 2 - 1) * self.hue * 2 * torch.pi
+            cos, sin = torch.cos(angle).view(b, 1, 1), torch.sin(angle).view(b, 1, 1)
+            k = torch.tensor([[0.0, -1.0, 1.0], [1.0, 0.0, -1.0], [-1.0, 1.0, 0.0]]) / 3**0.5
+            rotation = torch.eye(3) * cos + (1 - cos) / 3 + k * sin
+            image = torch.einsum("bij,bjhw->bihw", rotation, image).clamp(0, 1)
+        return image
+
     def _color_jitter(self):
         if self._jitter is None:
             from kornia.augmentation import ColorJitter
 
             self._jitter = ColorJitter(self.brightness, self.contrast, self.saturation, self.hue, p=1.0)
         return self._jitter
+
+
+def _as_float_frames(frames: np.ndarray) -> torch.Tensor:
+    """B×H×W×3 uint8 frames as a B×3×H×W float tensor in 0–1."""
+    frames = np.asarray(frames)
+    if frames.ndim != 4 or frames.shape[-1] != 3 or frames.dtype != np.uint8:
+        raise ValueError(
+            f"camera frames must be B×H×W×3 uint8, got shape {frames.shape} dtype {frames.dtype}"
+        )
+    return torch.from_numpy(np.ascontiguousarray(frames)).permute(0, 3, 1, 2).float() / 255.0

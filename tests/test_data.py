@@ -223,6 +223,51 @@ def test_side_by_side_tiling_keeps_two_square_crops():
         ImagePreprocessing(tiling="stacked")
 
 
+def test_torch_backend_crops_resizes_and_jitters_like_kornia_but_is_its_own_option(monkeypatch):
+    frames = np.random.default_rng(0).integers(0, 255, (3, 64, 64, 3), dtype=np.uint8)
+    wrist = np.random.default_rng(1).integers(0, 255, (3, 64, 64, 3), dtype=np.uint8)
+    fast, kornia = ImagePreprocessing(image_size=32, backend="torch"), ImagePreprocessing(image_size=32)
+    # evaluation: the centred crop is the centre slice, then an antialiased bilinear resize
+    out = fast.batch(frames, wrist)
+    assert out.shape == (3, 3, 32, 32) and torch.equal(out, fast.batch(frames, wrist))
+    centre = torch.from_numpy(frames[:, 4:60, 4:60]).permute(0, 3, 1, 2).float() / 255
+    expected = torch.nn.functional.interpolate(centre, size=(32, 16), mode="bilinear", antialias=True)
+    assert torch.equal(out[..., :16], (expected * 255).round().to(torch.uint8))
+    assert (out.float() - kornia.batch(frames, wrist).float()).abs().mean() / 255 < 0.05
+    # training: each frame its own crop window and colours, reproducible from the torch seed
+    torch.manual_seed(0)
+    a = fast.batch(frames, wrist, train=True)
+    torch.manual_seed(0)
+    assert torch.equal(a, fast.batch(frames, wrist, train=True)) and not torch.equal(a, out)
+    # hue and saturation leave grey pixels grey; brightness scales them
+    grey = np.full((2, 16, 16, 3), 100, np.uint8)
+    colour_only = {
+        "image_size": 16,
+        "crop_scale": 1.0,
+        "backend": "torch",
+        "brightness": 0.0,
+        "contrast": 0.0,
+    }
+    shifted = ImagePreprocessing(**colour_only, saturation=0.5, hue=0.5).batch(grey, grey, train=True)
+    assert (shifted.int() - 100).abs().max() <= 1
+    torch.manual_seed(0)
+    brighter = ImagePreprocessing(**{**colour_only, "brightness": 0.5}, saturation=0.0, hue=0.0)
+    values = brighter.batch(grey, grey, train=True).float()
+    assert values.std(dim=(1, 2, 3)).max() < 1 and 50 <= values.min() and values.max() <= 150
+    # a pure red pixel turned by a third of a revolution about the grey axis becomes pure green (or blue)
+    red = torch.zeros(1, 3, 1, 1)
+    red[0, 0] = 1.0
+    turned = ImagePreprocessing(**colour_only, saturation=0.0, hue=0.5)
+    monkeypatch.setattr(
+        torch, "rand", lambda n: torch.full((n,), 1 / 3 + 0.5)
+    )  # angle (2u − 1)·0.5·2π = 2π/3
+    result = turned._jitter_torch(red)
+    monkeypatch.undo()
+    assert torch.allclose(result.flatten(), torch.tensor([0.0, 1.0, 0.0]), atol=1e-5)
+    with pytest.raises(ValueError, match="backend='pil' is not one of kornia, torch"):
+        ImagePreprocessing(backend="pil")
+
+
 def test_robot_state_comes_from_ee_and_gripper_states_and_enters_the_prompt(tmp_path, tiny_backbone):
     """``data.state: true``: the 8-D state (eef position + axis-angle, fingers) per step, its own min/max, and
     ``State: 8 integers`` after the instruction; a file without the keys and a policy input without a state

@@ -52,3 +52,12 @@ def test_broken_specs_are_refused_naming_the_file(tmp_path):
         read_export_config(tmp_path)
     with pytest.raises(FileNotFoundError, match="missing.ckpt"):
         read_checkpoint(tmp_path / "missing.ckpt")
+
+
+def test_the_image_backend_travels_with_the_metadata_and_older_ones_read_as_kornia():
+    stats = ActionStats((-1.0,) * 7, (1.0,) * 7)
+    fast = DataMetadata(stats, ActionUnits(), ImagePreprocessing(backend="torch"), 8)
+    assert DataMetadata.from_dict(fast.to_dict()).image.backend == "torch"
+    older = fast.to_dict()
+    del older["image"]["backend"]  # written before the option existed: trained with kornia's ops
+    assert DataMetadata.from_dict(older).image.backend == "kornia"
