@@ -26,6 +26,7 @@ class PromptBuilder:
     ) -> None:
         self.processor, self.representation = processor, representation
         self.state_bins = None if state_stats is None else Discretizer(state_stats, representation.num_bins)
+        self._frame = self._template_frame()
         if representation.enable_thinking and not self.prompt_text("x").endswith("<think>\n"):
             raise ValueError(
                 f"{type(representation).__name__} writes a <think> span, but this backbone's chat template does not "
@@ -33,12 +34,38 @@ class PromptBuilder:
             )
 
     def prompt_text(self, instruction: str) -> str:
+        """The chat template rendered around the user turn's text."""
+        if self._frame is not None and instruction == instruction.strip():
+            head, tail = self._frame
+            return head + instruction + tail
+        return self._render(instruction)
+
+    def _render(self, instruction: str) -> str:
         return self.processor.apply_chat_template(
             self.representation.messages(instruction),
             add_generation_prompt=True,
             enable_thinking=self.representation.enable_thinking,
             tokenize=False,
         )
+
+    def _template_frame(self) -> tuple[str, str] | None:
+        """The rendered template's text before and after the user turn, when the template copies a text without
+        outer whitespace verbatim (checked on probes like the prompts it will see; texts with outer whitespace,
+        which templates may trim, are always rendered); None renders every prompt (a template that escapes or
+        rewrites its content). Rendering costs ≈ 1 ms of Jinja per prompt; the frame, a concatenation."""
+        sentinel = "\x00user\x00"
+        rendered = self._render(sentinel)
+        if rendered.count(sentinel) != 1:
+            return None
+        head, tail = rendered.split(sentinel)
+        probes = (
+            "put the bowl on the plate",
+            "pick up the bowl\nState: 0 1000 512 7 99 3 250 500",
+            "a\n\nb",
+        )
+        if any(self._render(p) != head + p + tail for p in probes):
+            return None
+        return head, tail
 
     def user_text(self, instruction: str, state: np.ndarray | None = None, where: str = "observation") -> str:
         """The user turn's text: the instruction, then the robot state when the prompt carries one."""

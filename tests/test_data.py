@@ -333,3 +333,24 @@ def test_simulator_demos_refuse_negative_after_success_before_any_env():
         SimulatorDemoSource(after_success=-1).check()
     with pytest.raises(ValueError, match="data.source.replay_bins must be >= 0, got -2"):
         SimulatorDemoSource(replay_bins=-2).check()
+
+
+def test_prompts_are_the_rendered_template_without_rendering_each_one(tiny_backbone):
+    """The chat template is rendered once around a sentinel; every prompt equals a fresh rendering, and a
+    template that rewrites its content is rendered each time."""
+    from types import SimpleNamespace
+
+    from clap_lightning.collate import PromptBuilder
+    from clap_lightning.representations import ClapRepresentation, Vla0Representation
+
+    for representation in (ClapRepresentation(), Vla0Representation()):
+        builder = PromptBuilder(tiny_backbone.processor, representation)
+        assert builder._frame is not None
+        for text in ("put the bowl on the plate\nState: 1 2 3", "open the drawer", " padded \n", "<think>"):
+            assert builder.prompt_text(text) == builder._render(text)
+
+    def shouting(messages, **_):
+        return "|".join(str(m["content"]).upper() for m in messages)
+
+    loud = PromptBuilder(SimpleNamespace(apply_chat_template=shouting), Vla0Representation())
+    assert loud._frame is None and "OPEN THE DRAWER" in loud.prompt_text("open the drawer")
