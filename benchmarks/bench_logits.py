@@ -8,7 +8,9 @@ Runs the variants side by side at Qwen3.5's real vocabulary size (248,320 rows i
 ratios: on the tiny architecture by default, or at a released size with random weights (``--size 0.8B``, also
 ``--dtype bfloat16`` and ``--gradient-checkpointing``). Each variant runs in its own process so peak memory is
 its own: on CUDA ``torch.cuda.max_memory_allocated`` above the memory held before the step, on Linux CPUs the
-peak RSS (VmHWM, reset before the measured steps) above the RSS before them. Tokens/s counts every token of the
+peak RSS (VmHWM, reset before the measured steps) above the RSS before them, with glibc's mmap threshold fixed
+at 128 KiB in the variant's process (``MALLOC_MMAP_THRESHOLD_``) so that freed tensors leave the RSS: with its
+default, growing threshold the gradients of the warm-up step stay resident and later steps reuse them unseen. Tokens/s counts every token of the
 batch (image tokens included); MFU is 6 × parameters × tokens/s over ``--peak-tflops`` (given, or known for
 H100/H200 bf16), 8 × with gradient checkpointing.
 
@@ -19,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import time
@@ -167,7 +170,8 @@ def compare(
         ]  # fmt: skip
         if gradient_checkpointing:
             command.append("--gradient-checkpointing")
-        done = subprocess.run(command, capture_output=True, text=True)
+        env = {**os.environ, "MALLOC_MMAP_THRESHOLD_": str(128 * 1024)}  # RSS then follows live CPU tensors
+        done = subprocess.run(command, capture_output=True, text=True, env=env)
         if done.returncode != 0:
             raise RuntimeError(f"bench_logits variant {variant!r} failed:\n{done.stderr[-3000:]}")
         row = json.loads(done.stdout.strip().splitlines()[-1])
@@ -188,6 +192,9 @@ def main() -> None:
     parser.add_argument("--dtype", default="float32", choices=["float32", "bfloat16", "float16"])
     parser.add_argument("--gradient-checkpointing", action="store_true")
     parser.add_argument("--peak-tflops", type=float, default=None, help="device peak for MFU")
+    parser.add_argument(
+        "--variants", nargs="+", default=["full", "supervised", "chunked"], help="the variants to compare"
+    )
     parser.add_argument("--variant", choices=["supervised", "chunked", "full"], help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.variant:  # child process
@@ -203,7 +210,7 @@ def main() -> None:
         return
     results = compare(
         args.batch_size, args.steps, args.vocab_size, args.size, args.dtype, args.gradient_checkpointing,
-        peak=args.peak_tflops,
+        variants=tuple(dict.fromkeys(["full", *args.variants])), peak=args.peak_tflops,
     )  # fmt: skip
     f = results["full"]
     print(
@@ -221,13 +228,15 @@ def main() -> None:
         "chunked": "supervised, 256-position chunks",
     }
     for key, name in names.items():
+        if key not in results:
+            continue
         r = results[key]
         mfu = "—" if r["mfu"] is None else f"{r['mfu']:.1%}"
         print(
             f"{name:<40}{r['seconds']:>14.3f}{r['tokens_per_s']:>10.0f}{mfu:>7}"
             f"{r['peak_bytes'] / 2**20:>20.1f}{r['loss']:>10.4f}"
         )
-    for key in ("supervised", "chunked"):
+    for key in [k for k in ("supervised", "chunked") if k in results]:
         r = results[key]
         print(
             f"ratio {key} / full: time {r['seconds'] / f['seconds']:.2f}x, "
