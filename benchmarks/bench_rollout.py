@@ -6,6 +6,7 @@ never-moving policy on libero_spatial task 0, so every episode runs the full ``m
 
 from __future__ import annotations
 
+import os
 import time
 
 import numpy as np
@@ -47,7 +48,8 @@ def bench_rollout(
 
     torch.set_num_threads(1)
     renderer = select_renderer()
-    protocol = RolloutProtocol(max_steps=max_steps, camera_size=camera_size)
+    # the still policy declares no instruction convention: the base suites' standard one
+    protocol = RolloutProtocol(max_steps=max_steps, camera_size=camera_size, instruction="task_language")
     keys = episode_keys([suite], [task_id], episodes)
     rows = []
     for render_every_step in (False, True):
@@ -73,8 +75,10 @@ def bench_rollout(
                     "episode_steps_per_s": steps / episode_time,
                 }
             )
+    threads = os.environ.get("LP_NUM_THREADS", "unset (one per core)")
     print(
-        f"\nrenderer={renderer} camera={camera_size}px suite={suite} task={task_id} steps/episode={max_steps + 10}"
+        f"\nrenderer={renderer} camera={camera_size}px suite={suite} task={task_id} steps/episode={max_steps + 10} "
+        f"LP_NUM_THREADS={threads}"
     )
     print(
         f"{'workers':>7} {'render':>11} {'episodes':>8} {'steps':>6} {'wall s':>7} {'steps/s wall':>12} {'steps/s in-episode':>18}"
