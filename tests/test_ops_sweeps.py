@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import itertools
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -129,7 +130,11 @@ def test_logger_configs_log_config_and_losses_offline(
         wandb.finish()  # flushes the offline run file
         offline = list(runs.glob("wandb/offline-run-*"))
         assert len(offline) == 1, list(runs.rglob("*"))[:20]
-        record = next(offline[0].glob("run-*.wandb")).read_bytes()  # protobuf records: names stored verbatim
+        file = next(offline[0].glob("run-*.wandb"))  # protobuf records: names stored verbatim
+        # wandb's service process writes the file: after finish() it can still hold only its header for a moment
+        deadline = time.monotonic() + 60
+        while b"val/loss" not in (record := file.read_bytes()) and time.monotonic() < deadline:
+            time.sleep(0.5)
         assert b"train/loss" in record and b"val/loss" in record and b"mask_p_max" in record
     elif logger == "csv":
         version = next(runs.glob("csv/*/version_*"))
