@@ -6,13 +6,13 @@ module's default, ``loss_chunk_size``).
 
 Runs the variants side by side at Qwen3.5's real vocabulary size (248,320 rows in the LM head) and prints the
 ratios: on the tiny architecture by default, or at a released size with random weights (``--size 0.8B``, also
-``--dtype bfloat16`` and ``--gradient-checkpointing``). Each variant runs in its own process so peak memory is
-its own: on CUDA ``torch.cuda.max_memory_allocated`` above the memory held before the step, on Linux CPUs the
-peak RSS (VmHWM, reset before the measured steps) above the RSS before them, with glibc's mmap threshold fixed
-at 128 KiB in the variant's process (``MALLOC_MMAP_THRESHOLD_``) so that freed tensors leave the RSS: with its
-default, growing threshold the gradients of the warm-up step stay resident and later steps reuse them unseen. Tokens/s counts every token of the
-batch (image tokens included); MFU is 6 × parameters × tokens/s over ``--peak-tflops`` (given, or known for
-H100/H200 bf16), 8 × with gradient checkpointing.
+``--dtype bfloat16`` and ``--gradient-checkpointing``). Each variant runs in its own process so peak memory is its
+own: on CUDA ``torch.cuda.max_memory_allocated`` above the memory held before the step, on Linux CPUs the peak RSS
+(VmHWM, reset before the measured steps) above the RSS before them, with glibc's mmap threshold fixed at 128 KiB in
+the variant's process (``MALLOC_MMAP_THRESHOLD_``) so that freed tensors leave the RSS: with its default, growing
+threshold the gradients of the warm-up step stay resident and later steps reuse them unseen. Tokens/s counts every
+token of the batch (image tokens included); MFU is 6 × parameters × tokens/s over ``--peak-tflops`` (given, or
+known for H100/H200 bf16), 8 × with gradient checkpointing.
 
     python benchmarks/bench_logits.py [--batch-size 4] [--steps 3] [--vocab-size 248320] [--size 0.8B]
 """

@@ -55,8 +55,8 @@ class ImagePreprocessing:
             cameras differ by a level here and there between two frames of the same scene).
         backend: ``kornia`` (every checkpoint trained before the option existed: kornia's crops, antialiased
             resize and colour jitter) or ``torch`` (plain tensor ops: slicing crops, ``interpolate`` with
-            antialias, jitter as per-image affine colour maps, hue a rotation about the grey axis; about 10× less
-            time per frame). The two resize to slightly different pixels (a mean difference of 0.03 on a 0–1
+            antialias, jitter as per-image affine colour maps, hue a rotation about the grey axis; 5.4× faster per
+            frame on a CPU, ``benchmarks/bench_data.py``). The two resize to slightly different pixels (a mean difference of 0.03 on a 0–1
             scale), so a checkpoint keeps the backend it was trained with: it is stored with its preprocessing.
     """
 

@@ -213,26 +213,26 @@ def integer_predictability(policy, queries: list[list[list[int]]]) -> dict | Non
     wrong digit, so this rate, set by how smoothly the model's chunks change from step to step, is what decides
     the fast decoder's passes per token on this model and data.
 
-    ``queries`` are the reference rows of each query (token ids). None when there are no integers.
+    ``queries`` are the reference rows of each query (token ids). None when there are no queries.
     """
     import numpy as np
 
     from clap_lightning.inference.drafts import IntegerDrafter
 
-    bins = [[policy.representation.parse(policy.decode(row)).bins for row in rows] for rows in queries]
-    flat = [b for rows in bins for b in rows if b.size]
-    if not flat:
+    representation = policy.representation
+    # parse always gives (horizon, action_dim) bins: short outputs are padded, long ones truncated
+    chunks = [
+        [representation.parse(policy.decode(row)).bins.reshape(-1).tolist() for row in rows]
+        for rows in queries
+    ]
+    if not any(chunks):
         return None
-    horizon, dim = flat[0].shape
-    drafter = IntegerDrafter(policy.ids, horizon * dim, dim, policy.representation.num_bins)
+    dim = representation.action_dim
+    drafter = IntegerDrafter(policy.ids, representation.num_integers, dim, representation.num_bins)
     cold, stream, per_dim = [], [], [[] for _ in range(dim)]
-    for q, rows in enumerate(bins):
-        for r, chunk in enumerate(rows):
-            if chunk.shape != (horizon, dim):
-                continue
-            values = [int(v) for v in chunk.reshape(-1)]
-            previous = bins[q - 1][r] if q > 0 and bins[q - 1][r].shape == chunk.shape else None
-            reference = None if previous is None else [int(v) for v in previous.reshape(-1)]
+    for q, rows in enumerate(chunks):
+        for r, values in enumerate(rows):
+            reference = chunks[q - 1][r] if q > 0 else None
             for k in range(1, len(values)):
                 guess = drafter.predict(values[:k], None, 1)
                 hit = bool(guess) and int(round(guess[0])) == values[k]
@@ -241,7 +241,9 @@ def integer_predictability(policy, queries: list[list[list[int]]]) -> dict | Non
                 if reference is not None:
                     guess = drafter.predict(values[:k], reference, 1)
                     stream.append(bool(guess) and int(round(guess[0])) == values[k])
-    steps = np.stack([c for c in flat if c.shape == (horizon, dim)]).astype(float)
+    steps = np.asarray([values for rows in chunks for values in rows], dtype=float).reshape(
+        -1, representation.horizon, dim
+    )
     return {
         "cold": float(np.mean(cold)),
         "stream": float(np.mean(stream)) if stream else None,
