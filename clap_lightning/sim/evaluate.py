@@ -28,7 +28,7 @@ from clap_lightning.sim.rollout import EnvFactory, EpisodeResult, libero_env
 from clap_lightning.sim.shards import Shards
 
 RESULTS_VERSION = 1
-POLICIES = ("model", "expert")
+POLICIES = ("model", "expert", "replay")
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
@@ -198,8 +198,9 @@ def evaluate(
     env_factory: EnvFactory | None = None,
     policy_factory: Callable | None = None,
     compare: list[str] | None = None,
+    demos: list[str] | None = None,
 ) -> dict:
-    """Evaluate a checkpoint (or the scripted expert) closed-loop on LIBERO / LIBERO-PRO suites.
+    """Evaluate a checkpoint (or the scripted expert, or a blind replay of demos) closed-loop on LIBERO / LIBERO-PRO.
 
     Episode ``i`` of every task starts from init state ``i`` and the fixture placement the standard sequential
     run gives it, whichever worker runs it and in whatever order. Results go to ``output`` after every episode;
@@ -207,7 +208,9 @@ def evaluate(
 
     Args:
         checkpoint: trained checkpoint to load with ``Policy.from_checkpoint`` (needed for ``policy="model"``).
-        policy: ``"model"`` (the checkpoint) or ``"expert"`` (the scripted pick-and-place expert, privileged).
+        policy: ``"model"`` (the checkpoint), ``"expert"`` (the scripted pick-and-place expert, privileged) or
+            ``"replay"`` (a blind baseline: the mean action sequence of ``demos``, open-loop; see
+            ``clap_lightning.sim.replay``).
         output: JSON results file (per-episode records, per-task success with 95 % Wilson intervals,
             per-suite summary, LIBERO-PRO table, protocol fingerprint); the per-task success chart goes beside
             it as ``<output stem>.png``.
@@ -227,10 +230,13 @@ def evaluate(
         progress: show a progress bar.
         env_factory: advanced / tests: ``(suite, task_id, protocol) -> env`` instead of the LIBERO env.
         policy_factory: advanced / tests: ``() -> ChunkPolicy`` (``policy="model"``) or a picklable
-            ``() -> StepPolicy`` (``policy="expert"``) instead of the checkpoint / scripted expert.
+            ``() -> StepPolicy`` (``policy="expert"`` / ``"replay"``) instead of the checkpoint / scripted expert /
+            demos' replay.
         compare: ``[A.json, B.json]``: evaluate nothing; pair the two results files' episodes by (suite, task,
             init state) and print per suite both success rates, the difference A − B with its 95 % interval
             and McNemar's exact p-value (``clap_lightning.sim.compare``); returns that comparison.
+        demos: ``policy="replay"``: LIBERO-format HDF5 demo files or folders; each task replays the mean of
+            the demos with its instruction.
 
     Returns:
         The results file content.
@@ -256,6 +262,13 @@ def evaluate(
             raise FileNotFoundError(f"checkpoint {checkpoint!r} does not exist")
     if num_workers < 0:
         raise ValueError(f"num_workers must be >= 0, got {num_workers}")
+    if policy == "replay" and policy_factory is None:
+        if not demos:
+            raise ValueError("policy='replay' needs --demos (HDF5 demo files or folders)")
+        from clap_lightning.data import LiberoHdf5Source
+        from clap_lightning.sim.replay import ReplayFactory, mean_action_sequences
+
+        policy_factory = ReplayFactory(mean_action_sequences(LiberoHdf5Source(list(demos))))
     protocol = protocol if protocol is not None else RolloutProtocol()
     if protocol.instruction is None:  # the checkpoint's convention (read from its spec, not its weights)
         trained = None
@@ -274,7 +287,11 @@ def evaluate(
     else:
         renderer = getattr(env_factory, "renderer", "custom")
     header = {
-        "policy": {"kind": policy, "checkpoint": str(Path(checkpoint).resolve()) if checkpoint else None},
+        "policy": {
+            "kind": policy,
+            "checkpoint": str(Path(checkpoint).resolve()) if checkpoint else None,
+            **({"demos": [str(Path(d).resolve()) for d in demos]} if policy == "replay" and demos else {}),
+        },
         "fingerprint": protocol_fingerprint(protocol, list(suites), renderer),
     }
     shards = Shards.from_environment()

@@ -1,0 +1,80 @@
+"""A blind baseline: the demonstrations' mean action sequence, replayed open-loop.
+
+It sees nothing (no camera, no robot state): at env step ``t`` after the wait steps it executes the mean of the
+demos' ``t``-th actions (each demo padded with its last action, the gripper command snapped to open / close).
+Evaluated from unseen init states (``evaluate --policy replay --demos …``) it says how much of a policy's
+success the task's init-state variation leaves to perception: where it scores high, a high success rate shows
+the demos were fitted, not that the policy sees.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+if TYPE_CHECKING:
+    from clap_lightning.data.source import EpisodeSource
+
+GRIPPER = 6
+"""Index of the gripper command (−1 opens, +1 closes) in a 7-D LIBERO action."""
+
+
+def mean_action_sequences(source: EpisodeSource) -> dict[str, np.ndarray]:
+    """Per instruction, the step-wise mean of the source's demos (T×7, T the longest demo).
+
+    Raises:
+        ValueError: the source holds no episode, or an episode's actions are not 7-D.
+    """
+    by_instruction: dict[str, list[np.ndarray]] = {}
+    infos = source.episodes()
+    if not infos:
+        raise ValueError("replay: the demos hold no episode")
+    for index, info in enumerate(infos):
+        actions = np.asarray(source.actions(index), dtype=np.float64)
+        if actions.ndim != 2 or actions.shape[1] != 7 or len(actions) == 0:
+            raise ValueError(f"replay: {info.name} has actions of shape {actions.shape}; expected (T, 7)")
+        by_instruction.setdefault(info.instruction, []).append(actions)
+    means = {}
+    for instruction, demos in by_instruction.items():
+        length = max(len(a) for a in demos)
+        padded = np.stack([np.concatenate([a, np.repeat(a[-1:], length - len(a), axis=0)]) for a in demos])
+        mean = padded.mean(axis=0)
+        mean[:, GRIPPER] = np.where(mean[:, GRIPPER] > 0, 1.0, -1.0)
+        means[instruction] = mean
+    return means
+
+
+class ReplayPolicy:
+    """Step policy replaying the mean sequence of the env's instruction (last action held once it ends)."""
+
+    def __init__(self, sequences: dict[str, np.ndarray]) -> None:
+        self.sequences = sequences
+        self.sequence: np.ndarray | None = None
+        self.t = 0
+
+    def reset(self, env: Any, raw_obs: dict) -> None:
+        if env.instruction not in self.sequences:
+            known = "; ".join(sorted(self.sequences))
+            raise ValueError(
+                f"replay: no demo has the instruction {env.instruction!r} of {env.suite} task {env.task_id}; "
+                f"the demos' instructions: {known}"
+            )
+        self.sequence, self.t = self.sequences[env.instruction], 0
+
+    def act(self, raw_obs: dict) -> np.ndarray:
+        if self.sequence is None:
+            raise RuntimeError("ReplayPolicy.act before reset")
+        action = self.sequence[min(self.t, len(self.sequence) - 1)]
+        self.t += 1
+        return action.copy()
+
+
+class ReplayFactory:
+    """Picklable ``() -> ReplayPolicy`` (built in each simulator worker)."""
+
+    def __init__(self, sequences: dict[str, np.ndarray]) -> None:
+        self.sequences = sequences
+
+    def __call__(self) -> ReplayPolicy:
+        return ReplayPolicy(self.sequences)
