@@ -5,12 +5,15 @@ For each N the scripted expert records N demos of one libero_spatial task from i
 ``held_out + N - 1``; the small tiny Qwen3.5 is trained from scratch with CLAP
 (``configs/quickstart.yaml`` + ``configs/examples/learning_benchmark.yaml``) and each saved checkpoint is
 evaluated closed-loop through ``evaluate`` on the held-out init states ``0 .. held_out - 1``, and open-loop on its
-own training demos (``chunk_error``: ≈ 0 when it memorised them, as large as on unseen demos when it underfits)::
+own training demos (``chunk_error``: ≈ 0 when it memorised them, as large as on unseen demos when it underfits).
+Beside it, the blind baseline: the training demos' mean action sequence replayed open-loop from the same
+held-out init states (``evaluate --policy replay``): how much success the task's init-state variation leaves
+to a policy that sees nothing::
 
-    python benchmarks/bench_learning.py --demos '[10, 20]' --steps '[1000, 2000]' --held_out 10
+    python benchmarks/bench_learning.py --demos '[20]' --steps '[2000]' --held_out 10
 
-prints one table (success with its 95 % Wilson interval, the training demos' chunk error, training minutes) and
-writes it as JSON.
+prints one table (success with its 95 % Wilson interval, the training demos' chunk error, training minutes, the
+blind replay's successes) and writes it as JSON.
 """
 
 from __future__ import annotations
@@ -66,6 +69,14 @@ def bench_learning(
     every = 0
     for s in steps:
         every = gcd(every, s)
+    held_out_episodes = {
+        "suites": ["libero_spatial"],
+        "task_ids": [task_id],
+        "episodes_per_task": held_out,
+        "num_workers": num_workers,
+        "protocol": RolloutProtocol(camera_size=camera_size),
+        "progress": False,
+    }
     rows = []
     for n in demos:
         init_states = list(range(held_out, held_out + n))
@@ -76,6 +87,10 @@ def bench_learning(
             replay_bins=replay_bins, num_workers=num_workers,
         )  # fmt: skip
         record_s = time.perf_counter() - start
+        blind = evaluate(
+            policy="replay", demos=[str(root)], output=str(out / f"replay_{n}.json"), **held_out_episodes
+        )
+        blind_successes = sum(e["success"] for e in blind["episodes"])
         run = out / f"run_{n}"
         args = ["fit", *(a for c in CONFIGS for a in ("--config", str(c)))]
         args += [
@@ -99,14 +114,7 @@ def bench_learning(
         for s in sorted(steps):
             checkpoint = run / "checkpoints" / f"step={s}.ckpt"
             results = evaluate(
-                checkpoint=str(checkpoint),
-                output=str(run / f"eval_step{s}.json"),
-                suites=["libero_spatial"],
-                task_ids=[task_id],
-                episodes_per_task=held_out,
-                num_workers=num_workers,
-                protocol=RolloutProtocol(camera_size=camera_size),
-                progress=False,
+                checkpoint=str(checkpoint), output=str(run / f"eval_step{s}.json"), **held_out_episodes
             )
             successes = sum(e["success"] for e in results["episodes"])
             fit = chunk_error(
@@ -125,6 +133,7 @@ def bench_learning(
                     "record_minutes": round(record_s / 60, 1),
                     "val_vision_gap": None if gap is None else round(float(gap), 4),
                     "train_chunk_l1": round(fit["mean"], 4),
+                    "blind_replay_successes": blind_successes,
                 }
             )
             _print(rows)
@@ -134,13 +143,15 @@ def bench_learning(
 
 def _print(rows: list[dict]) -> None:
     print(
-        f"{'demos':>5} {'steps':>6} {'success':>8} {'95% CI':>14} {'train chunk L1':>15} {'train min (run)':>16}"
+        f"{'demos':>5} {'steps':>6} {'success':>8} {'95% CI':>14} {'train chunk L1':>15} {'train min (run)':>16} "
+        f"{'blind replay':>13}"
     )
     for r in rows:
         ci = f"[{r['ci95'][0]:.2f}, {r['ci95'][1]:.2f}]"
         print(
             f"{r['demos']:>5} {r['steps']:>6} {r['successes']:>3}/{r['episodes']:<4} {ci:>14} "
-            f"{r['train_chunk_l1']:>15.3f} {r['train_minutes_total']:>16}",
+            f"{r['train_chunk_l1']:>15.3f} {r['train_minutes_total']:>16} "
+            f"{r['blind_replay_successes']:>6}/{r['episodes']:<6}",
             flush=True,
         )
 

@@ -1,6 +1,9 @@
-# The learning benchmark's recipe (benchmarks/bench_learning.py): the quickstart's small tiny Qwen3.5 and CLAP,
-# but trained on every step of N demos with random crops and colour jitter, for generalisation to init states
-# it never saw. Layered on the quickstart:
+# The learning benchmark's recipe (benchmarks/bench_learning.py): the quickstart's small tiny Qwen3.5, CLAP and
+# query steps (train_stride 8, no crops or colour jitter), on N demos, images and instruction only (the paper's
+# inputs), evaluated on init states it never saw. Of the recipes measured (README, "Learning benchmark") it did
+# best: 2 / 10 on 20 demos after 2000 steps; every step with crops and jitter underfit (0 / 10), the query steps
+# with the robot state memorised and lost their place off the demos (1 / 10, then 0 / 6). Layered on the
+# quickstart:
 #   python -m clap_lightning fit --config configs/quickstart.yaml --config configs/examples/learning_benchmark.yaml
 model:
   # the quickstart's one cycle, over this run's steps (bench_learning.py sets both to its largest --steps)
@@ -21,14 +24,7 @@ data:
       replay_bins: 1000
   val_source: null
   val_episodes: 0
-  train_stride: 1
-  image:
-    image_size: 128
-    crop_scale: 0.875
-    brightness: 0.2
-    contrast: 0.2
-    saturation: 0.2
-    hue: 0.05
+  state: false
 trainer:
   max_epochs: -1
   max_steps: 2000
