@@ -1,5 +1,7 @@
 """The blind replay baseline: the demos' step-wise mean, executed open-loop through `evaluate`."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -51,9 +53,11 @@ def test_bad_demos_name_the_culprit():
         mean_action_sequences(ActionsOnly([("a", np.zeros((3, 6), np.float32))]))
     with pytest.raises(ValueError, match="needs --demos"):
         evaluate(policy="replay", suites=["libero_goal"], env_factory=fake_env_factory(), progress=False)
+    with pytest.raises(ValueError, match="--demos is read by --policy replay only; got --policy expert"):
+        evaluate(policy="expert", demos=["d.hdf5"], suites=["libero_goal"], env_factory=fake_env_factory())
 
 
-def test_replay_runs_through_evaluate(tmp_path):
+def test_replay_runs_through_evaluate(tmp_path, libero_file):
     # the fake env moves 0.05 per unit of action x and succeeds at 0.5 + 0.05 (episode % 5)
     forward = _actions([[1.0, 0, 0, 0, 0, 0, -1]] * 4 + [[0.5, 0, 0, 0, 0, 0, -1]])
     common = dict(
@@ -64,12 +68,12 @@ def test_replay_runs_through_evaluate(tmp_path):
     # 4 steps reach 0.2; the held 0.5 adds 0.025 per step: 0.5 at 16 steps, 0.55 at 18, 0.6 at 20 (+ 2 waits)
     assert [e["success"] for e in data["episodes"]] == [True, True, True]
     assert [e["steps"] for e in data["episodes"]] == [18, 20, 22]
-    # in a simulator worker process (the factory is pickled there)
+    # demos read from a LIBERO-format file, replayed in a simulator worker process (the factory is pickled there)
     common["num_workers"] = 1
-    data = evaluate(
-        output=str(tmp_path / "bad.json"), policy_factory=ReplayFactory({"another task": forward}), **common
-    )
+    data = evaluate(output=str(tmp_path / "bad.json"), demos=[libero_file], **common)
+    assert data["policy"]["demos"] == [str(Path(libero_file).resolve())]
     assert not any(e["success"] for e in data["episodes"])
+    assert "the demos' instructions: put the black bowl on the plate" in data["episodes"][0]["error"]
     assert (
         "no demo has the instruction 'fake instruction for libero_goal task 0'"
         in data["episodes"][0]["error"]

@@ -262,6 +262,8 @@ def evaluate(
             raise FileNotFoundError(f"checkpoint {checkpoint!r} does not exist")
     if num_workers < 0:
         raise ValueError(f"num_workers must be >= 0, got {num_workers}")
+    if demos is not None and policy != "replay":
+        raise ValueError(f"--demos is read by --policy replay only; got --policy {policy}")
     if policy == "replay" and policy_factory is None:
         if not demos:
             raise ValueError("policy='replay' needs --demos (HDF5 demo files or folders)")

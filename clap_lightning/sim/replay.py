@@ -13,6 +13,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from clap_lightning.sim.expert import GRIPPER_CLOSE, GRIPPER_OPEN
+
 if TYPE_CHECKING:
     from clap_lightning.data.source import EpisodeSource
 
@@ -40,7 +42,7 @@ def mean_action_sequences(source: EpisodeSource) -> dict[str, np.ndarray]:
         length = max(len(a) for a in demos)
         padded = np.stack([np.concatenate([a, np.repeat(a[-1:], length - len(a), axis=0)]) for a in demos])
         mean = padded.mean(axis=0)
-        mean[:, GRIPPER] = np.where(mean[:, GRIPPER] > 0, 1.0, -1.0)
+        mean[:, GRIPPER] = np.where(mean[:, GRIPPER] > 0, GRIPPER_CLOSE, GRIPPER_OPEN)
         means[instruction] = mean
     return means
 
