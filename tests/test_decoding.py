@@ -24,6 +24,7 @@ def _policy(representation: str, architecture: str = "qwen3_5", **options):
 
     rep = {
         "clap": lambda: ClapRepresentation(max_think_tokens=12),
+        "clap_fixed_width": lambda: ClapRepresentation(max_think_tokens=12, fixed_width=True),
         "clap_suffix": lambda: ClapSuffixRepresentation(max_description_tokens=12),
         "vla0": Vla0Representation,
     }[representation]()
@@ -41,7 +42,7 @@ def _observations(count: int, seed: int = 0) -> list[Observation]:
     return [Observation(frame(), frame(), f"put bowl {i} on the plate") for i in range(count)]
 
 
-@pytest.fixture(scope="module", params=["vla0", "clap", "clap_suffix"])
+@pytest.fixture(scope="module", params=["vla0", "clap", "clap_suffix", "clap_fixed_width"])
 def policy(request):
     return _policy(request.param)
 
@@ -83,7 +84,10 @@ def test_never_malformed(policy):
     for p, text in zip(parsed, texts, strict=False):
         assert p.status == "ok", (p.problems, text)
         assert p.bins.min() >= 0 and p.bins.max() <= 1000
-        assert len(policy.representation.split(text)[1].split()) == 56
+        numbers = policy.representation.split(text)[1].split()
+        assert len(numbers) == 56
+        if policy.representation.fixed_width:
+            assert all(len(n) == 4 for n in numbers), text
 
 
 def test_stream_drafts_cut_forward_passes(policy):
@@ -128,6 +132,15 @@ def test_integer_drafter_completes_to_nearest_and_extrapolates():
         10,
         1,
     ]
+    # zero-padded integers: drafts keep the width, a prefix completes to four digits
+    padded = IntegerDrafter(ids, num_integers=8, action_dim=2, num_bins=1000, width=4)
+    assert padded._complete("", 7) == "0007"
+    assert padded._complete("0", 523) == "0523"
+    assert padded._complete("1", 523) == "1000"
+    assert padded._complete("05", 700) == "0599"
+    assert padded._complete("2", 20) is None  # 2000 > K
+    # two known steps fit constant and linear equally; constant, listed first, drafts "0110 1000 "
+    assert padded.draft([100, 1000, 110, 1000], None, "", limit=10) == [10, 11, 11, 10, 1, 11, 10, 10, 10, 1]
 
 
 def test_lookup_draft_continues_latest_match():

@@ -37,7 +37,16 @@ def sample_chunk(seed=0):
 
 
 @pytest.mark.parametrize(
-    "representation", [Vla0Representation(), ClapRepresentation(), ClapSuffixRepresentation()]
+    "representation",
+    [
+        Vla0Representation(),
+        ClapRepresentation(),
+        ClapSuffixRepresentation(),
+        Vla0Representation(fixed_width=True),
+        ClapRepresentation(fixed_width=True),
+        ClapSuffixRepresentation(fixed_width=True),
+    ],
+    ids=["vla0", "clap", "clap_suffix", "vla0_fixed", "clap_fixed", "clap_suffix_fixed"],
 )
 def test_prompt_plus_completion_is_the_chat_template_rendering(processor, ids, representation):
     chunk, bins = sample_chunk()
@@ -61,8 +70,27 @@ def test_prompt_plus_completion_is_the_chat_template_rendering(processor, ids, r
     # Token ids built piecewise equal the tokenizer's ids of the whole completion text.
     assert completion.input_ids == tokenizer.encode(completion.text, add_special_tokens=False)
     assert completion.labels == completion.input_ids
-    digits = sum(len(str(b)) for b in bins.reshape(-1))
+    digits = 4 * 56 if representation.fixed_width else sum(len(str(b)) for b in bins.reshape(-1))
     assert sum(completion.action_mask) == digits + 55  # digits plus the 55 separating spaces
+
+
+def test_fixed_width_zero_pads_every_integer_and_parses_back(processor, ids):
+    chunk, bins = sample_chunk()
+    rep = Vla0Representation(fixed_width=True)
+    completion = rep.completion(processor.tokenizer, ids, bins, chunk, ActionUnits(), rng=None)
+    assert completion.text.startswith("0000 1000 0007 ")
+    assert "zero-padded to 4 digits" in rep.system_prompt()
+    assert "zero-padded" not in Vla0Representation().system_prompt()
+    numbers = completion.text.removesuffix("<|im_end|>").split(" ")
+    assert len(numbers) == 56 and all(len(n) == 4 for n in numbers)
+    parsed = rep.parse(completion.text.removesuffix("<|im_end|>"))
+    assert parsed.status == "ok" and parsed.bins.tolist() == bins.tolist()
+    # masking hides all four digits of a masked integer
+    masked = ClapRepresentation(fixed_width=True, mask_p_max=1.0, unmasked_prob=0.0)
+    rng = np.random.default_rng(3)
+    out = masked.completion(processor.tokenizer, ids, bins, chunk, ActionUnits(), rng=rng)
+    hidden = sum(t == ids.question for t in out.input_ids)
+    assert hidden > 0 and hidden % 4 == 0
 
 
 def test_clap_text_is_think_template_then_integers(processor, ids):
@@ -159,8 +187,9 @@ def _run_grammar(grammar, ids, choose):
         Vla0Representation(),
         ClapRepresentation(max_think_tokens=5),
         ClapSuffixRepresentation(max_description_tokens=5),
+        ClapRepresentation(max_think_tokens=5, fixed_width=True),
     ],
-    ids=["vla0", "clap", "clap_suffix"],
+    ids=["vla0", "clap", "clap_suffix", "clap_fixed_width"],
 )
 def test_grammar_only_admits_well_formed_chunks(processor, ids, rep):
     tokenizer = processor.tokenizer
@@ -176,7 +205,8 @@ def test_grammar_only_admits_well_formed_chunks(processor, ids, rep):
         assert parsed.status == "ok", (text, parsed.problems)
         reasoning, numbers = rep.split(text)
         numbers = numbers.strip().split(" ")
-        assert len(numbers) == 56 and all(n == str(int(n)) and 0 <= int(n) <= 1000 for n in numbers)
+        written = rep.integers().format
+        assert len(numbers) == 56 and all(n == written(int(n)) and 0 <= int(n) <= 1000 for n in numbers)
         if rep.enable_thinking or isinstance(rep, ClapSuffixRepresentation):
             assert reasoning == "a" * 5  # the free text is cut at its budget
 
@@ -189,6 +219,28 @@ def test_grammar_as_logits_processor_masks_scores(processor, ids):
     assert torch.isfinite(first[0]).nonzero().flatten().tolist() == sorted(ids.digits)
     after_zero = grammar(torch.tensor([[1, 2, 3, ids.digits[0]]]), scores.clone())
     assert torch.isfinite(after_zero[0]).nonzero().flatten().tolist() == [ids.space]
+
+
+def test_fixed_width_grammar_allows_exactly_the_padded_integers(processor, ids):
+    grammar = ActionGrammar.of(
+        Vla0Representation(horizon=1, action_dim=2, fixed_width=True), processor.tokenizer, ids
+    )
+    grammar.start(1)
+    digits = ids.digits
+    assert sorted(grammar.allowed(0)) == sorted(digits[:2])  # 0xxx or 1000
+    grammar.advance(0, digits[1])
+    assert grammar.allowed(0) == [digits[0]]  # 1 -> 10 -> 100 -> 1000 only
+    for _ in range(3):
+        grammar.advance(0, digits[0])
+    assert grammar.allowed(0) == [ids.space]  # four digits written: the next integer
+    grammar.advance(0, ids.space)
+    grammar.advance(0, digits[0])
+    for _ in range(2):
+        assert sorted(grammar.allowed(0)) == sorted(digits)  # 0xxx: any digit after a leading 0
+        grammar.advance(0, digits[0])
+    assert sorted(grammar.allowed(0)) == sorted(digits)  # 000x: any last digit
+    grammar.advance(0, digits[7])
+    assert grammar.allowed(0) == [ids.eos]  # the last integer is complete: end of turn
 
 
 def test_clap_suffix_writes_the_integers_then_the_description(processor, ids):

@@ -39,10 +39,14 @@ class IntegerDrafter:
         num_integers: integers per chunk (horizon × action dim).
         action_dim: integers per action step (the period of the sequence).
         num_bins: largest integer K.
+        width: digits of every integer, zero-padded (None: no leading zeros).
     """
 
-    def __init__(self, ids: TokenIds, num_integers: int, action_dim: int, num_bins: int) -> None:
+    def __init__(
+        self, ids: TokenIds, num_integers: int, action_dim: int, num_bins: int, width: int | None = None
+    ) -> None:
         self.ids, self.num_integers, self.action_dim, self.num_bins = ids, num_integers, action_dim, num_bins
+        self.width = width
 
     def predict(self, done: list[int], reference: list[int] | None, count: int) -> list[float] | None:
         """Predicted values of the next ``count`` integers (the current one first), or None without a basis.
@@ -110,7 +114,7 @@ class IntegerDrafter:
                     return []
                 text = text[len(current) :]
             else:
-                text = str(int(round(value)))
+                text = self._format(int(round(value)))
             tokens += [self.ids.digits[int(c)] for c in text]
             if k + offset + 1 == self.num_integers:
                 break
@@ -119,11 +123,18 @@ class IntegerDrafter:
                 break
         return tokens[:limit]
 
+    def _format(self, value: int) -> str:
+        return str(value).zfill(self.width) if self.width is not None else str(value)
+
     def _complete(self, current: str, value: float) -> str | None:
-        """The integer in 0..K nearest ``value`` whose decimal digits start with ``current``."""
+        """The integer in 0..K nearest ``value`` whose written digits start with ``current``."""
         target = int(round(min(max(value, 0), self.num_bins)))
         if not current:
-            return str(target)
+            return self._format(target)
+        if self.width is not None:
+            pad = self.width - len(current)
+            lo, hi = int(current + "0" * pad), min(int(current + "9" * pad), self.num_bins)
+            return None if lo > hi else self._format(min(max(target, lo), hi))
         if current == "0":
             return "0"
         best = None

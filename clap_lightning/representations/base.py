@@ -57,6 +57,7 @@ class Representation(ABC):
     enable_thinking: bool
     mask_p_max: float = 0.0
     unmasked_prob: float = 0.4
+    fixed_width: bool = False
 
     @abstractmethod
     def system_prompt(self) -> str:
@@ -101,8 +102,19 @@ class Representation(ABC):
             text += part.text
         return Completion(inputs, labels, action_mask, text)
 
+    def integers(self) -> Integers:
+        """The numeric tail's segment: the chunk's ``num_integers`` bins, as ``fixed_width`` writes them."""
+        return Integers(self.num_integers, self.num_bins, self.action_dim, self.fixed_width)
+
+    def integers_prompt(self) -> str:
+        """The system prompt's words for the integers' range (and width)."""
+        if self.fixed_width:
+            width = len(str(self.num_bins))
+            return f"integers (0-{self.num_bins} each, zero-padded to {width} digits)"
+        return f"integers (0-{self.num_bins} each)"
+
     def numbers_text(self, bins: np.ndarray) -> str:
-        return " ".join(str(int(b)) for b in np.asarray(bins).reshape(-1))
+        return " ".join(self.integers().format(int(b)) for b in np.asarray(bins).reshape(-1))
 
     @property
     def num_integers(self) -> int:

@@ -6,7 +6,7 @@ import numpy as np
 
 from clap_lightning.plugins import records_init_args
 from clap_lightning.representations.base import Completion, Representation, TokenIds
-from clap_lightning.representations.segments import FreeText, Integers, Literal, Segment
+from clap_lightning.representations.segments import FreeText, Literal, Segment
 from clap_lightning.representations.vla0 import _check
 from clap_lightning.template import ActionUnits, check_template_options, describe_chunk
 
@@ -31,6 +31,9 @@ class ClapRepresentation(Representation):
             output and LAP's code).
         template_units: ``physical`` (the data's declared units: true cm and degrees) or ``raw`` (the paper's
             formula on the raw action values; on LIBERO 20× larger centimetres and 2× larger degrees).
+        fixed_width: zero-pad every integer to the digits of ``num_bins`` (``0017 0437 1000``): each integer
+            then takes the same number of tokens, so a column sits at a fixed distance from its step's start (a
+            small model trained from scratch keeps its columns; the paper writes no leading zeros).
     """
 
     enable_thinking = True
@@ -45,6 +48,7 @@ class ClapRepresentation(Representation):
         max_think_tokens: int = 96,
         template_order: str = "xyz",
         template_units: str = "physical",
+        fixed_width: bool = False,
     ) -> None:
         check_clap_options(
             horizon, action_dim, num_bins, mask_p_max, unmasked_prob, template_order, template_units
@@ -58,13 +62,14 @@ class ClapRepresentation(Representation):
             max_think_tokens,
         )
         self.template_order, self.template_units = template_order, template_units
+        self.fixed_width = fixed_width
 
     def system_prompt(self) -> str:
         # The paper's Table 1 text.
         return (
             f"Analyze the input image and predict robot actions for the next {self.horizon} timesteps. "
             f"Each action has {self.action_dim} dimensions. First describe the motion in natural language "
-            f"inside <think>...</think>. Then output exactly {self.num_integers} integers (0-{self.num_bins} each), "
+            f"inside <think>...</think>. Then output exactly {self.num_integers} {self.integers_prompt()}, "
             "space-separated, for the discretized actions in timestep order. Nothing else."
         )
 
@@ -76,7 +81,7 @@ class ClapRepresentation(Representation):
         return [
             FreeText(self.max_think_tokens, format="{}\n", strip=("<think>",)),
             Literal("</think>\n\n"),
-            Integers(self.num_integers, self.num_bins, self.action_dim),
+            self.integers(),
         ]
 
     def completion(self, tokenizer, ids: TokenIds, bins, chunk, units, rng) -> Completion:

@@ -7,7 +7,7 @@ import numpy as np
 from clap_lightning.plugins import records_init_args
 from clap_lightning.representations.base import Representation
 from clap_lightning.representations.clap import check_clap_options
-from clap_lightning.representations.segments import FreeText, Integers, Literal, Segment
+from clap_lightning.representations.segments import FreeText, Literal, Segment
 from clap_lightning.template import ActionUnits, describe_chunk
 
 
@@ -28,6 +28,9 @@ class ClapSuffixRepresentation(Representation):
         max_description_tokens: generation: end of turn is forced after this many description tokens.
         template_order: phrase order of the description (see ``ClapRepresentation``).
         template_units: ``physical`` or ``raw`` (see ``ClapRepresentation``).
+        fixed_width: zero-pad every integer to the digits of ``num_bins`` (``0017 0437 1000``): each integer
+            then takes the same number of tokens, so a column sits at a fixed distance from its step's start (a
+            small model trained from scratch keeps its columns; the paper writes no leading zeros).
     """
 
     enable_thinking = False
@@ -42,6 +45,7 @@ class ClapSuffixRepresentation(Representation):
         max_description_tokens: int = 96,
         template_order: str = "xyz",
         template_units: str = "physical",
+        fixed_width: bool = False,
     ) -> None:
         check_clap_options(
             horizon, action_dim, num_bins, mask_p_max, unmasked_prob, template_order, template_units
@@ -52,12 +56,13 @@ class ClapSuffixRepresentation(Representation):
         self.mask_p_max, self.unmasked_prob = mask_p_max, unmasked_prob
         self.max_description_tokens = max_description_tokens
         self.template_order, self.template_units = template_order, template_units
+        self.fixed_width = fixed_width
 
     def system_prompt(self) -> str:
         return (
             f"Analyze the input image and predict robot actions for the next {self.horizon} timesteps. "
-            f"Each action has {self.action_dim} dimensions. First output exactly {self.num_integers} integers "
-            f"(0-{self.num_bins} each), space-separated, for the discretized actions in timestep order. Then, on "
+            f"Each action has {self.action_dim} dimensions. First output exactly {self.num_integers} "
+            f"{self.integers_prompt()}, space-separated, for the discretized actions in timestep order. Then, on "
             "a new line, describe the motion in natural language. Nothing else."
         )
 
@@ -66,7 +71,7 @@ class ClapSuffixRepresentation(Representation):
 
     def segments(self) -> list[Segment]:
         return [
-            Integers(self.num_integers, self.num_bins, self.action_dim),
+            self.integers(),
             Literal("\n"),
             FreeText(self.max_description_tokens),
         ]

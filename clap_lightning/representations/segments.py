@@ -229,18 +229,30 @@ class _Integers:
 
 @dataclass(frozen=True)
 class Integers(Segment):
-    """Exactly ``count`` integers 0..``max_value``, without leading zeros, separated by single spaces.
+    """Exactly ``count`` integers 0..``max_value``, separated by single spaces: without leading zeros, or with
+    ``fixed_width`` all zero-padded to the digits of ``max_value`` (``0017 0437 1000``).
 
     Args:
         count: integers to write (horizon × action dim).
         max_value: the largest integer K.
         period: integers per action step (drafts extrapolate along it).
+        fixed_width: zero-pad every integer to ``len(str(max_value))`` digits.
     """
 
     count: int
     max_value: int
     period: int
+    fixed_width: bool = False
     ids: TokenIds | None = None
+
+    @property
+    def width(self) -> int | None:
+        """Digits of every integer (None: as many as its value needs)."""
+        return len(str(self.max_value)) if self.fixed_width else None
+
+    def format(self, value: int) -> str:
+        """One integer as this segment writes it."""
+        return str(value).zfill(self.width) if self.fixed_width else str(value)
 
     def start(self):
         return _Integers()
@@ -248,6 +260,16 @@ class Integers(Segment):
     def options(self, state) -> list[int] | Free:
         options = []
         current = state.current
+        width = self.width
+        if width is not None:
+            if len(current) < width:
+                scale = 10 ** (width - len(current) - 1)
+                for digit, token in enumerate(self.ids.digits):
+                    if int(current + str(digit)) * scale <= self.max_value:
+                        options.append(token)
+            elif len(state.values) + 1 < self.count:
+                options.append(self.ids.space)
+            return options
         if current != "0":
             for digit, token in enumerate(self.ids.digits):
                 if int(current + str(digit)) <= self.max_value:
@@ -257,7 +279,8 @@ class Integers(Segment):
         return options
 
     def can_end(self, state) -> bool:
-        return bool(state.current) and len(state.values) + 1 == self.count
+        complete = len(state.current) == self.width if self.fixed_width else bool(state.current)
+        return complete and len(state.values) + 1 == self.count
 
     def feed(self, state, token: int) -> None:
         if token == self.ids.space:
@@ -279,7 +302,7 @@ class Integers(Segment):
         return {*self.ids.digits, self.ids.space}
 
     def draft(self, state, reference, row: RowHistory, budget: int) -> list[int]:
-        drafter = IntegerDrafter(self.ids, self.count, self.period, self.max_value)
+        drafter = IntegerDrafter(self.ids, self.count, self.period, self.max_value, self.width)
         known = reference.values if reference is not None else None
         return drafter.draft(state.values, known, state.current, budget)
 
@@ -299,10 +322,10 @@ class Integers(Segment):
             if index:
                 inputs.append(ids.space)
                 labels.append(ids.space)
-            digits = [ids.digits[int(c)] for c in str(value)]
+            digits = [ids.digits[int(c)] for c in self.format(value)]
             labels.extend(digits)
             inputs.extend([ids.question] * len(digits) if index in masked else digits)
-        return Rendered(inputs, labels, " ".join(str(v) for v in integers), actions=True)
+        return Rendered(inputs, labels, " ".join(self.format(v) for v in integers), actions=True)
 
     def take(self, text: str, pos: int, anchor: str | None) -> tuple[str | None, int]:
         end = text.find(anchor, pos) if anchor else -1

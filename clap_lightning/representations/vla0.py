@@ -6,7 +6,7 @@ import numpy as np
 
 from clap_lightning.plugins import records_init_args
 from clap_lightning.representations.base import Representation
-from clap_lightning.representations.segments import Integers, Segment
+from clap_lightning.representations.segments import Segment
 from clap_lightning.template import ActionUnits
 
 
@@ -20,6 +20,9 @@ class Vla0Representation(Representation):
         num_bins: largest bin index K (integers 0..K).
         mask_p_max: action masking: the largest fraction of input integers replaced by ``?`` (0 disables).
         unmasked_prob: action masking: probability that a sample is left unmasked.
+        fixed_width: zero-pad every integer to the digits of ``num_bins`` (``0017 0437 1000``): each integer
+            then takes the same number of tokens, so a column sits at a fixed distance from its step's start (a
+            small model trained from scratch keeps its columns; the paper writes no leading zeros).
     """
 
     enable_thinking = False
@@ -31,16 +34,18 @@ class Vla0Representation(Representation):
         num_bins: int = 1000,
         mask_p_max: float = 0.0,
         unmasked_prob: float = 0.4,
+        fixed_width: bool = False,
     ) -> None:
         _check(horizon, action_dim, num_bins, mask_p_max, unmasked_prob)
         self.horizon, self.action_dim, self.num_bins = horizon, action_dim, num_bins
         self.mask_p_max, self.unmasked_prob = mask_p_max, unmasked_prob
+        self.fixed_width = fixed_width
 
     def system_prompt(self) -> str:
         return (
             f"Analyze the input image and predict robot actions for the next {self.horizon} timesteps. "
             f"Each action has {self.action_dim} dimensions. Output a single sequence of {self.num_integers} "
-            f"integers (0-{self.num_bins} each), representing the {self.horizon} timesteps sequentially. "
+            f"{self.integers_prompt()}, representing the {self.horizon} timesteps sequentially. "
             "Provide only space separated numbers. Nothing else."
         )
 
@@ -48,7 +53,7 @@ class Vla0Representation(Representation):
         return None
 
     def segments(self) -> list[Segment]:
-        return [Integers(self.num_integers, self.num_bins, self.action_dim)]
+        return [self.integers()]
 
 
 def _check(horizon: int, action_dim: int, num_bins: int, mask_p_max: float, unmasked_prob: float) -> None:
