@@ -101,6 +101,10 @@ def test_learning_benchmark_config_layers_on_the_quickstart(tmp_path):
     )
     assert not data.state
     assert not any(type(c).__name__ == "LiberoRolloutCallback" for c in cli.trainer.callbacks)
+    # CLAP with the integers zero-padded to 4 digits
+    representation = cli.model.representation
+    assert type(representation).__name__ == "ClapRepresentation" and representation.fixed_width
+    assert representation.horizon == 8
 
 
 @pytest.mark.parametrize("base", ["quickstart.yaml", "qwen3_5-0.8b-clap.yaml"])

@@ -1,11 +1,19 @@
-# The learning benchmark's recipe (benchmarks/bench_learning.py): the quickstart's small tiny Qwen3.5, CLAP and
-# query steps (train_stride 8, no crops or colour jitter), on N demos, images and instruction only (the paper's
-# inputs), evaluated on init states it never saw. Of the recipes measured (README, "Learning benchmark") it did
-# best: 2 / 10 on 20 demos after 2000 steps; every step with crops and jitter underfit (0 / 10), the query steps
-# with the robot state memorised and lost their place off the demos (1 / 10, then 0 / 6). Layered on the
-# quickstart:
+# The learning benchmark's recipe (benchmarks/bench_learning.py): the quickstart's small tiny Qwen3.5, CLAP with
+# its integers zero-padded to 4 digits (fixed_width) and query steps (train_stride 8, no crops or colour
+# jitter), on N demos, images and instruction only (the paper's inputs), evaluated on init states it never saw.
+# Of the recipes measured (README, "Learning benchmark") it did best: 3 / 10 on 20 demos at steps 2000 and 3000
+# of a 3000-step cycle, its own demos' chunk error 0.072 then 0.017 (without fixed_width: 2 / 10 and 0.157 after
+# 2000 steps); every step with crops and jitter underfit (0 / 10), the query steps with the robot state
+# memorised and lost their place off the demos.
+# Layered on the quickstart:
 #   python -m clap_lightning fit --config configs/quickstart.yaml --config configs/examples/learning_benchmark.yaml
 model:
+  # the integers zero-padded to 4 digits: a column sits at a fixed distance from its step's start
+  representation:
+    class_path: clap_lightning.representations.ClapRepresentation
+    init_args:
+      horizon: 8
+      fixed_width: true
   # the quickstart's one cycle, over this run's steps (bench_learning.py sets both to its largest --steps)
   lr_scheduler:
     class_path: torch.optim.lr_scheduler.OneCycleLR
