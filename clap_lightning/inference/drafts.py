@@ -31,6 +31,11 @@ class RowHistory:
     reference_states: list | None = None  # each grammar segment's final state over ``reference``
 
 
+def written(value: int, width: int | None = None) -> str:
+    """An integer as the numeric tail writes it: zero-padded to ``width`` digits, or without leading zeros."""
+    return str(value).zfill(width) if width is not None else str(value)
+
+
 class IntegerDrafter:
     """Predicts the rest of the numeric tail and writes it as digit and space tokens.
 
@@ -114,7 +119,7 @@ class IntegerDrafter:
                     return []
                 text = text[len(current) :]
             else:
-                text = self._format(int(round(value)))
+                text = written(int(round(value)), self.width)
             tokens += [self.ids.digits[int(c)] for c in text]
             if k + offset + 1 == self.num_integers:
                 break
@@ -123,18 +128,15 @@ class IntegerDrafter:
                 break
         return tokens[:limit]
 
-    def _format(self, value: int) -> str:
-        return str(value).zfill(self.width) if self.width is not None else str(value)
-
     def _complete(self, current: str, value: float) -> str | None:
         """The integer in 0..K nearest ``value`` whose written digits start with ``current``."""
         target = int(round(min(max(value, 0), self.num_bins)))
         if not current:
-            return self._format(target)
+            return written(target, self.width)
         if self.width is not None:
             pad = self.width - len(current)
             lo, hi = int(current + "0" * pad), min(int(current + "9" * pad), self.num_bins)
-            return None if lo > hi else self._format(min(max(target, lo), hi))
+            return None if lo > hi else written(min(max(target, lo), hi), self.width)
         if current == "0":
             return "0"
         best = None

@@ -108,13 +108,14 @@ class Representation(ABC):
 
     def integers_prompt(self) -> str:
         """The system prompt's words for the integers' range (and width)."""
-        if self.fixed_width:
-            width = len(str(self.num_bins))
+        width = self.integers().width
+        if width is not None:
             return f"integers (0-{self.num_bins} each, zero-padded to {width} digits)"
         return f"integers (0-{self.num_bins} each)"
 
     def numbers_text(self, bins: np.ndarray) -> str:
-        return " ".join(self.integers().format(int(b)) for b in np.asarray(bins).reshape(-1))
+        write = self.integers().format
+        return " ".join(write(int(b)) for b in np.asarray(bins).reshape(-1))
 
     @property
     def num_integers(self) -> int:

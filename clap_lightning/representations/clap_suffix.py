@@ -28,9 +28,7 @@ class ClapSuffixRepresentation(Representation):
         max_description_tokens: generation: end of turn is forced after this many description tokens.
         template_order: phrase order of the description (see ``ClapRepresentation``).
         template_units: ``physical`` or ``raw`` (see ``ClapRepresentation``).
-        fixed_width: zero-pad every integer to the digits of ``num_bins`` (``0017 0437 1000``): each integer
-            then takes the same number of tokens, so a column sits at a fixed distance from its step's start (a
-            small model trained from scratch keeps its columns; the paper writes no leading zeros).
+        fixed_width: zero-pad every integer to the digits of ``num_bins`` (see ``ClapRepresentation``).
     """
 
     enable_thinking = False

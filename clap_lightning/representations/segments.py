@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from clap_lightning.inference.drafts import IntegerDrafter, RowHistory, lookup_draft
+from clap_lightning.inference.drafts import IntegerDrafter, RowHistory, lookup_draft, written
 
 if TYPE_CHECKING:
     from clap_lightning.representations.tokens import TokenIds
@@ -252,7 +252,7 @@ class Integers(Segment):
 
     def format(self, value: int) -> str:
         """One integer as this segment writes it."""
-        return str(value).zfill(self.width) if self.fixed_width else str(value)
+        return written(value, self.width)
 
     def start(self):
         return _Integers()

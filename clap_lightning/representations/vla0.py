@@ -20,9 +20,7 @@ class Vla0Representation(Representation):
         num_bins: largest bin index K (integers 0..K).
         mask_p_max: action masking: the largest fraction of input integers replaced by ``?`` (0 disables).
         unmasked_prob: action masking: probability that a sample is left unmasked.
-        fixed_width: zero-pad every integer to the digits of ``num_bins`` (``0017 0437 1000``): each integer
-            then takes the same number of tokens, so a column sits at a fixed distance from its step's start (a
-            small model trained from scratch keeps its columns; the paper writes no leading zeros).
+        fixed_width: zero-pad every integer to the digits of ``num_bins`` (see ``ClapRepresentation``).
     """
 
     enable_thinking = False
