@@ -33,7 +33,7 @@ class SimulatorDemoSource(LiberoHdf5Source):
         replay_bins: K > 0 re-records each demo by executing its actions binned to K bins (see
             ``record_demos``), so a policy writing K-bin integers (the representation's ``num_bins``) that
             reproduces them meets exactly the recorded observations; 0 stores the expert's actions.
-        num_workers: processes recording the rendered replays (see ``record_demos``); not part of the
+        num_workers: processes recording the rendered episodes (see ``record_demos``); not part of the
             recording's identity.
     """
 

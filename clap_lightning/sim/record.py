@@ -171,8 +171,9 @@ class _Recorder:
         return arrays
 
 
-def _write(path: str, env: LiberoEnv, demos: list[tuple[int, dict]], config: dict) -> None:
-    """Write the successful demos in the layout of LIBERO's ``create_dataset.py`` (atomically)."""
+def _write(path: str, env: LiberoEnv, demos: list[tuple], config: dict) -> None:
+    """Write the successful demos (``_run_episodes``' tuples) in the layout of LIBERO's ``create_dataset.py``
+    (atomically)."""
     import h5py
 
     inner = env.robosuite_env
@@ -205,7 +206,7 @@ def _write(path: str, env: LiberoEnv, demos: list[tuple[int, dict]], config: dic
         data.attrs["env_args"] = json.dumps(env_args)
         data.attrs["recording"] = json.dumps(config)
         total = 0
-        for i, (episode, reset_index, arrays) in enumerate(demos):
+        for i, (_, episode, reset_index, arrays) in enumerate(demos):
             demo = data.create_group(f"demo_{i}")
             n = len(arrays["actions"])
             success_step = int(arrays["success_step"])  # only successful demos are written
@@ -257,33 +258,35 @@ class ChunkReplay:
         return action.copy()
 
 
-def _run_episodes(
-    env, expert, suite, task_id, episodes, action_noise, rng, after_success, render, progress=None, say=print
-) -> list:
-    """Record each ``(init_state, step_limit)`` in turn with ``expert(init_state)``; return
-    ``(init_state, reset_index, arrays)`` of the successful episodes. Each episode is reported to ``progress``
-    (an ``EpisodeProgress``) and described by a line passed to ``say``."""
+def _run_episodes(env, expert, settings: _Settings, episodes, render, progress=None, say=print) -> list:
+    """Record each ``(position, init_state)`` in turn with ``expert(position)``; return
+    ``(position, init_state, reset_index, arrays)`` of the successful episodes. With ``settings.action_noise``
+    episode ``position`` (its index in the recording's init-state list) draws its noise from its own generator,
+    so a demo does not depend on which process records it or in which order. Each episode is reported to
+    ``progress`` (an ``EpisodeProgress``) and described by a line passed to ``say``."""
     demos = []
-    for episode, limit in episodes:
+    for position, episode in episodes:
         start = time.time()
+        rng = np.random.default_rng([settings.seed, settings.task_id, position])
         try:
             arrays, success = record_episode(
-                env, expert(episode), episode, limit, action_noise, rng, after_success, render
-            )
+                env, expert(position), episode, settings.max_steps, settings.action_noise, rng,
+                settings.after_success, render,
+            )  # fmt: skip
         except Exception as error:  # an episode that crashes counts as a failure, like in evaluation
-            say(f"[record] {suite} task {task_id} episode {episode}: error {error!r}")
+            say(f"[record] {settings.suite} task {settings.task_id} episode {episode}: error {error!r}")
             if progress is not None:
                 progress.update(False)
             continue
         steps = len(arrays["actions"])
         say(
-            f"[record] {suite} task {task_id} episode {episode}{'' if render else ' (expert pass)'}: "
-            f"steps={steps} success={success} ({time.time() - start:.0f} s)"
+            f"[record] {settings.suite} task {settings.task_id} episode {episode}"
+            f"{'' if render else ' (expert pass)'}: steps={steps} success={success} ({time.time() - start:.0f} s)"
         )
         if progress is not None:
             progress.update(success)
         if success:
-            demos.append((episode, env.num_resets, arrays))
+            demos.append((position, episode, env.num_resets, arrays))
     return demos
 
 
@@ -329,9 +332,10 @@ def record_demos(
             and the stored observations are the ones that policy meets when it reproduces them. A replay that
             has not succeeded by the end of its actions holds the last one (as a chunk padded with it does),
             within ``max_steps``; a demo whose binned replay fails is dropped.
-        num_workers: processes that record the rendered replays (each builds its own env; the demos of a task
-            are split between them, episode ``i`` keeping its own placement). Rendering dominates recording, so
-            2 on a 2-core machine nearly halves it. Not part of the recording's identity (the cache key).
+        num_workers: processes that record the episodes (the expert passes and the replays), each in its own
+            env; the demos of a task are split between them, episode ``i`` keeping its own placement and its
+            own noise, so the files do not depend on it. Rendering dominates recording, so 2 on a 2-core
+            machine nearly halves it. Not part of the recording's identity (the cache key).
         overwrite: record again even when a matching file exists.
         progress: show a progress bar over the episodes (expert passes and replays).
 
@@ -348,7 +352,7 @@ def record_demos(
     if replay_bins < 0:
         raise ValueError(f"replay_bins must be >= 0 (0: store the expert's actions), got {replay_bins}")
     if num_workers < 1:
-        raise ValueError(f"num_workers must be >= 1 (processes recording the replays), got {num_workers}")
+        raise ValueError(f"num_workers must be >= 1 (processes recording the episodes), got {num_workers}")
     tasks = _task_info(suite, list(task_ids), list(init_states))
     paths, configs = [], []
     for task_id, task in zip(task_ids, tasks, strict=True):
@@ -385,6 +389,24 @@ def record_demos(
 
 
 @dataclass(frozen=True)
+class _Settings:
+    """What a process needs to record episodes of one task (small and picklable)."""
+
+    suite: str
+    task_id: int
+    camera_size: int
+    seed: int
+    max_steps: int
+    after_success: int
+    action_noise: float
+
+    def env(self) -> LiberoEnv:
+        return LiberoEnv(
+            self.suite, self.task_id, camera_size=self.camera_size, seed=self.seed, hard_reset=False
+        )
+
+
+@dataclass(frozen=True)
 class _Job:
     """One ``record_demos`` call: its tasks, their files and configs, and its options."""
 
@@ -402,82 +424,62 @@ class _Job:
     replay_bins: int
     num_workers: int
 
-    def env(self, task_id: int) -> LiberoEnv:
-        return LiberoEnv(self.suite, task_id, camera_size=self.camera_size, seed=self.seed, hard_reset=False)
-
-    def replay_settings(self, task_id: int) -> tuple:
-        """What a replay worker process needs (small and picklable)."""
-        return (self.suite, task_id, self.camera_size, self.seed, self.max_steps, self.after_success)
+    def settings(self, task_id: int, action_noise: float | None = None) -> _Settings:
+        noise = self.action_noise if action_noise is None else action_noise
+        return _Settings(
+            self.suite, task_id, self.camera_size, self.seed, self.max_steps, self.after_success, noise
+        )
 
 
 def _record_experts(job: _Job, cached: list[bool], bar: EpisodeProgress) -> dict:
-    """The expert pass of every task not cached: written at once, or (``replay_bins``) kept for the replays."""
+    """The expert pass of every task not cached, in ``num_workers`` processes: rendered and written at once, or
+    (``replay_bins``) unrendered and kept for the replays."""
     expert_demos = {}
+    render = job.replay_bins == 0
     rows = zip(job.task_ids, job.tasks, job.paths, job.configs, cached, strict=True)
     for task_id, task, path, config, is_cached in rows:
         if is_cached:
             continue
-        with _closing(job.env(task_id)) as env:
-            demos = _run_episodes(
-                env,
-                lambda _episode: ScriptedExpert(),
-                job.suite,
-                task_id,
-                [(episode, job.max_steps) for episode in job.init_states],
-                job.action_noise,
-                np.random.default_rng([job.seed, task_id]),
-                job.after_success,
-                render=job.replay_bins == 0,
-                progress=bar,
-            )
+        episodes = list(enumerate(job.init_states))
+        settings = job.settings(task_id)
+        with _closing(settings.env()) as env:
+            demos = _in_processes(env, settings, "expert", episodes, job.num_workers, render, bar)
             if not demos:
                 raise RuntimeError(
                     f"the scripted expert solved no episode of {job.suite!r} task {task_id} ({task.name}) "
                     f"from init states {job.init_states} within {job.max_steps} steps"
                 )
-            if job.replay_bins == 0:
+            if render:
                 _write(path, env, demos, config)
                 print(
                     f"[record] {job.suite} task {task_id}: {len(demos)}/{len(job.init_states)} demos -> {path}",
                     flush=True,
                 )
-            expert_demos[task_id] = demos
+        expert_demos[task_id] = demos
     return expert_demos
 
 
 def _record_replays(job: _Job, expert_demos: dict, progress: EpisodeProgress) -> None:
-    """Record every expert demo again by executing its binned actions (see ``record_demos``'s ``replay_bins``);
-    with ``num_workers`` > 1 the other processes replay their share of each task while this one replays its own."""
+    """Record every expert demo again by executing its binned actions (see ``record_demos``'s ``replay_bins``)
+    in ``num_workers`` processes."""
     from clap_lightning.actions import ActionStats, Discretizer
 
-    every = [arrays["actions"] for demos in expert_demos.values() for _, _, arrays in demos]
+    every = [arrays["actions"] for demos in expert_demos.values() for *_, arrays in demos]
     grid = Discretizer(ActionStats.from_actions(np.concatenate(every)), job.replay_bins)
     for task_id, task, path, config in zip(job.task_ids, job.tasks, job.paths, job.configs, strict=True):
-        binned = {
-            episode: grid.decode(grid.encode(arrays["actions"])).astype(np.float64)
-            for episode, _, arrays in expert_demos[task_id]
-        }
-        episodes = sorted(binned)
-        shares = [episodes[w :: job.num_workers] for w in range(min(job.num_workers, len(episodes)))]
-        settings = job.replay_settings(task_id)
-        with _replay_pool(len(shares) - 1) as pool:
-            others = [pool.submit(_replay_share, settings, {e: binned[e] for e in s}) for s in shares[1:]]
-            with _closing(job.env(task_id)) as env:
-                demos = _replay(env, settings, {e: binned[e] for e in shares[0]}, progress)
-                for future in others:  # a worker's lines and outcomes are reported here, not over the bar
-                    share, lines, outcomes = future.result()
-                    demos += share
-                    for line in lines:
-                        print(line, flush=True)
-                    for outcome in outcomes:
-                        progress.update(outcome)
-                demos.sort(key=lambda demo: demo[0])  # the file's demo order does not depend on the workers
-                if not demos:
-                    raise RuntimeError(
-                        f"no demo of {job.suite!r} task {task_id} ({task.name}) succeeds with its actions binned "
-                        f"to {job.replay_bins} bins"
-                    )
-                _write(path, env, demos, config)
+        episodes = [
+            (position, episode, grid.decode(grid.encode(arrays["actions"])).astype(np.float64))
+            for position, episode, _, arrays in expert_demos[task_id]
+        ]
+        settings = job.settings(task_id, action_noise=0.0)
+        with _closing(settings.env()) as env:
+            demos = _in_processes(env, settings, "replay", episodes, job.num_workers, True, progress)
+            if not demos:
+                raise RuntimeError(
+                    f"no demo of {job.suite!r} task {task_id} ({task.name}) succeeds with its actions binned "
+                    f"to {job.replay_bins} bins"
+                )
+            _write(path, env, demos, config)
         print(
             f"[record] {job.suite} task {task_id}: {len(demos)}/{len(job.init_states)} demos (actions on the "
             f"{job.replay_bins}-bin grid) -> {path}",
@@ -485,30 +487,49 @@ def _record_replays(job: _Job, expert_demos: dict, progress: EpisodeProgress) ->
         )
 
 
-def _replay(env, settings: tuple, binned: dict, progress=None, say=print) -> list:
-    suite, task_id, _, _, max_steps, after_success = settings
+def _in_processes(env, settings: _Settings, kind: str, episodes: list, workers: int, render: bool, progress):
+    """Record ``episodes`` (see :func:`_episodes`) split between ``workers`` processes: this one in ``env``,
+    the others each in its own (episode ``i`` keeps its own placement). The demos come back in the episodes'
+    order, so the file does not depend on the split; the other processes' lines and outcomes are reported here."""
+    shares = [episodes[w::workers] for w in range(min(workers, len(episodes)))]
+    with _worker_pool(len(shares) - 1) as pool:
+        others = [pool.submit(_share, settings, kind, share, render) for share in shares[1:]]
+        demos = _episodes(env, settings, kind, shares[0] if shares else [], render, progress)
+        for future in others:
+            share, lines, outcomes = future.result()
+            demos += share
+            for line in lines:
+                print(line, flush=True)
+            for outcome in outcomes:
+                progress.update(outcome)
+    return sorted(demos, key=lambda demo: demo[0])
+
+
+def _episodes(env, settings: _Settings, kind: str, episodes: list, render: bool, progress=None, say=print):
+    """``kind`` "expert": ``episodes`` are ``(position, init_state)``, run by the scripted expert; "replay":
+    ``(position, init_state, actions)``, played back blind (:class:`ChunkReplay`)."""
+    if kind == "expert":
+        return _run_episodes(env, lambda _: ScriptedExpert(), settings, episodes, render, progress, say)
+    actions = {position: a for position, _, a in episodes}
     return _run_episodes(
         env,
-        lambda episode: ChunkReplay(binned[episode]),
-        suite,
-        task_id,
-        [(episode, max_steps) for episode in binned],
-        0.0,
-        None,
-        after_success,
-        render=True,
-        progress=progress,
-        say=say,
+        lambda position: ChunkReplay(actions[position]),
+        settings,
+        [(position, episode) for position, episode, _ in episodes],
+        render,
+        progress,
+        say,
     )
 
 
-def _replay_share(settings: tuple, binned: dict) -> tuple[list, list[str], list[bool]]:
-    """A worker process's share of the replays of one task, in its own env: (demos, report lines, outcomes)."""
-    suite, task_id, camera_size, seed, _, _ = settings
+def _share(
+    settings: _Settings, kind: str, episodes: list, render: bool
+) -> tuple[list, list[str], list[bool]]:
+    """A worker process's share of one task's episodes, in its own env: (demos, report lines, outcomes)."""
     lines: list[str] = []
     outcomes = _Outcomes()
-    with _closing(LiberoEnv(suite, task_id, camera_size=camera_size, seed=seed, hard_reset=False)) as env:
-        demos = _replay(env, settings, binned, outcomes, lines.append)
+    with _closing(settings.env()) as env:
+        demos = _episodes(env, settings, kind, episodes, render, outcomes, lines.append)
     return demos, lines, outcomes.seen
 
 
@@ -522,7 +543,7 @@ class _Outcomes:
         self.seen.append(bool(success))
 
 
-def _replay_pool(workers: int):
+def _worker_pool(workers: int):
     """Spawned worker processes (or nothing to wait for when there are none)."""
     from concurrent.futures import ProcessPoolExecutor
     from contextlib import nullcontext
