@@ -36,6 +36,7 @@ def bench_learning(
     output: str = "runs/bench_learning",
     camera_size: int = 128,
     replay_bins: int = 1000,
+    action_noise: float = 0.0,
     num_workers: int = 2,
 ) -> list[dict]:
     """Train on N demos for each N, evaluate every ``steps`` checkpoint on held-out init states.
@@ -49,7 +50,9 @@ def bench_learning(
         camera_size: camera resolution of the recordings and the rollouts.
         replay_bins: ``record``'s option: the demos are re-recorded executing their 1000-bin chunks (the
             observations a policy writing them meets); their rendering then runs in ``num_workers`` processes.
-            0 stores the expert's own actions, rendered in this process.
+            0 stores the expert's own actions.
+        action_noise: ``record``'s DART noise (std in action units on the executed translation; the stored
+            actions are the expert's corrections); needs ``replay_bins`` 0 (a blind replay drops the noise).
         num_workers: simulator processes of the recording and of the evaluation.
 
     Returns:
@@ -65,6 +68,11 @@ def bench_learning(
 
     if not demos or not steps or held_out < 1:
         raise ValueError("demos and steps need at least one entry each and held_out must be >= 1")
+    if action_noise > 0 and replay_bins > 0:
+        raise ValueError(
+            f"action_noise {action_noise} needs replay_bins 0 (got {replay_bins}): a binned replay re-records "
+            "each demo without its noise"
+        )
     out = Path(output)
     every = 0
     for s in steps:
@@ -84,7 +92,7 @@ def bench_learning(
         start = time.perf_counter()
         record_demos(
             str(root), "libero_spatial", [task_id], init_states, camera_size=camera_size,
-            replay_bins=replay_bins, num_workers=num_workers,
+            replay_bins=replay_bins, action_noise=action_noise, num_workers=num_workers,
         )  # fmt: skip
         record_s = time.perf_counter() - start
         blind = evaluate(
@@ -99,6 +107,7 @@ def bench_learning(
             f"--data.source.init_args.init_states={json.dumps(init_states)}",
             f"--data.source.init_args.camera_size={camera_size}",
             f"--data.source.init_args.replay_bins={replay_bins}",
+            f"--data.source.init_args.action_noise={action_noise}",
             f"--trainer.max_steps={max(steps)}",
             f"--model.lr_scheduler.init_args.total_steps={max(steps)}",
             f"--trainer.default_root_dir={run}",
