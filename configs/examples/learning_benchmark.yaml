@@ -4,7 +4,8 @@
 # Of the recipes measured (README, "Learning benchmark") it did best: 3 / 10 on 20 demos at steps 2000 and 3000
 # of a 3000-step cycle, its own demos' chunk error 0.072 then 0.017 (without fixed_width: 2 / 10 and 0.157 after
 # 2000 steps); every step with crops and jitter underfit (0 / 10), the query steps with the robot state
-# memorised and lost their place off the demos.
+# memorised and lost their place off the demos; 40 demos memorised (4000 / 6000 steps) gave 2 and 1 / 10, DART
+# demos (record's action_noise 0.25, with replay_bins 0) 0 / 10 at 2000 steps.
 # Layered on the quickstart:
 #   python -m clap_lightning fit --config configs/quickstart.yaml --config configs/examples/learning_benchmark.yaml
 model:
