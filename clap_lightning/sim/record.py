@@ -443,7 +443,7 @@ def _record_experts(job: _Job, cached: list[bool], bar: EpisodeProgress) -> dict
         episodes = list(enumerate(job.init_states))
         settings = job.settings(task_id)
         with _closing(settings.env()) as env:
-            demos = _in_processes(env, settings, "expert", episodes, job.num_workers, render, bar)
+            demos = _in_processes(env, settings, episodes, job.num_workers, render, bar)
             if not demos:
                 raise RuntimeError(
                     f"the scripted expert solved no episode of {job.suite!r} task {task_id} ({task.name}) "
@@ -467,13 +467,12 @@ def _record_replays(job: _Job, expert_demos: dict, progress: EpisodeProgress) ->
     every = [arrays["actions"] for demos in expert_demos.values() for *_, arrays in demos]
     grid = Discretizer(ActionStats.from_actions(np.concatenate(every)), job.replay_bins)
     for task_id, task, path, config in zip(job.task_ids, job.tasks, job.paths, job.configs, strict=True):
-        episodes = [
-            (position, episode, grid.decode(grid.encode(arrays["actions"])).astype(np.float64))
-            for position, episode, _, arrays in expert_demos[task_id]
-        ]
+        expert = expert_demos[task_id]
+        episodes = [(position, episode) for position, episode, _, _ in expert]
+        binned = {p: grid.decode(grid.encode(a["actions"])).astype(np.float64) for p, _, _, a in expert}
         settings = job.settings(task_id, action_noise=0.0)
         with _closing(settings.env()) as env:
-            demos = _in_processes(env, settings, "replay", episodes, job.num_workers, True, progress)
+            demos = _in_processes(env, settings, episodes, job.num_workers, True, progress, binned)
             if not demos:
                 raise RuntimeError(
                     f"no demo of {job.suite!r} task {task_id} ({task.name}) succeeds with its actions binned "
@@ -487,14 +486,25 @@ def _record_replays(job: _Job, expert_demos: dict, progress: EpisodeProgress) ->
         )
 
 
-def _in_processes(env, settings: _Settings, kind: str, episodes: list, workers: int, render: bool, progress):
+def _in_processes(
+    env, settings: _Settings, episodes: list, workers: int, render: bool, progress, replays=None
+):
     """Record ``episodes`` (see :func:`_episodes`) split between ``workers`` processes: this one in ``env``,
     the others each in its own (episode ``i`` keeps its own placement). The demos come back in the episodes'
     order, so the file does not depend on the split; the other processes' lines and outcomes are reported here."""
     shares = [episodes[w::workers] for w in range(min(workers, len(episodes)))]
     with _worker_pool(len(shares) - 1) as pool:
-        others = [pool.submit(_share, settings, kind, share, render) for share in shares[1:]]
-        demos = _episodes(env, settings, kind, shares[0] if shares else [], render, progress)
+        others = [
+            pool.submit(
+                _share,
+                settings,
+                share,
+                render,
+                None if replays is None else {p: replays[p] for p, _ in share},
+            )
+            for share in shares[1:]
+        ]
+        demos = _episodes(env, settings, shares[0] if shares else [], render, replays, progress)
         for future in others:
             share, lines, outcomes = future.result()
             demos += share
@@ -505,31 +515,21 @@ def _in_processes(env, settings: _Settings, kind: str, episodes: list, workers: 
     return sorted(demos, key=lambda demo: demo[0])
 
 
-def _episodes(env, settings: _Settings, kind: str, episodes: list, render: bool, progress=None, say=print):
-    """``kind`` "expert": ``episodes`` are ``(position, init_state)``, run by the scripted expert; "replay":
-    ``(position, init_state, actions)``, played back blind (:class:`ChunkReplay`)."""
-    if kind == "expert":
-        return _run_episodes(env, lambda _: ScriptedExpert(), settings, episodes, render, progress, say)
-    actions = {position: a for position, _, a in episodes}
-    return _run_episodes(
-        env,
-        lambda position: ChunkReplay(actions[position]),
-        settings,
-        [(position, episode) for position, episode, _ in episodes],
-        render,
-        progress,
-        say,
-    )
+def _episodes(env, settings: _Settings, episodes: list, render: bool, replays=None, progress=None, say=print):
+    """Run ``(position, init_state)`` episodes with the scripted expert, or with ``replays`` (position ->
+    actions) played back blind (:class:`ChunkReplay`)."""
+    actor = (lambda _: ScriptedExpert()) if replays is None else (lambda p: ChunkReplay(replays[p]))
+    return _run_episodes(env, actor, settings, episodes, render, progress, say)
 
 
 def _share(
-    settings: _Settings, kind: str, episodes: list, render: bool
+    settings: _Settings, episodes: list, render: bool, replays: dict | None
 ) -> tuple[list, list[str], list[bool]]:
     """A worker process's share of one task's episodes, in its own env: (demos, report lines, outcomes)."""
     lines: list[str] = []
     outcomes = _Outcomes()
     with _closing(settings.env()) as env:
-        demos = _episodes(env, settings, kind, episodes, render, outcomes, lines.append)
+        demos = _episodes(env, settings, episodes, render, replays, outcomes, lines.append)
     return demos, lines, outcomes.seen
 
 
