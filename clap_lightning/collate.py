@@ -19,13 +19,19 @@ class PromptBuilder:
         representation: the output representation (system prompt, thinking on/off).
         state_stats: with them the user turn also carries the robot state, binned like the actions:
             ``<instruction>\nState: 8 integers`` (``data.state: true``); None: instruction only.
+        state_bins: bins of each state dimension (``data.state_bins``); None: the representation's ``num_bins``.
     """
 
     def __init__(
-        self, processor, representation: Representation, state_stats: ActionStats | None = None
+        self,
+        processor,
+        representation: Representation,
+        state_stats: ActionStats | None = None,
+        state_bins: int | None = None,
     ) -> None:
         self.processor, self.representation = processor, representation
-        self.state_bins = None if state_stats is None else Discretizer(state_stats, representation.num_bins)
+        bins = representation.num_bins if state_bins is None else state_bins
+        self.state_grid = None if state_stats is None else Discretizer(state_stats, bins)
         self._frame = self._template_frame()
         if representation.enable_thinking and not self.prompt_text("x").endswith("<think>\n"):
             raise ValueError(
@@ -69,20 +75,20 @@ class PromptBuilder:
 
     def user_text(self, instruction: str, state: np.ndarray | None = None, where: str = "observation") -> str:
         """The user turn's text: the instruction, then the robot state when the prompt carries one."""
-        if self.state_bins is None:
+        if self.state_grid is None:
             return instruction
         if state is None:
             raise ValueError(
                 f"{where}: this policy was trained with the robot state in its prompt (data.state: true) but "
-                f"the observation has no state; give {self.state_bins.stats.dim} numbers (LIBERO: eef position, "
+                f"the observation has no state; give {self.state_grid.stats.dim} numbers (LIBERO: eef position, "
                 "eef axis-angle, gripper finger positions)"
             )
         state = np.asarray(state, dtype=np.float64).reshape(-1)
-        if len(state) != self.state_bins.stats.dim:
+        if len(state) != self.state_grid.stats.dim:
             raise ValueError(
-                f"{where}: state has {len(state)} numbers, the policy was trained on {self.state_bins.stats.dim}"
+                f"{where}: state has {len(state)} numbers, the policy was trained on {self.state_grid.stats.dim}"
             )
-        bins = self.state_bins.encode(state, where=f"{where} state", clip=True)
+        bins = self.state_grid.encode(state, where=f"{where} state", clip=True)
         return f"{instruction}\nState: {' '.join(str(int(b)) for b in bins)}"
 
     def encode(
@@ -153,8 +159,9 @@ class Collator:
         train: bool,
         seed: int = 0,
         state_stats: ActionStats | None = None,
+        state_bins: int | None = None,
     ) -> None:
-        self.prompts = PromptBuilder(processor, representation, state_stats)
+        self.prompts = PromptBuilder(processor, representation, state_stats, state_bins)
         self.processor, self.representation, self.discretizer, self.units = (
             processor,
             representation,

@@ -141,6 +141,7 @@ class VLAModule(L.LightningModule):
             train=train,
             seed=self.seed,
             state_stats=metadata.state_stats,
+            state_bins=metadata.state_bins,
         )
 
     def as_policy(self):

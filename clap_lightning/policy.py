@@ -56,7 +56,9 @@ class Policy:
         self._previous: dict[Hashable, list[int]] = {}
         self._last_tokens: list[list[int]] = []
         self.discretizer = Discretizer(metadata.stats, representation.num_bins)
-        self.prompts = PromptBuilder(backbone.processor, representation, metadata.state_stats)
+        self.prompts = PromptBuilder(
+            backbone.processor, representation, metadata.state_stats, metadata.state_bins
+        )
         tokenizer = backbone.tokenizer
         self.ids = TokenIds.from_tokenizer(tokenizer, backbone.end_of_turn_token)
         self._segments = bind_segments(representation.segments(), tokenizer, self.ids)

@@ -37,6 +37,8 @@ class DataMetadata:
     instruction: str | None = None
     state_stats: ActionStats | None = None
     """Per-dimension min/max of the robot state when the prompt carries it (``data.state: true``), else None."""
+    state_bins: int | None = None
+    """Bins of each state dimension in the prompt (``data.state_bins``); None: the representation's ``num_bins``."""
 
     def to_dict(self) -> dict:
         image = {k: v for k, v in asdict(self.image).items() if not k.startswith("_")}
@@ -47,6 +49,7 @@ class DataMetadata:
             "horizon": self.horizon,
             "instruction": self.instruction,
             "state_stats": None if self.state_stats is None else self.state_stats.to_dict(),
+            "state_bins": self.state_bins,
         }
 
     @classmethod
@@ -62,6 +65,7 @@ class DataMetadata:
             int(data["horizon"]),
             data.get("instruction"),
             ActionStats.from_dict(data["state_stats"]) if data.get("state_stats") else None,
+            data.get("state_bins"),
         )
 
 

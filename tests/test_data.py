@@ -307,6 +307,34 @@ def test_robot_state_comes_from_ee_and_gripper_states_and_enters_the_prompt(tmp_
         ActionChunkDataModule(LiberoHdf5Source([bare]), num_workers=0, state=True).setup("fit")
 
 
+def test_state_bins_write_the_state_on_a_coarser_grid_recorded_in_the_checkpoint(tmp_path, tiny_backbone):
+    """``data.state_bins: 50``: each state dimension is written as round((s - min) / (max - min) * 50), the
+    metadata carries the 50 to the policy, and the option without ``data.state`` is refused."""
+    from clap_lightning.actions import ActionStats
+    from clap_lightning.collate import PromptBuilder
+    from clap_lightning.representations import Vla0Representation
+
+    stats = ActionStats((0.0,) * 8, (1.0,) * 8)
+    state = np.array([0.0, 0.5, 1.0, 0.3, 0.011, 0.009, 0.99, 2.0])  # the last one is clipped to the max
+    coarse = PromptBuilder(tiny_backbone.processor, Vla0Representation(), stats, state_bins=50)
+    assert coarse.user_text("go", state) == "go\nState: 0 25 50 15 1 0 50 50"
+    fine = PromptBuilder(tiny_backbone.processor, Vla0Representation(), stats)
+    assert fine.user_text("go", state) == "go\nState: 0 500 1000 300 11 9 990 1000"
+    path = write_libero_hdf5(tmp_path / "a_demo.hdf5", [random_episode(6, seed=0)])
+    import h5py
+
+    with h5py.File(path, "a") as f:
+        f["data/demo_0/obs/ee_states"] = np.zeros((6, 6))
+        f["data/demo_0/obs/gripper_states"] = np.zeros((6, 2))
+    dm = ActionChunkDataModule(LiberoHdf5Source([path]), num_workers=0, state=True, state_bins=50)
+    dm.setup("fit")
+    assert dm.metadata().state_bins == 50
+    with pytest.raises(ValueError, match="data.state_bins=50 needs data.state: true"):
+        ActionChunkDataModule(LiberoHdf5Source([path]), num_workers=0, state_bins=50)
+    with pytest.raises(ValueError, match="data.state_bins=1 needs data.state: true and at least 2 bins"):
+        ActionChunkDataModule(LiberoHdf5Source([path]), num_workers=0, state=True, state_bins=1)
+
+
 def test_state_noise_perturbs_training_states_by_a_share_of_their_range(tmp_path):
     import h5py
 

@@ -434,20 +434,22 @@ def test_checkpoint_metadata_records_instruction_tiling_and_state_and_reads_old_
         8,
         "task_language",
         ActionStats((0.0,) * 8, (2.0,) * 8),
+        50,
     )
     saved = metadata.to_dict()
     assert saved["instruction"] == "task_language" and saved["image"]["tiling"] == "side_by_side"
-    assert saved["state_stats"] == {"min": [0.0] * 8, "max": [2.0] * 8}
+    assert saved["state_stats"] == {"min": [0.0] * 8, "max": [2.0] * 8} and saved["state_bins"] == 50
     assert DataMetadata.from_dict(json.loads(json.dumps(saved))) == metadata
     # a checkpoint from before orientation moved into the sources: either flag meant upright model inputs
     for old_flag in (True, False):
         old = {**saved, "image": {**saved["image"], "rotate_180": old_flag}}
         old.pop("instruction")
         old.pop("state_stats")
+        old.pop("state_bins")
         old["image"].pop("tiling")
         loaded = DataMetadata.from_dict(old)
         assert loaded.image == ImagePreprocessing() and loaded.instruction is None
-        assert loaded.state_stats is None
+        assert loaded.state_stats is None and loaded.state_bins is None
 
 
 def test_evaluate_writes_the_success_chart_beside_the_results(tmp_path):

@@ -49,6 +49,9 @@ class ActionChunkDataModule(L.LightningDataModule):
             policy then needs ``Observation.state`` (the simulator and the server's ``state`` field give it).
         state_noise: std of Gaussian noise on the training states, per unit of each dimension's range (0.005 ≈
             5 bins), against a policy that keys on exact bins (closed-loop states are never exactly a demo's).
+        state_bins: bins of each state dimension in the prompt (None: the representation's ``num_bins``).
+            Coarser bins let nearby states write the same integers, so a state off the demos still reads as
+            one the model was trained on (50: about 5 mm of LIBERO's eef workspace per bin).
     """
 
     def __init__(
@@ -67,6 +70,7 @@ class ActionChunkDataModule(L.LightningDataModule):
         train_stride: int = 1,
         state: bool = False,
         state_noise: float = 0.0,
+        state_bins: int | None = None,
     ) -> None:
         super().__init__()
         if train_stride < 1:
@@ -82,7 +86,10 @@ class ActionChunkDataModule(L.LightningDataModule):
         self.stats_file, self.cache_stats, self.val_max_samples = stats_file, cache_stats, val_max_samples
         if state_noise < 0 or (state_noise > 0 and not state):
             raise ValueError(f"data.state_noise={state_noise} needs data.state: true and a value >= 0")
+        if state_bins is not None and (not state or state_bins < 2):
+            raise ValueError(f"data.state_bins={state_bins} needs data.state: true and at least 2 bins")
         self.seed, self.train_stride, self.state, self.state_noise = seed, train_stride, state, state_noise
+        self.state_bins = state_bins
         self._state_stats: ActionStats | None = None
         self.collate_fns: dict[str, object] = {}
         self._stats: ActionStats | None = None
@@ -105,6 +112,7 @@ class ActionChunkDataModule(L.LightningDataModule):
             self.horizon,
             convention,
             self.state_stats() if self.state else None,
+            self.state_bins,
         )
 
     def _state_range(self) -> np.ndarray:

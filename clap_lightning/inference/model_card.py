@@ -112,7 +112,8 @@ def model_card(
     for name, low, high in zip(names, metadata.stats.min, metadata.stats.max, strict=True):
         lines.append(f"| {name} | {low:.6g} | {high:.6g} |")
     if metadata.state_stats is not None:
-        lines += ["", f"Robot state: {metadata.state_stats.dim} numbers, binned with their own min/max."]
+        bins = f" on {metadata.state_bins} bins" if metadata.state_bins is not None else ""
+        lines += ["", f"Robot state: {metadata.state_stats.dim} numbers, binned{bins} with their own min/max."]
     lines += ["", "## Training", "", *_training(checkpoint), f"- source checkpoint: `{source}`"]
     if training_config is not None:
         lines += [
