@@ -48,8 +48,8 @@ def bench_robustness(
     source.check()
     rng = np.random.default_rng(seed)
     if state_stats is not None:
-        bins = policy.metadata.state_bins or policy.discretizer.num_bins  # the prompt's state grid
-        bin_width = (np.asarray(state_stats.max) - np.asarray(state_stats.min)) / bins
+        grid = policy.prompts.state_grid  # the prompt's state bins
+        bin_width = (np.asarray(grid.stats.max) - np.asarray(grid.stats.min)) / grid.num_bins
     kinds = ["clean", "pixels"] + (["state"] if state_stats is not None else [])
     errors: dict[str, list[float]] = {kind: [] for kind in kinds}
     for episode, info in enumerate(source.episodes()):
