@@ -5,15 +5,18 @@ For each N the scripted expert records N demos of one libero_spatial task from i
 ``held_out + N - 1``; the small tiny Qwen3.5 is trained from scratch with CLAP
 (``configs/quickstart.yaml`` + ``configs/examples/learning_benchmark.yaml``) and each saved checkpoint is
 evaluated closed-loop through ``evaluate`` on the held-out init states ``0 .. held_out - 1``, and open-loop on its
-own training demos (``chunk_error``: ≈ 0 when it memorised them, as large as on unseen demos when it underfits).
+own training demos (``chunk_error``: ≈ 0 when it memorised them, as large as on unseen demos when it underfits)
+and on ``unseen`` expert demos recorded from the first held-out init states, against the training demos'
+time-indexed mean on the same demos (``mean_chunk_error``: a model that writes unseen chunks worse than that mean
+learned less than the mean holds).
 Beside it, the blind baseline: the training demos' mean action sequence replayed open-loop from the same
 held-out init states (``evaluate --policy replay``): how much success the task's init-state variation leaves
 to a policy that sees nothing::
 
     python benchmarks/bench_learning.py --demos '[20]' --steps '[2000]' --held_out 10
 
-prints one table (success with its 95 % Wilson interval, the training demos' chunk error, training minutes, the
-blind replay's successes) and writes it as JSON.
+prints one table (success with its 95 % Wilson interval, the chunk errors on the training and the unseen demos
+with the mean's, training minutes, the blind replay's successes) and writes it as JSON.
 """
 
 from __future__ import annotations
@@ -38,6 +41,7 @@ def bench_learning(
     replay_bins: int = 1000,
     action_noise: float = 0.0,
     num_workers: int = 2,
+    unseen: int = 3,
 ) -> list[dict]:
     """Train on N demos for each N, evaluate every ``steps`` checkpoint on held-out init states.
 
@@ -54,12 +58,15 @@ def bench_learning(
         action_noise: ``record``'s DART noise (std in action units on the executed translation; the stored
             actions are the expert's corrections); needs ``replay_bins`` 0 (a blind replay drops the noise).
         num_workers: simulator processes of the recording and of the evaluation.
+        unseen: expert demos recorded from the held-out init states ``0 .. unseen - 1`` (binned replays as
+            ``replay_bins`` says, no action noise) for the open-loop error off the training demos, at every 8th
+            step (0: none).
 
     Returns:
         One row per (demos, steps).
     """
     from clap_lightning.data import LiberoHdf5Source
-    from clap_lightning.inference.open_loop import chunk_error
+    from clap_lightning.inference.open_loop import chunk_error, mean_chunk_error
     from clap_lightning.lightning_cli import build_cli
     from clap_lightning.policy import Policy
     from clap_lightning.sim.evaluate import evaluate, wilson_interval
@@ -68,6 +75,10 @@ def bench_learning(
 
     if not demos or not steps or held_out < 1:
         raise ValueError("demos and steps need at least one entry each and held_out must be >= 1")
+    if not 0 <= unseen <= held_out:
+        raise ValueError(
+            f"unseen={unseen} must lie in 0 .. held_out ({held_out}): its demos are held-out ones"
+        )
     if action_noise > 0 and replay_bins > 0:
         raise ValueError(
             f"action_noise {action_noise} needs replay_bins 0 (got {replay_bins}): a binned replay re-records "
@@ -85,6 +96,15 @@ def bench_learning(
         "protocol": RolloutProtocol(camera_size=camera_size),
         "progress": False,
     }
+    unseen_source = None
+    if unseen:
+        unseen_root = out / f"unseen_{unseen}"
+        record_demos(
+            str(unseen_root), "libero_spatial", [task_id], list(range(unseen)), camera_size=camera_size,
+            replay_bins=replay_bins, num_workers=num_workers,
+        )  # fmt: skip
+        unseen_source = LiberoHdf5Source([str(unseen_root)])
+    unseen_episodes = list(range(unseen))
     rows = []
     for n in demos:
         init_states = list(range(held_out, held_out + n))
@@ -99,6 +119,11 @@ def bench_learning(
             policy="replay", demos=[str(root)], output=str(out / f"replay_{n}.json"), **held_out_episodes
         )
         blind_successes = sum(e["success"] for e in blind["episodes"])
+        mean_unseen = (
+            mean_chunk_error(LiberoHdf5Source([str(root)]), unseen_source, unseen_episodes, stride=8)["mean"]
+            if unseen_source is not None
+            else None
+        )
         run = out / f"run_{n}"
         args = ["fit", *(a for c in CONFIGS for a in ("--config", str(c)))]
         args += [
@@ -126,9 +151,9 @@ def bench_learning(
                 checkpoint=str(checkpoint), output=str(run / f"eval_step{s}.json"), **held_out_episodes
             )
             successes = sum(e["success"] for e in results["episodes"])
-            fit = chunk_error(
-                Policy.from_checkpoint(str(checkpoint)), LiberoHdf5Source([str(root)]), list(range(min(n, 5)))
-            )
+            policy = Policy.from_checkpoint(str(checkpoint))
+            fit = chunk_error(policy, LiberoHdf5Source([str(root)]), list(range(min(n, 5))))
+            off = chunk_error(policy, unseen_source, unseen_episodes, stride=8) if unseen_source else None
             low, high = wilson_interval(successes, held_out)
             rows.append(
                 {
@@ -142,6 +167,8 @@ def bench_learning(
                     "record_minutes": round(record_s / 60, 1),
                     "val_vision_gap": None if gap is None else round(float(gap), 4),
                     "train_chunk_l1": round(fit["mean"], 4),
+                    "unseen_chunk_l1": None if off is None else round(off["mean"], 4),
+                    "mean_unseen_chunk_l1": None if mean_unseen is None else round(mean_unseen, 4),
                     "blind_replay_successes": blind_successes,
                 }
             )
@@ -152,14 +179,19 @@ def bench_learning(
 
 def _print(rows: list[dict]) -> None:
     print(
-        f"{'demos':>5} {'steps':>6} {'success':>8} {'95% CI':>14} {'train chunk L1':>15} {'train min (run)':>16} "
-        f"{'blind replay':>13}"
+        f"{'demos':>5} {'steps':>6} {'success':>8} {'95% CI':>14} {'train chunk L1':>15} "
+        f"{'unseen L1 (mean)':>17} {'train min (run)':>16} {'blind replay':>13}"
     )
     for r in rows:
         ci = f"[{r['ci95'][0]:.2f}, {r['ci95'][1]:.2f}]"
+        off = (
+            "—"
+            if r["unseen_chunk_l1"] is None
+            else f"{r['unseen_chunk_l1']:.3f} ({r['mean_unseen_chunk_l1']:.3f})"
+        )
         print(
             f"{r['demos']:>5} {r['steps']:>6} {r['successes']:>3}/{r['episodes']:<4} {ci:>14} "
-            f"{r['train_chunk_l1']:>15.3f} {r['train_minutes_total']:>16} "
+            f"{r['train_chunk_l1']:>15.3f} {off:>17} {r['train_minutes_total']:>16} "
             f"{r['blind_replay_successes']:>6}/{r['episodes']:<6}",
             flush=True,
         )

@@ -28,14 +28,16 @@ def smooth_episode(steps: int, seed: int) -> np.ndarray:
     return actions.astype(np.float32)
 
 
-def write_smooth_data(folder: str | Path, episodes: int = 2, steps: int = 12) -> str:
+def write_smooth_data(
+    folder: str | Path, episodes: int = 2, steps: int = 12, instruction: str = INSTRUCTION
+) -> str:
     """A LIBERO-format HDF5 file of smooth episodes (the conftest writer, random 32 px frames)."""
     from tests.conftest import write_libero_hdf5
 
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    file = folder / "KITCHEN_SCENE1_put_the_bowl_on_the_plate_demo.hdf5"
-    write_libero_hdf5(file, [smooth_episode(steps, s) for s in range(episodes)], instruction=INSTRUCTION)
+    file = folder / f"KITCHEN_SCENE1_{instruction.replace(' ', '_')}_demo.hdf5"
+    write_libero_hdf5(file, [smooth_episode(steps, s) for s in range(episodes)], instruction=instruction)
     return str(folder)
 
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from clap_lightning.data import LiberoHdf5Source
-from clap_lightning.inference.open_loop import chunk_error
+from clap_lightning.inference.open_loop import chunk_error, mean_chunk_error
 from tests.inference_helpers import write_smooth_data
 
 
@@ -54,3 +54,26 @@ def test_chunk_error_names_a_bad_episode_and_stride(tmp_path):
         chunk_error(policy, source, [3])
     with pytest.raises(ValueError, match="stride must be >= 1"):
         chunk_error(policy, source, [0], stride=0)
+
+
+def test_mean_chunk_error_compares_the_demos_time_indexed_mean(tmp_path):
+    demos = LiberoHdf5Source([write_smooth_data(tmp_path / "a", episodes=2, steps=12)])
+    source = LiberoHdf5Source([write_smooth_data(tmp_path / "b", episodes=1, steps=12)])
+    a0, a1, target = demos.actions(0), demos.actions(1), source.actions(0)
+    result = mean_chunk_error(demos, source, [0], horizon=4, stride=4)
+    mean = (a0 + a1) / 2
+    expected = [np.abs(mean[t : t + 4] - target[t : t + 4])[:, :3].mean() for t in (0, 4, 8)]
+    assert result["queries"] == 3
+    assert result["per_query"] == pytest.approx(expected)
+    assert result["mean"] == pytest.approx(np.mean(expected))
+    # a demo compared with itself alone: no error
+    assert mean_chunk_error(source, source, [0], horizon=4, stride=2)["mean"] == pytest.approx(0.0)
+
+
+def test_mean_chunk_error_names_an_instruction_no_demo_has(tmp_path):
+    demos = LiberoHdf5Source([write_smooth_data(tmp_path / "a", episodes=1, steps=12)])
+    other = LiberoHdf5Source(
+        [write_smooth_data(tmp_path / "b", episodes=1, steps=12, instruction="stack it")]
+    )
+    with pytest.raises(ValueError, match="episode 0 .*'stack it'"):
+        mean_chunk_error(demos, other, [0], horizon=4)
