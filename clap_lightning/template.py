@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 
 # (positive phrase, negative phrase, unit) per dimension, in the action's order x, y, z, roll, pitch, yaw.
-_PHRASES = (
+PHRASES = (
     ("move forward", "move back", "cm"),
     ("move left", "move right", "cm"),
     ("move up", "move down", "cm"),
@@ -16,6 +16,7 @@ _PHRASES = (
     ("tilt back", "tilt forward", "degrees"),
     ("rotate counterclockwise", "rotate clockwise", "degrees"),
 )
+"""(positive phrase, negative phrase, unit) of each dimension x, y, z, roll, pitch, yaw."""
 PHRASE_ORDERS: dict[str, tuple[int, ...]] = {
     "xyz": (0, 1, 2, 3, 4, 5),
     "xzy": (0, 2, 1, 3, 4, 5),
@@ -60,6 +61,17 @@ def round_half_away(x: float, step: float = 1.0) -> int:
     return int(math.copysign(math.floor(q + 0.5 + 1e-9) * step, x))
 
 
+def describe_phrase(dimension: int, sign: int) -> str:
+    """The words of one dimension's phrase for a value of that sign (``move forward``, ``move back``)."""
+    positive, negative, _ = PHRASES[dimension]
+    return positive if sign > 0 else negative
+
+
+def gripper_phrase(is_open: bool) -> str:
+    """The description's last phrase."""
+    return "open gripper" if is_open else "close gripper"
+
+
 def check_template_options(order: str, template_units: str) -> None:
     """Raise naming the option and its choices when a template option is unknown."""
     if order not in PHRASE_ORDERS:
@@ -91,10 +103,9 @@ def describe_chunk(
     values = [round_half_away(100.0 * meters * v) for v in total[:3]]
     values += [round_half_away(math.degrees(radians * v), 10) for v in total[3:6]]
     phrases = [
-        f"{positive if values[i] > 0 else negative} {abs(values[i])} {unit}"
+        f"{describe_phrase(i, values[i])} {abs(values[i])} {PHRASES[i][2]}"
         for i in PHRASE_ORDERS[order]
-        for positive, negative, unit in [_PHRASES[i]]
         if values[i] != 0
     ]
-    phrases.append("open gripper" if units.is_open(float(chunk[-1, 6])) else "close gripper")
+    phrases.append(gripper_phrase(units.is_open(float(chunk[-1, 6]))))
     return ", ".join(phrases)

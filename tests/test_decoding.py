@@ -23,8 +23,9 @@ def _policy(representation: str, architecture: str = "qwen3_5", **options):
     from clap_lightning.template import ActionUnits
 
     rep = {
-        "clap": lambda: ClapRepresentation(max_think_tokens=12),
-        "clap_fixed_width": lambda: ClapRepresentation(max_think_tokens=12, fixed_width=True),
+        "clap": ClapRepresentation,
+        "clap_free": lambda: ClapRepresentation(max_think_tokens=12, think_grammar=False),
+        "clap_fixed_width": lambda: ClapRepresentation(fixed_width=True),
         "clap_suffix": lambda: ClapSuffixRepresentation(max_description_tokens=12),
         "vla0": Vla0Representation,
     }[representation]()
@@ -42,7 +43,7 @@ def _observations(count: int, seed: int = 0) -> list[Observation]:
     return [Observation(frame(), frame(), f"put bowl {i} on the plate") for i in range(count)]
 
 
-@pytest.fixture(scope="module", params=["vla0", "clap", "clap_suffix", "clap_fixed_width"])
+@pytest.fixture(scope="module", params=["vla0", "clap", "clap_free", "clap_suffix", "clap_fixed_width"])
 def policy(request):
     return _policy(request.param)
 

@@ -13,6 +13,7 @@ from clap_lightning.representations import (
 )
 from clap_lightning.representations.segments import Free
 from clap_lightning.template import ActionUnits, describe_chunk
+from tests.test_template_text import TEMPLATE_SENTENCE
 
 
 @pytest.fixture(scope="module")
@@ -185,11 +186,13 @@ def _run_grammar(grammar, ids, choose):
     "rep",
     [
         Vla0Representation(),
-        ClapRepresentation(max_think_tokens=5),
-        ClapSuffixRepresentation(max_description_tokens=5),
-        ClapRepresentation(max_think_tokens=5, fixed_width=True),
+        ClapRepresentation(),
+        ClapSuffixRepresentation(),
+        ClapRepresentation(fixed_width=True),
+        ClapRepresentation(max_think_tokens=5, think_grammar=False),
+        ClapSuffixRepresentation(max_description_tokens=5, description_grammar=False),
     ],
-    ids=["vla0", "clap", "clap_suffix", "clap_fixed_width"],
+    ids=["vla0", "clap", "clap_suffix", "clap_fixed_width", "clap_free", "clap_suffix_free"],
 )
 def test_grammar_only_admits_well_formed_chunks(processor, ids, rep):
     tokenizer = processor.tokenizer
@@ -207,8 +210,12 @@ def test_grammar_only_admits_well_formed_chunks(processor, ids, rep):
         numbers = numbers.strip().split(" ")
         written = rep.integers().format
         assert len(numbers) == 56 and all(n == written(int(n)) and 0 <= int(n) <= 1000 for n in numbers)
-        if rep.enable_thinking or isinstance(rep, ClapSuffixRepresentation):
+        if isinstance(rep, Vla0Representation):
+            continue
+        if getattr(rep, "think_grammar", None) is False or getattr(rep, "description_grammar", None) is False:
             assert reasoning == "a" * 5  # the free text is cut at its budget
+        else:
+            assert TEMPLATE_SENTENCE.fullmatch(reasoning), reasoning
 
 
 def test_grammar_as_logits_processor_masks_scores(processor, ids):

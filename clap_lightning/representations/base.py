@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from clap_lightning.representations.segments import FreeText, Integers, Literal, RenderContext, Segment
+from clap_lightning.representations.segments import Integers, Literal, RenderContext, Segment, TextSpan
 from clap_lightning.representations.tokens import TokenIds
 from clap_lightning.template import ActionUnits
 
@@ -139,7 +139,7 @@ class Representation(ABC):
         """(reasoning, numeric span) of a generated text."""
         reasoning, numbers = None, ""
         for segment, span in self.spans(text):
-            if isinstance(segment, FreeText):
+            if isinstance(segment, TextSpan):
                 reasoning = span
             elif isinstance(segment, Integers):
                 numbers = span or ""

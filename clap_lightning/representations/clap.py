@@ -7,8 +7,9 @@ import numpy as np
 from clap_lightning.plugins import records_init_args
 from clap_lightning.representations.base import Completion, Representation, TokenIds
 from clap_lightning.representations.segments import FreeText, Literal, Segment
+from clap_lightning.representations.template_text import TemplateText
 from clap_lightning.representations.vla0 import _check
-from clap_lightning.template import ActionUnits, check_template_options, describe_chunk
+from clap_lightning.template import PHRASE_ORDERS, ActionUnits, check_template_options, describe_chunk
 
 
 @records_init_args
@@ -26,7 +27,8 @@ class ClapRepresentation(Representation):
         mask_p_max: action masking: the largest fraction of input integers replaced by ``?`` (0 disables; the
             paper's masked variant uses 0.4).
         unmasked_prob: action masking: probability that a sample is left unmasked (the paper: 0.4).
-        max_think_tokens: generation: the description is cut (``</think>`` forced) after this many tokens.
+        max_think_tokens: generation with ``think_grammar`` false: the description is cut (``</think>``
+            forced) after this many tokens.
         template_order: phrase order of the description: ``xyz`` (the paper's appendix) or ``xzy`` (its Table 1
             output and LAP's code).
         template_units: ``physical`` (the data's declared units: true cm and degrees) or ``raw`` (the paper's
@@ -34,6 +36,9 @@ class ClapRepresentation(Representation):
         fixed_width: zero-pad every integer to the digits of ``num_bins`` (``0017 0437 1000``): each integer
             then takes the same number of tokens, so a column sits at a fixed distance from its step's start (a
             small model trained from scratch keeps its columns; the paper writes no leading zeros).
+        think_grammar: generation: the description can only be one of the template's sentences (its phrases
+            in order, each at most once, a number and the right unit, then the gripper phrase); false leaves
+            it free text of at most ``max_think_tokens`` tokens (integers and stray words included).
     """
 
     enable_thinking = True
@@ -49,6 +54,7 @@ class ClapRepresentation(Representation):
         template_order: str = "xyz",
         template_units: str = "physical",
         fixed_width: bool = False,
+        think_grammar: bool = True,
     ) -> None:
         check_clap_options(
             horizon, action_dim, num_bins, mask_p_max, unmasked_prob, template_order, template_units
@@ -62,7 +68,7 @@ class ClapRepresentation(Representation):
             max_think_tokens,
         )
         self.template_order, self.template_units = template_order, template_units
-        self.fixed_width = fixed_width
+        self.fixed_width, self.think_grammar = fixed_width, think_grammar
 
     def system_prompt(self) -> str:
         # The paper's Table 1 text.
@@ -79,7 +85,9 @@ class ClapRepresentation(Representation):
     def segments(self) -> list[Segment]:
         # The generation prompt already ends in "<think>\n"; the chat template closes the span this way.
         return [
-            FreeText(self.max_think_tokens, format="{}\n", strip=("<think>",)),
+            description_span(
+                self.think_grammar, self.max_think_tokens, self.template_order, "{}\n", ("<think>",)
+            ),
             Literal("</think>\n\n"),
             self.integers(),
         ]
@@ -88,6 +96,15 @@ class ClapRepresentation(Representation):
         if ids.think_end is None:
             raise ValueError("the CLAP representation needs a tokenizer with a '</think>' token")
         return super().completion(tokenizer, ids, bins, chunk, units, rng)
+
+
+def description_span(
+    grammar: bool, max_tokens: int, template_order: str, format: str = "{}", strip: tuple[str, ...] = ()
+) -> Segment:
+    """The segment of a CLAP description: the template's grammar, or free text of at most ``max_tokens``."""
+    if grammar:
+        return TemplateText(order=PHRASE_ORDERS[template_order], format=format, strip=strip)
+    return FreeText(max_tokens, format=format, strip=strip)
 
 
 def check_clap_options(

@@ -6,8 +6,8 @@ import numpy as np
 
 from clap_lightning.plugins import records_init_args
 from clap_lightning.representations.base import Representation
-from clap_lightning.representations.clap import check_clap_options
-from clap_lightning.representations.segments import FreeText, Literal, Segment
+from clap_lightning.representations.clap import check_clap_options, description_span
+from clap_lightning.representations.segments import Literal, Segment
 from clap_lightning.template import ActionUnits, describe_chunk
 
 
@@ -25,10 +25,13 @@ class ClapSuffixRepresentation(Representation):
         num_bins: largest bin index K (integers 0..K).
         mask_p_max: action masking: the largest fraction of input integers replaced by ``?`` (0 disables).
         unmasked_prob: action masking: probability that a sample is left unmasked.
-        max_description_tokens: generation: end of turn is forced after this many description tokens.
+        max_description_tokens: generation with ``description_grammar`` false: end of turn is forced after
+            this many description tokens.
         template_order: phrase order of the description (see ``ClapRepresentation``).
         template_units: ``physical`` or ``raw`` (see ``ClapRepresentation``).
         fixed_width: zero-pad every integer to the digits of ``num_bins`` (see ``ClapRepresentation``).
+        description_grammar: generation: the description can only be one of the template's sentences (see
+            ``ClapRepresentation.think_grammar``); false leaves it free text.
     """
 
     enable_thinking = False
@@ -44,6 +47,7 @@ class ClapSuffixRepresentation(Representation):
         template_order: str = "xyz",
         template_units: str = "physical",
         fixed_width: bool = False,
+        description_grammar: bool = True,
     ) -> None:
         check_clap_options(
             horizon, action_dim, num_bins, mask_p_max, unmasked_prob, template_order, template_units
@@ -54,7 +58,7 @@ class ClapSuffixRepresentation(Representation):
         self.mask_p_max, self.unmasked_prob = mask_p_max, unmasked_prob
         self.max_description_tokens = max_description_tokens
         self.template_order, self.template_units = template_order, template_units
-        self.fixed_width = fixed_width
+        self.fixed_width, self.description_grammar = fixed_width, description_grammar
 
     def system_prompt(self) -> str:
         return (
@@ -71,5 +75,5 @@ class ClapSuffixRepresentation(Representation):
         return [
             self.integers(),
             Literal("\n"),
-            FreeText(self.max_description_tokens),
+            description_span(self.description_grammar, self.max_description_tokens, self.template_order),
         ]

@@ -155,7 +155,8 @@ class ActionGrammar:
 
     def longest_literal(self) -> int:
         """The longest run of tokens the grammar can force in a row after a chosen token."""
-        return max((len(getattr(s, "tokens", ())) for s in self.segments), default=0) + 1
+        # a forced run may cross segments (a span's forced end, then a literal): their sum bounds it
+        return sum(s.longest_forced() for s in self.segments) + 1
 
     def draft(self, row: int, history: RowHistory, budget: int) -> list[int]:
         """The row's likely next tokens (at most ``budget``), each segment drafting its own part, all valid."""

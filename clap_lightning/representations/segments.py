@@ -85,6 +85,10 @@ class Segment(ABC):
         """The ids ``options`` can list (free text: none)."""
         return set()
 
+    def longest_forced(self) -> int:
+        """The most tokens the segment can force in a row (each the only option after the one before)."""
+        return 0
+
     def draft(self, state, reference, row: RowHistory, budget: int) -> list[int]:
         """Tokens that probably continue the segment (checked by the grammar; may run into the next segments).
 
@@ -107,35 +111,19 @@ class _Count:
     tokens: int = 0
 
 
-@dataclass(frozen=True)
-class FreeText(Segment):
-    """Free text of at most ``max_length`` tokens (no end of turn inside); the next segment starts it off.
+@dataclass(frozen=True, kw_only=True)
+class TextSpan(Segment):
+    """A span of language: the sample's reasoning, written as ``format`` says (the representation's ``split``
+    returns it as the reasoning).
 
     Args:
-        max_length: tokens after which the next segment is forced.
         format: how the sample's reasoning is written (``{}`` is the reasoning).
         strip: strings removed from a parsed span (e.g. an opening tag an engine echoes).
     """
 
-    max_length: int
     format: str = "{}"
     strip: tuple[str, ...] = ()
     ids: TokenIds | None = None
-
-    def start(self):
-        return _Count()
-
-    def options(self, state) -> list[int] | Free:
-        return Free((self.ids.eos,)) if state.tokens < self.max_length else []
-
-    def can_end(self, state) -> bool:
-        return True
-
-    def feed(self, state, token: int) -> None:
-        state.tokens += 1
-
-    def max_tokens(self) -> int:
-        return self.max_length
 
     def draft(self, state, reference, row: RowHistory, budget: int) -> list[int]:
         # The previous output first: consecutive queries of a stream mostly describe the same motion.
@@ -161,6 +149,34 @@ class FreeText(Segment):
         for s in self.strip:
             span = span.replace(s, "")
         return span.strip(), end
+
+
+@dataclass(frozen=True)
+class FreeText(TextSpan):
+    """Free text of at most ``max_length`` tokens (no end of turn inside); the next segment starts it off.
+
+    Args:
+        max_length: tokens after which the next segment is forced.
+        format: how the sample's reasoning is written (``{}`` is the reasoning).
+        strip: strings removed from a parsed span (e.g. an opening tag an engine echoes).
+    """
+
+    max_length: int
+
+    def start(self):
+        return _Count()
+
+    def options(self, state) -> list[int] | Free:
+        return Free((self.ids.eos,)) if state.tokens < self.max_length else []
+
+    def can_end(self, state) -> bool:
+        return True
+
+    def feed(self, state, token: int) -> None:
+        state.tokens += 1
+
+    def max_tokens(self) -> int:
+        return self.max_length
 
 
 @dataclass
@@ -199,6 +215,9 @@ class Literal(Segment):
         state.index += 1
 
     def max_tokens(self) -> int:
+        return len(self.tokens)
+
+    def longest_forced(self) -> int:
         return len(self.tokens)
 
     def vocabulary(self) -> set[int]:

@@ -1,0 +1,231 @@
+"""The CLAP template's language as a grammar: a description span that can only say what the template says.
+
+``describe_chunk`` writes ``move forward 3 cm, move down 2 cm, close gripper``: the phrases of the non-zero
+dimensions in the template's order, each at most once, a positive integer and its unit (degrees in tens), then
+the gripper phrase. Generated under ``TemplateText`` the description is always one of those sentences: no
+integers inside the span, no phrase out of order or repeated, no missing gripper phrase, no unit after the
+wrong dimension. It walks the tokens the way the tokenizer writes a description, piece by piece (the phrase,
+the space, one token per digit, the unit, the comma); ``bind`` checks that on sample descriptions and refuses
+a tokenizer that merges across those pieces.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+from clap_lightning.representations.segments import Free, TextSpan
+from clap_lightning.template import PHRASES, describe_phrase, gripper_phrase
+
+GRIPPER = -1
+"""The head that writes the gripper phrase (the description's last)."""
+
+
+@dataclass(frozen=True)
+class _Pieces:
+    """The token ids of a description's pieces, as the tokenizer writes them."""
+
+    heads: tuple[tuple[tuple[int, ...], int], ...]  # (tokens, dimension or GRIPPER) of a description's start
+    later_heads: tuple[tuple[tuple[int, ...], int], ...]  # the same after a comma (a leading space)
+    space: tuple[int, ...]
+    units: dict[str, tuple[int, ...]]
+    comma: tuple[int, ...]
+    end: tuple[int, ...]  # the format's text after the description ("\n" in CLAP's think span)
+    digits: tuple[int, ...]
+
+
+@dataclass
+class _Description:
+    phase: str = "head"  # head, space, number, unit, comma, end, done
+    heads: tuple = ()  # the heads that may start here
+    prefix: list[int] = field(default_factory=list)  # head tokens written so far
+    dimension: int = GRIPPER
+    rank: int = 0  # the first position of the template's order still free
+    digits: str = ""
+    at: int = 0  # tokens of the current forced piece written
+
+
+@dataclass(frozen=True)
+class TemplateText(TextSpan):
+    """The span of a CLAP description, constrained to the template's sentences.
+
+    Args:
+        order: the dimensions in the template's phrase order (``template.PHRASE_ORDERS``).
+        max_digits: digits of the largest number a phrase may say (4: up to 9999 cm or degrees, ``raw`` units
+            included).
+        format: how the sample's reasoning is written: ``{}`` first, then the text that closes the span.
+        strip: strings removed from a parsed span.
+    """
+
+    order: tuple[int, ...] = (0, 1, 2, 3, 4, 5)
+    max_digits: int = 4
+    pieces: _Pieces | None = None
+
+    def __post_init__(self) -> None:
+        if sorted(self.order) != list(range(len(PHRASES))):
+            raise ValueError(
+                f"order must list the dimensions 0..{len(PHRASES) - 1} once each, got {self.order}"
+            )
+        if not self.format.startswith("{}") or "{}" in self.format[2:]:
+            raise ValueError(f"a template span's format must start with its one '{{}}', got {self.format!r}")
+        if self.max_digits < 1:
+            raise ValueError(f"max_digits must be positive, got {self.max_digits}")
+
+    # -- binding ----------------------------------------------------------------------------------------
+    def bind(self, tokenizer, ids) -> TemplateText:
+        def encode(text: str) -> tuple[int, ...]:
+            return tuple(tokenizer.encode(text, add_special_tokens=False))
+
+        phrases = [(describe_phrase(d, sign), d) for d in self.order for sign in (1, -1)]
+        phrases += [(gripper_phrase(is_open), GRIPPER) for is_open in (True, False)]
+        pieces = _Pieces(
+            heads=tuple((encode(text), d) for text, d in phrases),
+            later_heads=tuple((encode(" " + text), d) for text, d in phrases),
+            space=encode(" "),
+            units={unit: encode(" " + unit) for _, _, unit in PHRASES},
+            comma=encode(","),
+            end=encode(self.format[2:]) if self.format[2:] else (),
+            digits=tuple(ids.digits),
+        )
+        bound = dataclasses.replace(self, ids=ids, pieces=pieces)
+        for heads in (pieces.heads, pieces.later_heads):
+            for tokens, _ in heads:
+                if not tokens or any(t[: len(tokens)] == tokens for t, _ in heads if t != tokens):
+                    raise ValueError(
+                        f"the tokenizer writes the template phrase {tokenizer.decode(list(tokens))!r} as a prefix "
+                        "of another; the think span cannot be constrained (set think_grammar: false)"
+                    )
+        for text in _samples(self.order):
+            if not bound.accepts(list(encode(text + self.format[2:]))):
+                raise ValueError(
+                    f"the tokenizer does not write the CLAP template piece by piece (e.g. {text!r}); the think "
+                    "span cannot be constrained (set think_grammar: false)"
+                )
+        return bound
+
+    def accepts(self, tokens: list[int]) -> bool:
+        """Whether the grammar walks exactly these tokens from start to end (a description as encoded)."""
+        state = self.start()
+        for token in tokens:
+            options = self.options(state)
+            if isinstance(options, Free) or token not in options:
+                return False
+            self.feed(state, token)
+        return self.can_end(state)
+
+    # -- the machine ------------------------------------------------------------------------------------
+    def start(self):
+        return _Description(heads=self.pieces.heads if self.pieces is not None else ())
+
+    def options(self, state) -> list[int] | Free:
+        pieces = self.pieces
+        if state.phase == "head":
+            n = len(state.prefix)
+            out: list[int] = []
+            for tokens, dimension in state.heads:
+                if dimension != GRIPPER and self.order.index(dimension) < state.rank:
+                    continue
+                if len(tokens) > n and list(tokens[:n]) == state.prefix and tokens[n] not in out:
+                    out.append(tokens[n])
+            return out
+        if state.phase == "number":
+            tens = PHRASES[state.dimension][2] == "degrees"  # the template rounds degrees to tens
+            room = self.max_digits - len(state.digits)
+            out = []
+            if room > 0:
+                lowest = 1 if not state.digits else 0
+                # in degrees a non-zero digit needs room for the trailing zero
+                out = [pieces.digits[d] for d in range(lowest, 10) if not (tens and d and room < 2)]
+            if state.digits and (not tens or state.digits.endswith("0")):
+                out.append(self._unit(state)[0])
+            return out
+        piece = self._piece(state)
+        return [piece[state.at]] if piece is not None and state.at < len(piece) else []
+
+    def can_end(self, state) -> bool:
+        return state.phase == "done"
+
+    def feed(self, state, token: int) -> None:
+        pieces = self.pieces
+        if state.phase == "head":
+            state.prefix.append(token)
+            done = [d for tokens, d in state.heads if list(tokens) == state.prefix]
+            if done:
+                state.dimension, state.prefix = done[0], []
+                self._enter(state, "end" if state.dimension == GRIPPER else "space")
+            return
+        if state.phase == "number":
+            if token in pieces.digits:
+                state.digits += str(pieces.digits.index(token))
+                return
+            state.at = 1
+            state.phase = "unit"
+            if state.at == len(self._unit(state)):
+                self._enter(state, "comma")
+            return
+        state.at += 1
+        if state.at == len(self._piece(state)):
+            following = {"space": "number", "unit": "comma", "comma": "head", "end": "done"}[state.phase]
+            if state.phase == "comma":
+                state.rank = self.order.index(state.dimension) + 1
+                state.heads, state.digits = pieces.later_heads, ""
+            self._enter(state, following)
+
+    def _enter(self, state, phase: str) -> None:
+        state.phase, state.at = phase, 0
+        if phase == "end" and not self.pieces.end:
+            state.phase = "done"
+
+    def _piece(self, state) -> tuple[int, ...] | None:
+        pieces = self.pieces
+        return {
+            "space": pieces.space,
+            "unit": self._unit(state),
+            "comma": pieces.comma,
+            "end": pieces.end,
+        }.get(state.phase)
+
+    def _unit(self, state) -> tuple[int, ...]:
+        return self.pieces.units[PHRASES[state.dimension][2]]
+
+    def max_tokens(self) -> int:
+        pieces = self.pieces
+        heads = (*pieces.heads, *pieces.later_heads)
+        longest = {d: max(len(t) for t, e in heads if e == d) for d in (*self.order, GRIPPER)}
+        phrases = sum(
+            longest[d] + len(pieces.space) + self.max_digits + len(self._unit_of(d)) + len(pieces.comma)
+            for d in self.order
+        )
+        return phrases + longest[GRIPPER] + len(pieces.end)
+
+    def _unit_of(self, dimension: int) -> tuple[int, ...]:
+        return self.pieces.units[PHRASES[dimension][2]]
+
+    def longest_forced(self) -> int:
+        pieces = self.pieces
+        heads = max(len(t) for t, _ in (*pieces.heads, *pieces.later_heads))
+        units = max(len(u) for u in pieces.units.values())
+        return max(heads + len(pieces.space), units + len(pieces.comma), heads + len(pieces.end))
+
+    def vocabulary(self) -> set[int]:
+        pieces = self.pieces
+        out = {t for tokens, _ in (*pieces.heads, *pieces.later_heads) for t in tokens}
+        out |= {*pieces.space, *pieces.comma, *pieces.end, *pieces.digits}
+        return out | {t for unit in pieces.units.values() for t in unit}
+
+
+def _samples(order: tuple[int, ...]) -> list[str]:
+    """Descriptions that use every phrase first and after a comma, numbers of 1–4 digits, both gripper phrases."""
+    out = [gripper_phrase(True), gripper_phrase(False)]
+    values = {"cm": (3, 12, 407, 1234), "degrees": (10, 90, 230, 1000)}
+    for sign in (1, -1):
+        for i, d in enumerate(order):
+            for v in values[PHRASES[d][2]]:
+                phrase = f"{describe_phrase(d, sign)} {v} {PHRASES[d][2]}"
+                later = [
+                    f"{describe_phrase(e, -sign)} {values[PHRASES[e][2]][0]} {PHRASES[e][2]}"
+                    for e in order[:i]
+                ]
+                out.append(", ".join([phrase, gripper_phrase(sign > 0)]))
+                out.append(", ".join([*later, phrase, gripper_phrase(sign < 0)]))
+    return out

@@ -1,0 +1,193 @@
+"""The CLAP template's grammar (``TemplateText``) on the real (tiny, offline) Qwen3.5 tokenizer."""
+
+import re
+
+import numpy as np
+import pytest
+
+from clap_lightning.representations import ActionGrammar, ClapRepresentation, TokenIds
+from clap_lightning.representations.segments import FreeText
+from clap_lightning.representations.template_text import TemplateText
+from clap_lightning.template import PHRASE_ORDERS, PHRASES, ActionUnits, describe_chunk
+
+TEMPLATE_SENTENCE = re.compile(
+    r"(?:(?:move (?:forward|back|left|right|up|down) [1-9]\d* cm"
+    r"|(?:tilt (?:left|right|back|forward)|rotate (?:counterclockwise|clockwise)) [1-9]\d*0 degrees), )*"
+    r"(?:open|close) gripper"
+)
+"""Any sentence of the template's words (the order of the phrases is checked separately)."""
+
+
+@pytest.fixture(scope="module")
+def tokenizer(tiny_model_dir):
+    from backbones.processors import load_processor
+
+    return load_processor(tiny_model_dir).tokenizer
+
+
+@pytest.fixture(scope="module")
+def ids(tokenizer):
+    return TokenIds.from_tokenizer(tokenizer, "<|im_end|>")
+
+
+def span(tokenizer, ids, order="xyz", format="{}\n") -> TemplateText:
+    return TemplateText(order=PHRASE_ORDERS[order], format=format).bind(tokenizer, ids)
+
+
+def encode(tokenizer, text):
+    return tokenizer.encode(text, add_special_tokens=False)
+
+
+def options_after(segment, tokenizer, text):
+    """The texts of the tokens the grammar allows after ``text`` (walked as the tokenizer writes it)."""
+    state = segment.start()
+    for token in encode(tokenizer, text):
+        assert token in segment.options(state), text
+        segment.feed(state, token)
+    return sorted(tokenizer.decode([t]) for t in segment.options(state))
+
+
+def dimensions_of(sentence):
+    """The dimension (index into PHRASES) of each non-gripper phrase of a sentence, in order."""
+    out = []
+    for phrase in sentence.split(", ")[:-1]:
+        words = phrase.rsplit(" ", 2)[0]
+        out.append(next(d for d, (pos, neg, _) in enumerate(PHRASES) if words in (pos, neg)))
+    return out
+
+
+@pytest.mark.parametrize("order", ["xyz", "xzy"])
+@pytest.mark.parametrize("template_units", ["physical", "raw"])
+def test_every_description_the_template_writes_is_walked_token_for_token(
+    tokenizer, ids, order, template_units
+):
+    segment = span(tokenizer, ids, order)
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        chunk = rng.uniform(-1, 1, (8, 7)) * rng.uniform(0, 1, (1, 7)) * (rng.random((1, 7)) < 0.7)
+        text = describe_chunk(chunk, ActionUnits(), order, template_units)
+        assert segment.accepts(encode(tokenizer, text + "\n")), text
+    # the paper's example, and the gripper alone
+    assert segment.accepts(encode(tokenizer, "move forward 3 cm, move down 2 cm, close gripper\n"))
+    assert segment.accepts(encode(tokenizer, "open gripper\n"))
+
+
+@pytest.mark.parametrize(
+    "text",
+    [
+        "rotate counterclockwise 1000 0557, close gripper\n",  # integers inside the span
+        "move left 4 cm, move forward 3 cm, close gripper\n",  # out of order
+        "move forward 3 cm, move back 2 cm, open gripper\n",  # one dimension twice
+        "move forward 3 cm\n",  # no gripper phrase
+        "move forward 3 cm, open gripper, close gripper\n",  # two gripper phrases
+        "tilt left 15 degrees, close gripper\n",  # degrees come in tens
+        "tilt left 10 cm, close gripper\n",  # the unit of another dimension
+        "move forward 03 cm, open gripper\n",  # a leading zero
+        "move forward 0 cm, open gripper\n",  # zero motion is left out, not said
+        "move forward 12345 cm, open gripper\n",  # more than max_digits
+        "move forward 3 cm, close gripper",  # the span's closing newline missing
+        "move sideways 3 cm, close gripper\n",
+    ],
+)
+def test_what_the_template_cannot_say_is_refused(tokenizer, ids, text):
+    assert not span(tokenizer, ids).accepts(encode(tokenizer, text))
+
+
+def test_options_at_each_piece(tokenizer, ids):
+    segment = span(tokenizer, ids)
+
+    def first(*words):  # the first token of each word as the tokenizer writes it
+        return sorted({tokenizer.decode(encode(tokenizer, w)[:1]) for w in words})
+
+    assert options_after(segment, tokenizer, "") == first("close", "move", "open", "rotate", "tilt")
+    assert options_after(segment, tokenizer, "move") == first(
+        " back", " down", " forward", " left", " right", " up"
+    )
+    assert options_after(segment, tokenizer, "move forward") == [" "]
+    assert options_after(segment, tokenizer, "move forward ") == list("123456789")
+    assert options_after(segment, tokenizer, "move forward 3") == sorted([*first(" cm"), *"0123456789"])
+    assert options_after(segment, tokenizer, "move forward 3 cm") == [","]
+    # after x, only the later dimensions and the gripper
+    assert options_after(segment, tokenizer, "move forward 3 cm,") == first(
+        " close", " move", " open", " rotate", " tilt"
+    )
+    assert options_after(segment, tokenizer, "move forward 3 cm, move") == first(
+        " down", " left", " right", " up"
+    )
+    assert options_after(segment, tokenizer, "move forward 3 cm, move down 2 cm,") == first(
+        " close", " open", " rotate", " tilt"
+    )
+    # degrees in tens: the unit only after a trailing zero, the last digit place only for that zero
+    assert options_after(segment, tokenizer, "tilt left 1") == list("0123456789")
+    assert options_after(segment, tokenizer, "tilt left 10") == sorted([*first(" degrees"), *"0123456789"])
+    assert options_after(segment, tokenizer, "tilt left 123") == ["0"]
+    assert options_after(segment, tokenizer, "close") == first(" gripper")
+    assert options_after(segment, tokenizer, "close gripper") == ["\n"]
+
+
+def test_the_phrase_order_option_is_the_grammars_order(tokenizer, ids):
+    text = "move forward 3 cm, move down 2 cm, move left 1 cm, close gripper\n"
+    assert span(tokenizer, ids, "xzy").accepts(encode(tokenizer, text))
+    assert not span(tokenizer, ids, "xyz").accepts(encode(tokenizer, text))
+
+
+def test_random_walks_end_in_template_sentences_within_max_tokens(tokenizer, ids):
+    segment = span(tokenizer, ids)
+    rng = np.random.default_rng(0)
+    for _ in range(500):
+        state, tokens = segment.start(), []
+        while not segment.can_end(state):
+            options = segment.options(state)
+            assert options, tokenizer.decode(tokens)  # no dead end short of a whole sentence
+            token = int(rng.choice(options))
+            segment.feed(state, token)
+            tokens.append(token)
+        text = tokenizer.decode(tokens)
+        assert text.endswith("\n") and TEMPLATE_SENTENCE.fullmatch(text[:-1]), text
+        order = dimensions_of(text[:-1])
+        assert order == sorted(order) and len(set(order)) == len(order), text
+        assert len(tokens) <= segment.max_tokens()
+        assert encode(tokenizer, text) == tokens  # the tokenizer's own writing of what was generated
+
+
+def test_clap_constrains_its_think_span_unless_told_not_to(tokenizer, ids):
+    grammar = ActionGrammar.of(ClapRepresentation(template_order="xzy"), tokenizer, ids)
+    assert isinstance(grammar.segments[0], TemplateText) and grammar.segments[0].order == (0, 2, 1, 3, 4, 5)
+    free = ActionGrammar.of(ClapRepresentation(think_grammar=False, max_think_tokens=7), tokenizer, ids)
+    assert type(free.segments[0]) is FreeText and free.segments[0].max_length == 7
+    # the text it parses back as reasoning
+    reasoning, _ = ClapRepresentation().split("<think>\nmove up 2 cm, open gripper\n</think>\n\n1 2 3")
+    assert reasoning == "move up 2 cm, open gripper"
+
+
+class _MergingTokenizer:
+    """Characters as tokens, except that ", " is one token: the comma and the next phrase are not written apart."""
+
+    def encode(self, text, add_special_tokens=False):
+        out, i = [], 0
+        while i < len(text):
+            if text.startswith(", ", i):
+                out.append(1000)
+                i += 2
+            else:
+                out.append(ord(text[i]))
+                i += 1
+        return out
+
+    def decode(self, tokens):
+        return "".join(", " if t == 1000 else chr(t) for t in tokens)
+
+
+def test_a_tokenizer_that_writes_across_the_pieces_is_refused_naming_the_option():
+    ids = TokenIds(digits=tuple(ord(str(d)) for d in range(10)), space=32, question=63, eos=0, think_end=None)
+    with pytest.raises(ValueError, match="think_grammar: false"):
+        TemplateText(format="{}\n").bind(_MergingTokenizer(), ids)
+
+
+def test_bad_options_are_refused():
+    with pytest.raises(ValueError, match="order must list the dimensions"):
+        TemplateText(order=(0, 1, 2))
+    with pytest.raises(ValueError, match="must start with its one"):
+        TemplateText(format="<think>{}")
+    with pytest.raises(ValueError, match="max_digits must be positive"):
+        TemplateText(max_digits=0)
