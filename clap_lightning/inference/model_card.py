@@ -113,7 +113,10 @@ def model_card(
         lines.append(f"| {name} | {low:.6g} | {high:.6g} |")
     if metadata.state_stats is not None:
         bins = f" on {metadata.state_bins} bins" if metadata.state_bins is not None else ""
-        lines += ["", f"Robot state: {metadata.state_stats.dim} numbers, binned{bins} with their own min/max."]
+        lines += [
+            "",
+            f"Robot state: {metadata.state_stats.dim} numbers, binned{bins} with their own min/max.",
+        ]
     lines += ["", "## Training", "", *_training(checkpoint), f"- source checkpoint: `{source}`"]
     if training_config is not None:
         lines += [
