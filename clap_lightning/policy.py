@@ -61,7 +61,9 @@ class Policy:
         )
         tokenizer = backbone.tokenizer
         self.ids = TokenIds.from_tokenizer(tokenizer, backbone.end_of_turn_token)
-        self._segments = bind_segments(representation.segments(), tokenizer, self.ids)
+        self._segments = bind_segments(
+            representation.generation_segments(metadata.stats, metadata.units), tokenizer, self.ids
+        )
         self.pad_id = tokenizer.pad_token_id if tokenizer.pad_token_id is not None else self.ids.eos
 
     def spec(self) -> PolicySpec:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -70,6 +71,31 @@ def describe_phrase(dimension: int, sign: int) -> str:
 def gripper_phrase(is_open: bool) -> str:
     """The description's last phrase."""
     return "open gripper" if is_open else "close gripper"
+
+
+def largest_values(
+    low: Sequence[float],
+    high: Sequence[float],
+    horizon: int,
+    units: ActionUnits = ActionUnits(),
+    template_units: str = "physical",
+) -> tuple[int, ...]:
+    """The largest number ``describe_chunk`` can write per dimension x … yaw, for chunks of ``horizon`` actions
+    within ``low`` .. ``high`` (the data's per-dimension min / max): each sums to at most ``horizon`` times
+    its largest magnitude."""
+    check_template_options("xyz", template_units)
+    if len(low) < 6 or len(high) < 6 or horizon < 1:
+        raise ValueError(
+            f"largest_values needs 6 dimensions and a positive horizon, got {len(low)}, {horizon}"
+        )
+    meters, radians = (
+        (units.meters_per_unit, units.radians_per_unit) if template_units == "physical" else (1.0, 1.0)
+    )
+    largest = [horizon * max(abs(float(a)), abs(float(b))) for a, b in zip(low[:6], high[:6], strict=True)]
+    return tuple(
+        [round_half_away(100.0 * meters * v) for v in largest[:3]]
+        + [round_half_away(math.degrees(radians * v), 10) for v in largest[3:]]
+    )
 
 
 def check_template_options(order: str, template_units: str) -> None:

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from clap_lightning.template import ActionUnits, describe_chunk, round_half_away
+from clap_lightning.template import ActionUnits, describe_chunk, largest_values, round_half_away
 
 
 def chunk(**per_step):
@@ -90,3 +90,18 @@ def test_raw_units_option_applies_the_formula_to_the_action_values():
     )
     with pytest.raises(ValueError, match="template_units='metric' is not one of physical, raw"):
         describe_chunk(c, template_units="metric")
+
+
+def test_largest_values_are_what_a_chunk_within_the_range_can_sum_to():
+    low, high = [-0.9375] * 3 + [-0.375] * 3 + [-1.0], [0.9375] * 3 + [0.2] * 3 + [1.0]
+    # 8 × 0.9375 units × 5 cm = 37.5 → 38 cm; 8 × 0.375 × 0.5 rad = 1.5 rad = 85.9° → 90 degrees
+    assert largest_values(low, high, 8) == (38, 38, 38, 90, 90, 90)
+    # raw: 100 × 8 × 0.9375 = 750 "cm"; 8 × 0.375 rad = 171.9° → 170
+    assert largest_values(low, high, 8, template_units="raw") == (750, 750, 750, 170, 170, 170)
+    # the largest chunk the template can describe says exactly that
+    chunk = np.tile(high, (8, 1))
+    chunk[:, 3:6] = -0.375
+    assert describe_chunk(chunk) == (
+        "move forward 38 cm, move left 38 cm, move up 38 cm, tilt right 90 degrees, tilt forward 90 degrees, "
+        "rotate clockwise 90 degrees, close gripper"
+    )

@@ -47,6 +47,11 @@ def options_after(segment, tokenizer, text):
     return sorted(tokenizer.decode([t]) for t in segment.options(state))
 
 
+def first_tokens(tokenizer, *words):
+    """The first token of each word as the tokenizer writes it, sorted."""
+    return sorted({tokenizer.decode(encode(tokenizer, w)[:1]) for w in words})
+
+
 def dimensions_of(sentence):
     """The dimension (index into PHRASES) of each non-gripper phrase of a sentence, in order."""
     out = []
@@ -96,8 +101,8 @@ def test_what_the_template_cannot_say_is_refused(tokenizer, ids, text):
 def test_options_at_each_piece(tokenizer, ids):
     segment = span(tokenizer, ids)
 
-    def first(*words):  # the first token of each word as the tokenizer writes it
-        return sorted({tokenizer.decode(encode(tokenizer, w)[:1]) for w in words})
+    def first(*words):
+        return first_tokens(tokenizer, *words)
 
     assert options_after(segment, tokenizer, "") == first("close", "move", "open", "rotate", "tilt")
     assert options_after(segment, tokenizer, "move") == first(
@@ -123,6 +128,39 @@ def test_options_at_each_piece(tokenizer, ids):
     assert options_after(segment, tokenizer, "tilt left 123") == ["0"]
     assert options_after(segment, tokenizer, "close") == first(" gripper")
     assert options_after(segment, tokenizer, "close gripper") == ["\n"]
+
+
+def test_limits_bound_each_dimensions_number(tokenizer, ids):
+    # LIBERO-like range: 38 cm per chunk at most, 90 degrees of roll and pitch, no yaw at all
+    limits = (38, 38, 38, 90, 90, 0)
+    segment = TemplateText(format="{}\n", limits=limits).bind(tokenizer, ids)
+    assert options_after(segment, tokenizer, "move left 3") == sorted(
+        [*first_tokens(tokenizer, " cm"), *"012345678"]
+    )
+    assert options_after(segment, tokenizer, "move left 4") == first_tokens(tokenizer, " cm")  # 40 > 38
+    assert options_after(segment, tokenizer, "tilt left ") == list("123456789")
+    assert options_after(segment, tokenizer, "tilt left 9") == ["0"]
+    assert options_after(segment, tokenizer, "tilt left 90") == first_tokens(tokenizer, " degrees")
+    # yaw cannot reach 10 degrees: its phrase is never offered
+    assert options_after(segment, tokenizer, "") == first_tokens(tokenizer, "close", "move", "open", "tilt")
+    assert not segment.accepts(encode(tokenizer, "move left 40 cm, close gripper\n"))
+    assert segment.accepts(encode(tokenizer, "move left 38 cm, tilt back 90 degrees, close gripper\n"))
+    assert segment.max_tokens() < TemplateText(format="{}\n").bind(tokenizer, ids).max_tokens()
+
+
+def test_a_policy_bounds_its_description_by_its_data(tokenizer, ids):
+    from backbones import TinyBackbone
+    from clap_lightning.actions import ActionStats
+    from clap_lightning.observation import ImagePreprocessing
+    from clap_lightning.policy import Policy
+    from clap_lightning.spec import DataMetadata
+
+    stats = ActionStats((-0.9375,) * 3 + (-0.375,) * 3 + (-1.0,), (0.9375,) * 3 + (0.375,) * 3 + (1.0,))
+    metadata = DataMetadata(stats, ActionUnits(), ImagePreprocessing(image_size=64), 8)
+    policy = Policy(TinyBackbone(), ClapRepresentation(), metadata)
+    assert policy.grammar().segments[0].limits == (38, 38, 38, 90, 90, 90)
+    raw = Policy(TinyBackbone(), ClapRepresentation(template_units="raw"), metadata)
+    assert raw.grammar().segments[0].limits == (750, 750, 750, 170, 170, 170)
 
 
 def test_the_phrase_order_option_is_the_grammars_order(tokenizer, ids):
@@ -191,3 +229,5 @@ def test_bad_options_are_refused():
         TemplateText(format="<think>{}")
     with pytest.raises(ValueError, match="max_digits must be positive"):
         TemplateText(max_digits=0)
+    with pytest.raises(ValueError, match="limits need one number per dimension"):
+        TemplateText(limits=(38, 38, 38))

@@ -5,12 +5,16 @@ from __future__ import annotations
 import re
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from clap_lightning.representations.segments import Integers, Literal, RenderContext, Segment, TextSpan
 from clap_lightning.representations.tokens import TokenIds
 from clap_lightning.template import ActionUnits
+
+if TYPE_CHECKING:
+    from clap_lightning.actions import ActionStats
 
 IGNORE_INDEX = -100
 
@@ -70,6 +74,11 @@ class Representation(ABC):
     @abstractmethod
     def segments(self) -> list[Segment]:
         """What the assistant writes after the generation prompt, in order (the end of turn is added)."""
+
+    def generation_segments(self, stats: ActionStats, units: ActionUnits) -> list[Segment]:
+        """The segments generation walks, knowing the data's action range and units (default: ``segments``;
+        CLAP bounds its description's numbers by what the data's chunks can sum to)."""
+        return self.segments()
 
     def completion(
         self,

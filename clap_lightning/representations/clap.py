@@ -9,7 +9,13 @@ from clap_lightning.representations.base import Completion, Representation, Toke
 from clap_lightning.representations.segments import FreeText, Literal, Segment
 from clap_lightning.representations.template_text import TemplateText
 from clap_lightning.representations.vla0 import _check
-from clap_lightning.template import PHRASE_ORDERS, ActionUnits, check_template_options, describe_chunk
+from clap_lightning.template import (
+    PHRASE_ORDERS,
+    ActionUnits,
+    check_template_options,
+    describe_chunk,
+    largest_values,
+)
 
 
 @records_init_args
@@ -82,15 +88,18 @@ class ClapRepresentation(Representation):
     def reasoning(self, chunk: np.ndarray, units: ActionUnits) -> str:
         return describe_chunk(chunk, units, self.template_order, self.template_units)
 
-    def segments(self) -> list[Segment]:
+    def segments(self, limits: tuple[int, ...] | None = None) -> list[Segment]:
         # The generation prompt already ends in "<think>\n"; the chat template closes the span this way.
         return [
             description_span(
-                self.think_grammar, self.max_think_tokens, self.template_order, "{}\n", ("<think>",)
+                self.think_grammar, self.max_think_tokens, self.template_order, "{}\n", ("<think>",), limits
             ),
             Literal("</think>\n\n"),
             self.integers(),
         ]
+
+    def generation_segments(self, stats, units: ActionUnits) -> list[Segment]:
+        return self.segments(template_limits(self, stats, units))
 
     def completion(self, tokenizer, ids: TokenIds, bins, chunk, units, rng) -> Completion:
         if ids.think_end is None:
@@ -99,12 +108,23 @@ class ClapRepresentation(Representation):
 
 
 def description_span(
-    grammar: bool, max_tokens: int, template_order: str, format: str = "{}", strip: tuple[str, ...] = ()
+    grammar: bool,
+    max_tokens: int,
+    template_order: str,
+    format: str = "{}",
+    strip: tuple[str, ...] = (),
+    limits: tuple[int, ...] | None = None,
 ) -> Segment:
-    """The segment of a CLAP description: the template's grammar, or free text of at most ``max_tokens``."""
+    """The segment of a CLAP description: the template's grammar (its numbers at most ``limits`` per
+    dimension, when known), or free text of at most ``max_tokens``."""
     if grammar:
-        return TemplateText(order=PHRASE_ORDERS[template_order], format=format, strip=strip)
+        return TemplateText(order=PHRASE_ORDERS[template_order], format=format, strip=strip, limits=limits)
     return FreeText(max_tokens, format=format, strip=strip)
+
+
+def template_limits(representation, stats, units: ActionUnits) -> tuple[int, ...]:
+    """The largest number the template can say per dimension for chunks within the data's action range."""
+    return largest_values(stats.min, stats.max, representation.horizon, units, representation.template_units)
 
 
 def check_clap_options(

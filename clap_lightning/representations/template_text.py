@@ -53,12 +53,16 @@ class TemplateText(TextSpan):
         order: the dimensions in the template's phrase order (``template.PHRASE_ORDERS``).
         max_digits: digits of the largest number a phrase may say (4: up to 9999 cm or degrees, ``raw`` units
             included).
+        limits: the largest number each dimension's phrase may say (x … yaw; ``template.largest_values`` of
+            the data's action range), a dimension that cannot reach its smallest number left out; None: only
+            ``max_digits``.
         format: how the sample's reasoning is written: ``{}`` first, then the text that closes the span.
         strip: strings removed from a parsed span.
     """
 
     order: tuple[int, ...] = (0, 1, 2, 3, 4, 5)
     max_digits: int = 4
+    limits: tuple[int, ...] | None = None
     pieces: _Pieces | None = None
 
     def __post_init__(self) -> None:
@@ -70,6 +74,8 @@ class TemplateText(TextSpan):
             raise ValueError(f"a template span's format must start with its one '{{}}', got {self.format!r}")
         if self.max_digits < 1:
             raise ValueError(f"max_digits must be positive, got {self.max_digits}")
+        if self.limits is not None and len(self.limits) != len(PHRASES):
+            raise ValueError(f"limits need one number per dimension x … yaw, got {self.limits}")
 
     # -- binding ----------------------------------------------------------------------------------------
     def bind(self, tokenizer, ids) -> TemplateText:
@@ -95,8 +101,9 @@ class TemplateText(TextSpan):
                         f"the tokenizer writes the template phrase {tokenizer.decode(list(tokens))!r} as a prefix "
                         "of another; the think span cannot be constrained (set think_grammar: false)"
                     )
+        unlimited = dataclasses.replace(bound, limits=None)  # the samples' numbers may exceed the limits
         for text in _samples(self.order):
-            if not bound.accepts(list(encode(text + self.format[2:]))):
+            if not unlimited.accepts(list(encode(text + self.format[2:]))):
                 raise ValueError(
                     f"the tokenizer does not write the CLAP template piece by piece (e.g. {text!r}); the think "
                     "span cannot be constrained (set think_grammar: false)"
@@ -123,19 +130,21 @@ class TemplateText(TextSpan):
             n = len(state.prefix)
             out: list[int] = []
             for tokens, dimension in state.heads:
-                if dimension != GRIPPER and self.order.index(dimension) < state.rank:
+                if dimension != GRIPPER and (
+                    self.order.index(dimension) < state.rank or self.limit(dimension) < _smallest(dimension)
+                ):
                     continue
                 if len(tokens) > n and list(tokens[:n]) == state.prefix and tokens[n] not in out:
                     out.append(tokens[n])
             return out
         if state.phase == "number":
-            tens = PHRASES[state.dimension][2] == "degrees"  # the template rounds degrees to tens
-            room = self.max_digits - len(state.digits)
+            tens = _smallest(state.dimension) == 10  # the template rounds degrees to tens
+            room, limit = self.max_digits - len(state.digits), self.limit(state.dimension)
             out = []
-            if room > 0:
-                lowest = 1 if not state.digits else 0
-                # in degrees a non-zero digit needs room for the trailing zero
-                out = [pieces.digits[d] for d in range(lowest, 10) if not (tens and d and room < 2)]
+            for d in range(1 if not state.digits else 0, 10):
+                tail = "0" if tens and d else ""  # in degrees a non-zero digit still needs its trailing zero
+                if room >= 1 + len(tail) and int(state.digits + str(d) + tail) <= limit:
+                    out.append(pieces.digits[d])
             if state.digits and (not tens or state.digits.endswith("0")):
                 out.append(self._unit(state)[0])
             return out
@@ -171,6 +180,10 @@ class TemplateText(TextSpan):
                 state.heads, state.digits = pieces.later_heads, ""
             self._enter(state, following)
 
+    def limit(self, dimension: int) -> int:
+        """The largest number the dimension's phrase may say."""
+        return self.limits[dimension] if self.limits is not None else 10**self.max_digits - 1
+
     def _enter(self, state, phase: str) -> None:
         state.phase, state.at = phase, 0
         if phase == "end" and not self.pieces.end:
@@ -193,7 +206,11 @@ class TemplateText(TextSpan):
         heads = (*pieces.heads, *pieces.later_heads)
         longest = {d: max(len(t) for t, e in heads if e == d) for d in (*self.order, GRIPPER)}
         phrases = sum(
-            longest[d] + len(pieces.space) + self.max_digits + len(self._unit_of(d)) + len(pieces.comma)
+            longest[d]
+            + len(pieces.space)
+            + min(self.max_digits, len(str(self.limit(d))))
+            + len(self._unit_of(d))
+            + len(pieces.comma)
             for d in self.order
         )
         return phrases + longest[GRIPPER] + len(pieces.end)
@@ -212,6 +229,11 @@ class TemplateText(TextSpan):
         out = {t for tokens, _ in (*pieces.heads, *pieces.later_heads) for t in tokens}
         out |= {*pieces.space, *pieces.comma, *pieces.end, *pieces.digits}
         return out | {t for unit in pieces.units.values() for t in unit}
+
+
+def _smallest(dimension: int) -> int:
+    """The smallest number a dimension's phrase says (degrees are rounded to tens)."""
+    return 10 if PHRASES[dimension][2] == "degrees" else 1
 
 
 def _samples(order: tuple[int, ...]) -> list[str]:
