@@ -101,7 +101,8 @@ def test_stream_drafts_cut_forward_passes(policy):
     np.testing.assert_array_equal(first, second)
     assert cold.forward_passes < cold.generated_tokens  # forced tokens alone save passes
     assert warm.forward_passes <= 0.3 * warm.generated_tokens
-    assert warm.accepted_tokens > 0.8 * warm.generated_tokens
+    # all but a few tokens come from the accepted draft or are forced by the grammar
+    assert warm.accepted_tokens + warm.forced_tokens > 0.85 * warm.generated_tokens
 
 
 def test_policy_fast_and_generate_agree_on_chunks():
