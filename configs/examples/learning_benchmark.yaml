@@ -7,7 +7,7 @@
 # memorised and lost their place off the demos; 40 demos memorised (4000 / 6000 steps) gave 2 and 1 / 10, DART
 # demos (record's action_noise 0.25, with replay_bins 0) 0 / 10 at 2000 steps; VLA-0 with the robot state on 50
 # bins (data.state: true, data.state_bins: 50) wrote unseen demos' chunks best (0.066, the demos' mean 0.072)
-# and succeeded from 2 / 10, on the DART demos (3000 steps) from 0 / 10.
+# and succeeded from 2 / 10 (2 / 10 also with state_noise 0.02), on the DART demos (3000 steps) from 0 / 10.
 # Layered on the quickstart:
 #   python -m clap_lightning fit --config configs/quickstart.yaml --config configs/examples/learning_benchmark.yaml
 model:
