@@ -119,8 +119,9 @@ def bench_learning(
             policy="replay", demos=[str(root)], output=str(out / f"replay_{n}.json"), **held_out_episodes
         )
         blind_successes = sum(e["success"] for e in blind["episodes"])
+        train_source = LiberoHdf5Source([str(root)])
         mean_unseen = (
-            mean_chunk_error(LiberoHdf5Source([str(root)]), unseen_source, unseen_episodes, stride=8)["mean"]
+            mean_chunk_error(train_source, unseen_source, unseen_episodes, stride=8)["mean"]
             if unseen_source is not None
             else None
         )
@@ -152,7 +153,7 @@ def bench_learning(
             )
             successes = sum(e["success"] for e in results["episodes"])
             policy = Policy.from_checkpoint(str(checkpoint))
-            fit = chunk_error(policy, LiberoHdf5Source([str(root)]), list(range(min(n, 5))))
+            fit = chunk_error(policy, train_source, list(range(min(n, 5))))
             off = chunk_error(policy, unseen_source, unseen_episodes, stride=8) if unseen_source else None
             low, high = wilson_interval(successes, held_out)
             rows.append(

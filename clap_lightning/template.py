@@ -68,6 +68,11 @@ def describe_phrase(dimension: int, sign: int) -> str:
     return positive if sign > 0 else negative
 
 
+def phrase(dimension: int, value: int) -> str:
+    """One dimension's phrase for a non-zero rounded value (``move down 2 cm``)."""
+    return f"{describe_phrase(dimension, value)} {abs(value)} {PHRASES[dimension][2]}"
+
+
 def gripper_phrase(is_open: bool) -> str:
     """The description's last phrase."""
     return "open gripper" if is_open else "close gripper"
@@ -128,10 +133,6 @@ def describe_chunk(
     )
     values = [round_half_away(100.0 * meters * v) for v in total[:3]]
     values += [round_half_away(math.degrees(radians * v), 10) for v in total[3:6]]
-    phrases = [
-        f"{describe_phrase(i, values[i])} {abs(values[i])} {PHRASES[i][2]}"
-        for i in PHRASE_ORDERS[order]
-        if values[i] != 0
-    ]
+    phrases = [phrase(i, values[i]) for i in PHRASE_ORDERS[order] if values[i] != 0]
     phrases.append(gripper_phrase(units.is_open(float(chunk[-1, 6]))))
     return ", ".join(phrases)

@@ -15,7 +15,7 @@ import dataclasses
 from dataclasses import dataclass, field
 
 from clap_lightning.representations.segments import Free, TextSpan
-from clap_lightning.template import PHRASES, describe_phrase, gripper_phrase
+from clap_lightning.template import PHRASES, describe_phrase, gripper_phrase, phrase
 
 GRIPPER = -1
 """The head that writes the gripper phrase (the description's last)."""
@@ -31,7 +31,6 @@ class _Pieces:
     units: dict[str, tuple[int, ...]]
     comma: tuple[int, ...]
     end: tuple[int, ...]  # the format's text after the description ("\n" in CLAP's think span)
-    digits: tuple[int, ...]
 
 
 @dataclass
@@ -91,7 +90,6 @@ class TemplateText(TextSpan):
             units={unit: encode(" " + unit) for _, _, unit in PHRASES},
             comma=encode(","),
             end=encode(self.format[2:]) if self.format[2:] else (),
-            digits=tuple(ids.digits),
         )
         bound = dataclasses.replace(self, ids=ids, pieces=pieces)
         for heads in (pieces.heads, pieces.later_heads):
@@ -122,10 +120,9 @@ class TemplateText(TextSpan):
 
     # -- the machine ------------------------------------------------------------------------------------
     def start(self):
-        return _Description(heads=self.pieces.heads if self.pieces is not None else ())
+        return _Description(heads=self.pieces.heads)
 
     def options(self, state) -> list[int] | Free:
-        pieces = self.pieces
         if state.phase == "head":
             n = len(state.prefix)
             out: list[int] = []
@@ -144,9 +141,9 @@ class TemplateText(TextSpan):
             for d in range(1 if not state.digits else 0, 10):
                 tail = "0" if tens and d else ""  # in degrees a non-zero digit still needs its trailing zero
                 if room >= 1 + len(tail) and int(state.digits + str(d) + tail) <= limit:
-                    out.append(pieces.digits[d])
+                    out.append(self.ids.digits[d])
             if state.digits and (not tens or state.digits.endswith("0")):
-                out.append(self._unit(state)[0])
+                out.append(self._unit_of(state.dimension)[0])
             return out
         piece = self._piece(state)
         return [piece[state.at]] if piece is not None and state.at < len(piece) else []
@@ -164,12 +161,12 @@ class TemplateText(TextSpan):
                 self._enter(state, "end" if state.dimension == GRIPPER else "space")
             return
         if state.phase == "number":
-            if token in pieces.digits:
-                state.digits += str(pieces.digits.index(token))
+            if token in self.ids.digits:
+                state.digits += str(self.ids.digits.index(token))
                 return
             state.at = 1
             state.phase = "unit"
-            if state.at == len(self._unit(state)):
+            if state.at == len(self._unit_of(state.dimension)):
                 self._enter(state, "comma")
             return
         state.at += 1
@@ -193,13 +190,10 @@ class TemplateText(TextSpan):
         pieces = self.pieces
         return {
             "space": pieces.space,
-            "unit": self._unit(state),
+            "unit": self._unit_of(state.dimension),
             "comma": pieces.comma,
             "end": pieces.end,
         }.get(state.phase)
-
-    def _unit(self, state) -> tuple[int, ...]:
-        return self.pieces.units[PHRASES[state.dimension][2]]
 
     def max_tokens(self) -> int:
         pieces = self.pieces
@@ -227,7 +221,7 @@ class TemplateText(TextSpan):
     def vocabulary(self) -> set[int]:
         pieces = self.pieces
         out = {t for tokens, _ in (*pieces.heads, *pieces.later_heads) for t in tokens}
-        out |= {*pieces.space, *pieces.comma, *pieces.end, *pieces.digits}
+        out |= {*pieces.space, *pieces.comma, *pieces.end, *self.ids.digits}
         return out | {t for unit in pieces.units.values() for t in unit}
 
 
@@ -243,11 +237,8 @@ def _samples(order: tuple[int, ...]) -> list[str]:
     for sign in (1, -1):
         for i, d in enumerate(order):
             for v in values[PHRASES[d][2]]:
-                phrase = f"{describe_phrase(d, sign)} {v} {PHRASES[d][2]}"
-                later = [
-                    f"{describe_phrase(e, -sign)} {values[PHRASES[e][2]][0]} {PHRASES[e][2]}"
-                    for e in order[:i]
-                ]
-                out.append(", ".join([phrase, gripper_phrase(sign > 0)]))
-                out.append(", ".join([*later, phrase, gripper_phrase(sign < 0)]))
+                said = phrase(d, sign * v)
+                later = [phrase(e, -sign * values[PHRASES[e][2]][0]) for e in order[:i]]
+                out.append(", ".join([said, gripper_phrase(sign > 0)]))
+                out.append(", ".join([*later, said, gripper_phrase(sign < 0)]))
     return out
