@@ -4,16 +4,16 @@ number of demonstrations and of training steps.
 For each N the scripted expert records N demos of one libero_spatial task from init states ``held_out`` ..
 ``held_out + N - 1``; the small tiny Qwen3.5 is trained from scratch with CLAP
 (``configs/quickstart.yaml`` + ``configs/examples/learning_benchmark.yaml``) and each saved checkpoint is
-evaluated closed-loop through ``evaluate`` on the held-out init states ``0 .. held_out - 1``, and open-loop on its
-own training demos (``chunk_error``: ≈ 0 when it memorised them, as large as on unseen demos when it underfits)
-and on ``unseen`` expert demos recorded from the first held-out init states, against the training demos'
-time-indexed mean on the same demos (``mean_chunk_error``: a model that writes unseen chunks worse than that mean
-learned less than the mean holds).
+evaluated closed-loop through ``evaluate`` on the held-out init states ``0 .. held_out - 1`` (with VLA-0's
+temporal ensembling unless ``--ensemble null``), and open-loop on its own training demos (``chunk_error``: ≈ 0
+when it memorised them, as large as on unseen demos when it underfits) and on ``unseen`` expert demos recorded
+from the first held-out init states, against the training demos' time-indexed mean on the same demos
+(``mean_chunk_error``: a model that writes unseen chunks worse than that mean learned less than the mean holds).
 Beside it, the blind baseline: the training demos' mean action sequence replayed open-loop from the same
 held-out init states (``evaluate --policy replay``): how much success the task's init-state variation leaves
 to a policy that sees nothing::
 
-    python benchmarks/bench_learning.py --demos '[20]' --steps '[2000]' --held_out 10
+    python benchmarks/bench_learning.py --demos '[20]' --steps '[6000]' --held_out 10 --ensemble 0.5
 
 prints one table (success with its 95 % Wilson interval, the chunk errors on the training and the unseen demos
 with the mean's, training minutes, the blind replay's successes) and writes it as JSON.
@@ -33,7 +33,7 @@ CONFIGS = [ROOT / "configs" / "quickstart.yaml", ROOT / "configs" / "examples" /
 
 def bench_learning(
     demos: list[int] = [10, 20],  # noqa: B006 - shown by --help; never mutated
-    steps: list[int] = [1000, 2000],  # noqa: B006
+    steps: list[int] = [6000],  # noqa: B006
     held_out: int = 10,
     task_id: int = 0,
     output: str = "runs/bench_learning",
@@ -42,6 +42,7 @@ def bench_learning(
     action_noise: float = 0.0,
     num_workers: int = 2,
     unseen: int = 3,
+    ensemble: float | None = 0.5,
 ) -> list[dict]:
     """Train on N demos for each N, evaluate every ``steps`` checkpoint on held-out init states.
 
@@ -61,6 +62,9 @@ def bench_learning(
         unseen: expert demos recorded from the held-out init states ``0 .. unseen - 1`` (binned replays as
             ``replay_bins`` says, no action noise) for the open-loop error off the training demos, at every 8th
             step (0: none).
+        ensemble: the held-out rollouts' temporal ensembling (``RolloutProtocol.ensemble``, VLA-0: 0.5): the
+            policy is queried at every step and acts on the weighted mean of the chunks covering it; None executes
+            whole chunks. The blind replay always executes its actions as they are.
 
     Returns:
         One row per (demos, steps).
@@ -75,6 +79,8 @@ def bench_learning(
 
     if not demos or not steps or held_out < 1:
         raise ValueError("demos and steps need at least one entry each and held_out must be >= 1")
+    if ensemble is not None and ensemble < 0:
+        raise ValueError(f"ensemble={ensemble} must be >= 0 (the older chunks' weight) or None")
     if not 0 <= unseen <= held_out:
         raise ValueError(
             f"unseen={unseen} must lie in 0 .. held_out ({held_out}): its demos are held-out ones"
@@ -118,6 +124,10 @@ def bench_learning(
         blind = evaluate(
             policy="replay", demos=[str(root)], output=str(out / f"replay_{n}.json"), **held_out_episodes
         )
+        policy_episodes = {
+            **held_out_episodes,
+            "protocol": RolloutProtocol(camera_size=camera_size, ensemble=ensemble),
+        }
         blind_successes = sum(e["success"] for e in blind["episodes"])
         train_source = LiberoHdf5Source([str(root)])
         mean_unseen = (
@@ -149,7 +159,7 @@ def bench_learning(
         for s in sorted(steps):
             checkpoint = run / "checkpoints" / f"step={s}.ckpt"
             results = evaluate(
-                checkpoint=str(checkpoint), output=str(run / f"eval_step{s}.json"), **held_out_episodes
+                checkpoint=str(checkpoint), output=str(run / f"eval_step{s}.json"), **policy_episodes
             )
             successes = sum(e["success"] for e in results["episodes"])
             policy = Policy.from_checkpoint(str(checkpoint))
