@@ -90,14 +90,14 @@ def test_learning_benchmark_config_layers_on_the_quickstart(tmp_path):
     args += ["--config", str(CONFIGS / "examples" / "learning_benchmark.yaml")]
     cli = build_cli([*args, f"--trainer.default_root_dir={tmp_path}"], run=False)
     data = cli.datamodule
-    # the quickstart's query steps and images without crops or jitter; no robot state (the paper's inputs)
-    assert data.train_stride == 8 and data.val_source is None
+    # every recorded step and images without crops or jitter; no robot state (the paper's inputs)
+    assert data.train_stride == 1 and data.val_source is None
     assert data.image.crop_scale == 1.0 and data.image.brightness == 0.0 and data.image.image_size == 128
     assert data.source.init_states == list(range(10, 20))
-    assert cli.trainer.max_steps == 2000
+    assert cli.trainer.max_steps == 6000
     assert (
         cli.model.scheduler_factory(torch.optim.SGD([torch.zeros(1, requires_grad=True)], lr=1.0)).total_steps
-        == 2000
+        == 6000
     )
     assert not data.state
     assert not any(type(c).__name__ == "LiberoRolloutCallback" for c in cli.trainer.callbacks)

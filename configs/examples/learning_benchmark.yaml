@@ -1,13 +1,11 @@
 # The learning benchmark's recipe (benchmarks/bench_learning.py): the quickstart's small tiny Qwen3.5, CLAP with
-# its integers zero-padded to 4 digits (fixed_width) and query steps (train_stride 8, no crops or colour
-# jitter), on N demos, images and instruction only (the paper's inputs), evaluated on init states it never saw.
-# Of the recipes measured (README, "Learning benchmark") it did best: 3 / 10 on 20 demos at steps 2000 and 3000
-# of a 3000-step cycle, its own demos' chunk error 0.072 then 0.017 (without fixed_width: 2 / 10 and 0.157 after
-# 2000 steps); every step with crops and jitter underfit (0 / 10), the query steps with the robot state
-# memorised and lost their place off the demos; 40 demos memorised (4000 / 6000 steps) gave 2 and 1 / 10, DART
-# demos (record's action_noise 0.25, with replay_bins 0) 0 / 10 at 2000 steps; VLA-0 with the robot state on 50
-# bins (data.state: true, data.state_bins: 50) wrote unseen demos' chunks best (0.066, the demos' mean 0.072)
-# and succeeded from 2 / 10 (2 / 10 also with state_noise 0.02), on the DART demos (3000 steps) from 0 / 10.
+# its integers zero-padded to 4 digits (fixed_width), every recorded step (train_stride 1, no crops or colour
+# jitter), on N demos, images and instruction only (the paper's inputs), 6000 steps, evaluated on init states
+# it never saw with VLA-0's temporal ensembling (evaluate --protocol.ensemble 0.5: queried every step, acting on
+# the weighted mean of the chunks covering it). On 20 demos it succeeded from 6 / 10 held-out init states
+# (README, "Learning benchmark"). Trained on the query steps only (train_stride 8, whole chunks executed) the
+# best recipe gave 3 / 10; random crops (0.9) 0 / 10; the robot state in the prompt memorised and lost its
+# place off the demos; 40 demos memorised gave 2 and 1 / 10, DART demos 0 / 10.
 # Layered on the quickstart:
 #   python -m clap_lightning fit --config configs/quickstart.yaml --config configs/examples/learning_benchmark.yaml
 model:
@@ -22,7 +20,7 @@ model:
     class_path: torch.optim.lr_scheduler.OneCycleLR
     init_args:
       max_lr: 0.003
-      total_steps: 2000
+      total_steps: 6000
       pct_start: 0.1
 data:
   source:
@@ -33,12 +31,14 @@ data:
       # the quickstart's binned replays (bench_learning.py --replay_bins sets it): the demos' actions on the
       # policy's grid, their rendering in two processes
       replay_bins: 1000
+  # every recorded step (the quickstart trains on every 8th): a policy queried at every step sees them all
+  train_stride: 1
   val_source: null
   val_episodes: 0
   state: false
 trainer:
   max_epochs: -1
-  max_steps: 2000
+  max_steps: 6000
   check_val_every_n_epoch: null
   limit_val_batches: 0
   num_sanity_val_steps: 0
