@@ -79,8 +79,6 @@ def bench_learning(
 
     if not demos or not steps or held_out < 1:
         raise ValueError("demos and steps need at least one entry each and held_out must be >= 1")
-    if ensemble is not None and ensemble < 0:
-        raise ValueError(f"ensemble={ensemble} must be >= 0 (the older chunks' weight) or None")
     if not 0 <= unseen <= held_out:
         raise ValueError(
             f"unseen={unseen} must lie in 0 .. held_out ({held_out}): its demos are held-out ones"
@@ -101,6 +99,11 @@ def bench_learning(
         "num_workers": num_workers,
         "protocol": RolloutProtocol(camera_size=camera_size),
         "progress": False,
+    }
+    # the checkpoints' rollouts; built before anything is recorded, so a bad ensemble weight fails at once
+    policy_episodes = {
+        **held_out_episodes,
+        "protocol": RolloutProtocol(camera_size=camera_size, ensemble=ensemble),
     }
     unseen_source = None
     if unseen:
@@ -124,10 +127,6 @@ def bench_learning(
         blind = evaluate(
             policy="replay", demos=[str(root)], output=str(out / f"replay_{n}.json"), **held_out_episodes
         )
-        policy_episodes = {
-            **held_out_episodes,
-            "protocol": RolloutProtocol(camera_size=camera_size, ensemble=ensemble),
-        }
         blind_successes = sum(e["success"] for e in blind["episodes"])
         train_source = LiberoHdf5Source([str(root)])
         mean_unseen = (
