@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from clap_lightning.inference.drafts import IntegerDrafter, lookup_draft
 from clap_lightning.observation import Observation
+from clap_lightning.representations.drafts import IntegerDrafter, lookup_draft
 
 
 def _policy(representation: str, architecture: str = "qwen3_5", **options):

@@ -217,7 +217,7 @@ def integer_predictability(policy, queries: list[list[list[int]]]) -> dict | Non
     """
     import numpy as np
 
-    from clap_lightning.inference.drafts import IntegerDrafter
+    from clap_lightning.representations.drafts import IntegerDrafter
 
     representation = policy.representation
     # parse always gives (horizon, action_dim) bins: short outputs are padded, long ones truncated

@@ -40,7 +40,7 @@ from dataclasses import dataclass
 
 import torch
 
-from clap_lightning.inference.drafts import RowHistory
+from clap_lightning.representations.drafts import RowHistory
 from clap_lightning.representations.grammar import ActionGrammar
 from clap_lightning.representations.segments import Free
 

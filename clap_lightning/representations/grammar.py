@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import torch
 
-from clap_lightning.inference.drafts import RowHistory
+from clap_lightning.representations.drafts import RowHistory
 from clap_lightning.representations.segments import EndOfTurn, Free, Segment
 from clap_lightning.representations.tokens import TokenIds
 

@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from clap_lightning.inference.drafts import IntegerDrafter, RowHistory, lookup_draft, written
+from clap_lightning.representations.drafts import IntegerDrafter, RowHistory, lookup_draft, written
 
 if TYPE_CHECKING:
     from clap_lightning.representations.tokens import TokenIds

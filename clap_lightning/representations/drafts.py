@@ -3,13 +3,13 @@
 Drafts only decide how many tokens one forward pass can confirm; the verifier keeps exactly the tokens that
 constrained greedy decoding would have chosen, so a bad draft costs nothing but the verification slots.
 
-Two sources:
-- integers: the next integers predicted from the chunk written so far (the same dimension one step earlier,
-  constant or linearly extrapolated: robot actions are smooth) or from a reference chunk (the previous query of
-  the same observation stream, at the step shift that fits best); the integer being written is completed to the
-  nearest value with its digits so far;
-- text (the ``<think>`` span): prompt lookup, the continuation of the last n-gram found in the reference, the
-  row's own output or the prompt.
+Each segment drafts its own span (``Segment.draft``) with these helpers:
+- integers (``Integers``): the next integers predicted from the chunk written so far (the same dimension one
+  step earlier, constant or linearly extrapolated: robot actions are smooth) or from a reference chunk (the
+  previous query of the same observation stream, at the step shift that fits best); the integer being written
+  is completed to the nearest value with its digits so far;
+- text (``TextSpan``, e.g. the ``<think>`` span): prompt lookup, the continuation of the last n-gram found in
+  the reference, the row's own output or the prompt.
 """
 
 from __future__ import annotations
