@@ -13,6 +13,7 @@ from transformers import LogitsProcessorList
 from backbones.base import Backbone
 from clap_lightning.actions import Discretizer
 from clap_lightning.collate import PromptBuilder, pad_rows
+from clap_lightning.decoding import ConstrainedDecoder, DecodeStats
 from clap_lightning.observation import Observation
 from clap_lightning.representations.base import ParsedChunk, Representation, TokenIds
 from clap_lightning.representations.grammar import ActionGrammar, bind_segments
@@ -23,7 +24,7 @@ class Policy:
     """A trained VLA policy.
 
     Decoding is constrained greedy (``ActionGrammar``). With ``fast_decoding`` (the default) it runs through
-    ``clap_lightning.inference.decoding.ConstrainedDecoder``: the same tokens as ``generate`` with the grammar
+    ``clap_lightning.decoding.ConstrainedDecoder``: the same tokens as ``generate`` with the grammar
     as logits processor, in fewer forward passes (grammar-forced tokens are not decoded one by one; drafts are
     verified several tokens per pass). The previous query's output of each observation stream is the best draft
     (actions are smooth); a single observation is stream 0, a batch names its streams with ``streams=``.
@@ -36,7 +37,7 @@ class Policy:
         max_draft: draft tokens verified per row and forward pass (fast decoding).
         stream_drafts: use each stream's previous output as a draft (fast decoding).
         compile: run fast decoding's verification forwards through ``torch.compile`` (compiled once per model, on
-            first use; token-identical; see ``clap_lightning.inference.decoding``). Ignored by ``generate``.
+            first use; token-identical; see ``clap_lightning.decoding``). Ignored by ``generate``.
     """
 
     def __init__(
@@ -186,8 +187,6 @@ class Policy:
         fast: bool | None = None,
     ) -> list[list[int]]:
         """Generated ids per row (end of turn included): the decoding step alone, either path."""
-        from clap_lightning.inference.decoding import ConstrainedDecoder, DecodeStats
-
         model = self.backbone.model
         parameter = next(model.parameters())
         inputs = {k: v.to(parameter.device) for k, v in inputs.items()}

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from clap_lightning.inference import decoding
+from clap_lightning import decoding
 from tests.test_decoding import _observations, _policy
 
 

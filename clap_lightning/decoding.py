@@ -5,9 +5,9 @@ Two ways to confirm several tokens per forward pass, both exact for greedy decod
 - forced tokens: where the grammar allows a single token (``</think>`` → the blank line, the space after an
   integer that cannot grow such as ``0``, ``1000`` or ``523``, end of turn after the last integer) no logits are
   needed; the token is appended and fed with the next forward;
-- draft and verify: drafted tokens (``drafts.py``) are fed with the pending ones in one forward pass over the
-  KV cache; the longest draft prefix equal to the grammar-masked argmax is kept, plus the model's own next
-  token after it, and the rest is rolled back.
+- draft and verify: the segments' drafts (``representations/drafts.py``) are fed with the pending tokens in one
+  forward pass over the KV cache; the longest draft prefix equal to the grammar-masked argmax is kept, plus the
+  model's own next token after it, and the rest is rolled back.
 
 Rolling back uses transformers' own machinery: ``Cache.activate_past_recording`` makes linear-attention
 (gated-DeltaNet) layers keep their per-token recurrent states and full conv windows, and ``Cache.crop(-n)``
@@ -172,7 +172,7 @@ class ConstrainedDecoder:
         for b in range(batch):
             pending.append(self._commit(b, rows[b], choices[b][0], done))
         while not all(done):
-            drafts = [[] if done[b] else self._draft(b, rows[b], len(pending[b])) for b in range(batch)]
+            drafts = [[] if done[b] else self._draft(b, rows[b]) for b in range(batch)]
             feeds = [pending[b] + drafts[b] for b in range(batch)]
             length = min(max(len(f) for f in feeds), keep)
             feeds = [f[:length] for f in feeds]
@@ -272,7 +272,7 @@ class ConstrainedDecoder:
             self.stats.forced_tokens += 1
         return fed
 
-    def _draft(self, b: int, row: RowHistory, pending: int) -> list[int]:
+    def _draft(self, b: int, row: RowHistory) -> list[int]:
         budget = min(self._draft_length[b], self.max_new_tokens - len(row.tokens) - 1)
         return self.grammar.draft(b, row, budget) if budget > 0 else []
 
