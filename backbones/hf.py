@@ -74,7 +74,7 @@ class HFBackbone(Backbone):
             raise ValueError(f"backbone dtype {dtype!r} is not one of {['auto', *_DTYPES]}")
         from transformers import AutoConfig, AutoModelForImageTextToText
 
-        from backbones.processors import load_processor
+        from clap_lightning.processors import load_processor
 
         self.model_name_or_path = model_name_or_path
         from clap_lightning.console import quiet_kernel_fallbacks

@@ -18,7 +18,7 @@ from tests.test_template_text import TEMPLATE_SENTENCE
 
 @pytest.fixture(scope="module")
 def processor(tiny_model_dir):
-    from backbones.processors import load_processor
+    from clap_lightning.processors import load_processor
 
     return load_processor(tiny_model_dir)
 

@@ -20,7 +20,7 @@ TEMPLATE_SENTENCE = re.compile(
 
 @pytest.fixture(scope="module")
 def tokenizer(tiny_model_dir):
-    from backbones.processors import load_processor
+    from clap_lightning.processors import load_processor
 
     return load_processor(tiny_model_dir).tokenizer
 

@@ -12,8 +12,8 @@ import pytest
 import torch
 from transformers import AutoModelForImageTextToText, AutoProcessor
 
-from backbones.processors import load_processor, register_processors
 from clap_lightning import tiny
+from clap_lightning.processors import load_processor, register_processors
 from clap_lightning.tiny import make_tiny_model, tiny_model_path
 
 torch.set_num_threads(1)

@@ -1,8 +1,8 @@
 """Tiny, randomly initialised Qwen-VL checkpoints built offline: the model every test and the quickstart use.
 
 `make_tiny_model` writes a folder that `AutoModelForImageTextToText` and `AutoProcessor` (after
-`backbones.processors.register_processors()`) load with nothing downloaded; `tiny_model_path` builds it once into a
-cache folder and returns its path.
+`clap_lightning.processors.register_processors()`) load with nothing downloaded; `tiny_model_path` builds it once
+into a cache folder and returns its path.
 """
 
 from __future__ import annotations
@@ -55,7 +55,7 @@ def make_tiny_model(
     import torch
     from transformers import AutoModelForImageTextToText, GenerationConfig
 
-    from backbones.processors import processor_class_for, register_processors
+    from clap_lightning.processors import processor_class_for, register_processors
     from clap_lightning.tiny.configs import image_processor_for, model_config_for
     from clap_lightning.tiny.real_sizes import REAL_SIZES, VOCAB_SIZE, real_size_config
     from clap_lightning.tiny.tokenizer import train_tokenizer
