@@ -134,3 +134,14 @@ def test_concurrent_websocket_and_http_clients_share_the_batching_queue(served):
         shapes = list(pool.map(one, range(6)))
     assert shapes == [(8, 7)] * 6
     assert httpx.get(f"{http}/health").json()["served"] == before + 6
+
+
+def test_the_server_refuses_arrays_built_from_raw_pointers():
+    import msgpack
+
+    from clap_lightning.serving.openpi import unpackb
+
+    # openpi-client's own decoder would build this object array from the bytes (pointers) and crash
+    message = {b"__ndarray__": True, b"data": b"\x10" * 8, b"dtype": "|O", b"shape": [1]}
+    with pytest.raises(ValueError, match="refusing a NumPy array of dtype object"):
+        unpackb(msgpack.packb({"observation/image": message}))
