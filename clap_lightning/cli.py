@@ -12,7 +12,7 @@ COMMANDS: dict[str, str] = {
     "record": "clap_lightning.sim.record:record_demos",
     "make-tiny-model": "clap_lightning.tiny:make_tiny_model",
     "serve": "clap_lightning.serving.server:serve",
-    "bench": "clap_lightning.inference.bench:bench",
+    "bench": "clap_lightning.commands.bench:bench",
     "export": "clap_lightning.inference.export:export",
     "show-data": "clap_lightning.data.show:show_data",
 }

@@ -7,7 +7,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from clap_lightning.inference.bench import bench, bench_policy
+from clap_lightning.commands.bench import bench
+from clap_lightning.inference.bench import bench_policy
 from clap_lightning.policy import Policy
 from tests.inference_helpers import train_checkpoint
 

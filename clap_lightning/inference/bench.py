@@ -1,4 +1,4 @@
-"""``python -m clap_lightning bench``: the paper's latency protocol (mean over 10 queries after 1 warm-up).
+"""The paper's latency protocol (mean over 10 queries after 1 warm-up), on a policy: what ``bench`` runs.
 
 Side by side on the same model and inputs: plain ``model.generate`` with a VLA-0 digits-only logits processor
 (what VLA-0 deploys), ``generate`` with the action grammar (constrained greedy, the reference output), and the
@@ -31,58 +31,6 @@ class DigitsOnlyProcessor:
         return masked
 
 
-def bench(
-    checkpoint: str,
-    data: str | None = None,
-    episode: int = 0,
-    queries: int = 10,
-    warmup: int = 1,
-    batch_size: int = 1,
-    max_draft: int = 12,
-    device: str | None = None,
-    threads: int | None = 1,
-    output: str | None = None,
-    compile: bool = False,
-    stride: int = 1,
-) -> dict:
-    """Measure decoding latency, forward passes and tokens/s of each decoding path.
-
-    Args:
-        checkpoint: a Lightning checkpoint from ``fit`` or a folder from ``export``.
-        data: LIBERO-format HDF5 file or folder whose episode supplies the observations; None uses random frames.
-        episode: the episode of ``data`` to walk.
-        queries: measured queries (the paper: 10).
-        warmup: unmeasured queries first (the paper: 1).
-        batch_size: observations per query (consecutive frames; streams per row).
-        max_draft: the fast decoder's longest draft.
-        device: ``cpu``, ``cuda`` ...; None keeps the checkpoint's (CPU).
-        threads: torch CPU threads (None leaves torch's default).
-        output: also write the results as JSON to this file.
-        compile: the fast decoder's verification forwards through ``torch.compile`` (``generate`` stays eager).
-            Graphs compile on first use of each chunk width: use enough ``warmup`` queries to meet them all, or
-            the compilation lands in measured queries.
-        stride: steps between the episode frames of consecutive queries (and of a batch's rows): 1 queries
-            every step; the policy's action horizon queries where a policy executing whole chunks is queried.
-            Stream drafts come from the previous query, so acceptance depends on it.
-    """
-    from clap_lightning.policy import Policy
-
-    if threads is not None:
-        torch.set_num_threads(threads)
-    policy = Policy.from_checkpoint(checkpoint, device=device, max_draft=max_draft, compile=compile)
-    return bench_policy(
-        policy,
-        data,
-        episode,
-        queries,
-        warmup,
-        batch_size,
-        output=output,
-        label=str(checkpoint),
-        stride=stride,
-    )
-
-
 def bench_policy(
     policy,
     data: str | None = None,
@@ -96,11 +44,12 @@ def bench_policy(
     label: str = "",
     stride: int = 1,
 ) -> dict:
-    """``bench`` on a policy already built (on its device, with its decoding options).
+    """Measure a policy's decoding paths (on its device, with its decoding options); the ``bench`` command
+    (``clap_lightning.commands.bench``) loads a checkpoint and calls this.
 
     Args:
         policy: the ``Policy`` to measure.
-        data, episode, queries, warmup, batch_size, output, stride: as in ``bench``.
+        data, episode, queries, warmup, batch_size, output, stride: as in the ``bench`` command.
         methods: the decoding paths to run (names as printed); None runs all. ``generate+grammar`` always
             runs: it is the reference of the identical column.
         equal_lengths: plain ``generate`` writes at least as many tokens per query as the reference did (for
