@@ -13,7 +13,7 @@ COMMANDS: dict[str, str] = {
     "make-tiny-model": "clap_lightning.tiny:make_tiny_model",
     "serve": "clap_lightning.serving.server:serve",
     "bench": "clap_lightning.commands.bench:bench",
-    "export": "clap_lightning.inference.export:export",
+    "export": "clap_lightning.commands.export:export",
     "show-data": "clap_lightning.data.show:show_data",
 }
 TRAINER_COMMANDS = ("fit", "validate", "test", "predict")

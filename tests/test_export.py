@@ -40,7 +40,8 @@ def test_export_loads_with_plain_from_pretrained_and_acts_identically(checkpoint
 
 
 def test_export_refuses_a_non_empty_folder_and_a_folder_checkpoint(checkpoint, tmp_path):
-    from clap_lightning.inference.export import export, load_action_config
+    from clap_lightning.commands.export import export
+    from clap_lightning.inference.export import load_action_config
 
     (tmp_path / "taken").mkdir()
     (tmp_path / "taken" / "x").write_text("")
@@ -53,7 +54,7 @@ def test_export_refuses_a_non_empty_folder_and_a_folder_checkpoint(checkpoint, t
 
 
 def test_export_writes_a_model_card_with_statistics_training_and_the_evaluation_table(checkpoint, tmp_path):
-    from clap_lightning.inference.export import export
+    from clap_lightning.commands.export import export
     from clap_lightning.sim.evaluate import evaluate
     from clap_lightning.sim.fake_env import FakeChunkPolicy, fake_env_factory
 
