@@ -14,7 +14,7 @@ COMMANDS: dict[str, str] = {
     "serve": "clap_lightning.serving.server:serve",
     "bench": "clap_lightning.commands.bench:bench",
     "export": "clap_lightning.commands.export:export",
-    "show-data": "clap_lightning.data.show:show_data",
+    "show-data": "clap_lightning.commands.show_data:show_data",
 }
 TRAINER_COMMANDS = ("fit", "validate", "test", "predict")
 

@@ -1,4 +1,4 @@
-"""``python -m clap_lightning show-data --configs '[CONFIG]'``: training samples as the model sees them, in one HTML page.
+"""Training samples as the model sees them, in one HTML page: what ``show-data`` writes.
 
 For each sample: the tiled, augmented image the processor receives, the rendered prompt (system turn, image
 tokens, instruction, state), the target the loss is on (the assistant turn) and the model's input for it (with
@@ -11,7 +11,6 @@ import base64
 import html
 import io
 import re
-from pathlib import Path
 
 import numpy as np
 
@@ -34,16 +33,11 @@ def _collapse_image_tokens(text: str) -> str:
     )
 
 
-def samples_as_the_model_sees_them(cli_args: list[str], samples: int, split: str, seed: int) -> list[dict]:
-    """Build the config's model and data (no training), collate ``samples`` samples of ``split``; per sample its
-    image, name, prompt, target and input texts."""
+def samples_as_the_model_sees_them(module, data, samples: int, split: str, seed: int) -> list[dict]:
+    """Collate ``samples`` samples of ``split`` as a built module (``VLAModule``) and datamodule would train on
+    them; per sample its image, name, prompt, target and input texts."""
     import torch
 
-    from clap_lightning.collate import Collator
-    from clap_lightning.lightning_cli import build_cli
-
-    cli = build_cli(cli_args, run=False)
-    module, data = cli.model, cli.datamodule
     data.setup("fit")
     metadata = data.metadata()
     module.metadata = metadata
@@ -52,7 +46,7 @@ def samples_as_the_model_sees_them(cli_args: list[str], samples: int, split: str
     if len(dataset) == 0:
         raise ValueError(f"show-data: the {split} split has no samples (data.val_episodes / data.val_source)")
     picks = np.random.default_rng(seed).choice(len(dataset), size=min(samples, len(dataset)), replace=False)
-    collator: Collator = module.collator(train=train)
+    collator = module.collator(train=train)
     collator.reseed(seed)
     tokenizer = collator.tokenizer
     out = []
@@ -105,41 +99,3 @@ def render_page(rows: list[dict], title: str) -> str:
         )
     parts.append("</table>")
     return "\n".join(parts)
-
-
-def show_data(
-    configs: list[str],
-    output: str = "show_data.html",
-    samples: int = 8,
-    split: str = "train",
-    seed: int = 0,
-    overrides: list[str] | None = None,
-) -> str:
-    """Render training samples as the model sees them into one HTML page.
-
-    Args:
-        configs: the fit config file(s), as given to ``fit --config`` (later ones override earlier ones).
-        output: the HTML file to write (images embedded).
-        samples: how many samples (drawn at random with ``seed``).
-        split: ``train`` (with the training augmentation and masking) or ``val``.
-        seed: which samples, and their augmentation and masking.
-        overrides: further ``fit`` arguments, e.g. ``["--data.batch_size=2"]``.
-
-    Returns:
-        The written page's path.
-    """
-    if split not in ("train", "val"):
-        raise ValueError(f"show-data --split must be train or val, got {split!r}")
-    if samples < 1:
-        raise ValueError(f"show-data --samples must be >= 1, got {samples}")
-    for file in configs:
-        if not Path(file).is_file():
-            raise FileNotFoundError(f"show-data --configs: {file!r} does not exist")
-    args = [a for file in configs for a in ("--config", file)] + list(overrides or [])
-    rows = samples_as_the_model_sees_them(args, samples, split, seed)
-    page = render_page(rows, f"{len(rows)} {split} samples of {', '.join(configs)}")
-    path = Path(output)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(page)
-    print(f"show-data: {len(rows)} samples -> {path}")
-    return str(path)
