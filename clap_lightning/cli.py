@@ -11,7 +11,7 @@ COMMANDS: dict[str, str] = {
     "evaluate": "clap_lightning.sim.evaluate:evaluate",
     "record": "clap_lightning.sim.record:record_demos",
     "make-tiny-model": "clap_lightning.tiny:make_tiny_model",
-    "serve": "clap_lightning.serving.server:serve",
+    "serve": "clap_lightning.commands.serve:serve",
     "bench": "clap_lightning.commands.bench:bench",
     "export": "clap_lightning.commands.export:export",
     "show-data": "clap_lightning.commands.show_data:show_data",
