@@ -10,7 +10,7 @@ import sys
 COMMANDS: dict[str, str] = {
     "evaluate": "clap_lightning.sim.evaluate:evaluate",
     "record": "clap_lightning.sim.record:record_demos",
-    "make-tiny-model": "clap_lightning.tiny:make_tiny_model",
+    "make-tiny-model": "clap_lightning.commands.make_tiny_model:make_tiny_model",
     "serve": "clap_lightning.commands.serve:serve",
     "bench": "clap_lightning.commands.bench:bench",
     "export": "clap_lightning.commands.export:export",
