@@ -114,7 +114,3 @@ class Discretizer:
         bins = np.clip(np.asarray(bins, dtype=np.float64), 0, self.num_bins)
         lo, span = self._range()
         return (bins / self.num_bins * span + lo).astype(np.float32)
-
-    def mid_range(self, horizon: int) -> np.ndarray:
-        """The fallback chunk for unparseable output: every dimension at the middle of its range."""
-        return self.decode(np.full((horizon, self.stats.dim), self.num_bins / 2))

@@ -33,8 +33,3 @@ def test_out_of_range_action_names_where_it_came_from():
         disc.encode(np.array([[1.5]]), where="demo.hdf5:demo_3")
     with pytest.raises(ValueError, match="NaN"):
         disc.encode(np.array([[np.nan]]), where="x")
-
-
-def test_mid_range_fallback():
-    disc = Discretizer(ActionStats((-1.0, 0.0), (1.0, 4.0)))
-    np.testing.assert_allclose(disc.mid_range(2), [[0.0, 2.0], [0.0, 2.0]])

@@ -11,7 +11,7 @@ import torch
 
 from clap_lightning.data import ActionChunkDataModule, LiberoHdf5Source
 from clap_lightning.data.dataset import chunk_at
-from clap_lightning.data.libero_hdf5 import instruction_from_filename
+from clap_lightning.instruction import task_language
 from clap_lightning.observation import ImagePreprocessing
 from tests.conftest import random_episode, write_libero_hdf5
 
@@ -44,7 +44,7 @@ def test_instruction_conventions_task_language_by_default_or_problem_info(tmp_pa
         problem_info=False,
     )
     assert LiberoHdf5Source([bare], instruction="bddl").episodes()[0].instruction == "pick up the ketchup"
-    assert instruction_from_filename("KITCHEN_SCENE10_turn_on_the_stove_demo.hdf5") == "turn on the stove"
+    assert task_language("KITCHEN_SCENE10_turn_on_the_stove_demo.hdf5") == "turn on the stove"
     with pytest.raises(
         ValueError, match="LiberoHdf5Source.instruction='problem' is not an instruction convention"
     ):

@@ -11,6 +11,7 @@ from clap_lightning.representations import (
     TokenIds,
     Vla0Representation,
 )
+from clap_lightning.representations.grammar import bind_segments
 from clap_lightning.representations.segments import Free
 from clap_lightning.template import ActionUnits, describe_chunk
 from tests.test_template_text import TEMPLATE_SENTENCE
@@ -58,7 +59,7 @@ def test_prompt_plus_completion_is_the_chat_template_rendering(processor, ids, r
     )
     completion = representation.completion(tokenizer, ids, bins, chunk, ActionUnits(), rng=None)
     reasoning = representation.reasoning(chunk, ActionUnits())
-    content = representation.numbers_text(bins)
+    content = " ".join(representation.integers().format(int(b)) for b in bins.reshape(-1))
     if isinstance(representation, ClapSuffixRepresentation):
         content += "\n" + reasoning  # the description is ordinary content after the integers
     assistant = {"role": "assistant", "content": [{"type": "text", "text": content}]}
@@ -199,7 +200,7 @@ def test_grammar_only_admits_well_formed_chunks(processor, ids, rep):
     letter = tokenizer.encode("a", add_special_tokens=False)[0]
     rng = np.random.default_rng(0)
     for _ in range(20):
-        grammar = ActionGrammar.of(rep, tokenizer, ids)
+        grammar = ActionGrammar(bind_segments(rep.segments(), tokenizer, ids), ids)
         tokens = _run_grammar(
             grammar, ids, lambda allowed: letter if isinstance(allowed, Free) else int(rng.choice(allowed))
         )
@@ -219,7 +220,8 @@ def test_grammar_only_admits_well_formed_chunks(processor, ids, rep):
 
 
 def test_grammar_as_logits_processor_masks_scores(processor, ids):
-    grammar = ActionGrammar.of(Vla0Representation(horizon=1, action_dim=2), processor.tokenizer, ids)
+    rep = Vla0Representation(horizon=1, action_dim=2)
+    grammar = ActionGrammar(bind_segments(rep.segments(), processor.tokenizer, ids), ids)
     vocab = max(max(ids.digits), ids.space, ids.eos) + 5
     scores = torch.zeros(1, vocab)
     first = grammar(torch.tensor([[1, 2, 3]]), scores.clone())
@@ -229,9 +231,8 @@ def test_grammar_as_logits_processor_masks_scores(processor, ids):
 
 
 def test_fixed_width_grammar_allows_exactly_the_padded_integers(processor, ids):
-    grammar = ActionGrammar.of(
-        Vla0Representation(horizon=1, action_dim=2, fixed_width=True), processor.tokenizer, ids
-    )
+    rep = Vla0Representation(horizon=1, action_dim=2, fixed_width=True)
+    grammar = ActionGrammar(bind_segments(rep.segments(), processor.tokenizer, ids), ids)
     grammar.start(1)
     digits = ids.digits
     assert sorted(grammar.allowed(0)) == sorted(digits[:2])  # 0xxx or 1000
@@ -278,7 +279,7 @@ def test_a_new_format_is_its_segments_alone(processor, ids):
     chunk, bins = sample_chunk()
     completion = rep.completion(processor.tokenizer, ids, bins[:1], chunk[:1], ActionUnits(), rng=None)
     assert completion.text.startswith("ACT:") and completion.text.endswith("<|im_end|>")
-    grammar = ActionGrammar.of(rep, processor.tokenizer, ids)
+    grammar = ActionGrammar(bind_segments(rep.segments(), processor.tokenizer, ids), ids)
     grammar.start(1)
     forced = []
     while len(grammar.allowed(0)) == 1:

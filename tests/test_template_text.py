@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from clap_lightning.representations import ActionGrammar, ClapRepresentation, TokenIds
+from clap_lightning.representations.grammar import bind_segments
 from clap_lightning.representations.segments import FreeText
 from clap_lightning.representations.template_text import TemplateText
 from clap_lightning.template import PHRASE_ORDERS, PHRASES, ActionUnits, describe_chunk
@@ -189,9 +190,12 @@ def test_random_walks_end_in_template_sentences_within_max_tokens(tokenizer, ids
 
 
 def test_clap_constrains_its_think_span_unless_told_not_to(tokenizer, ids):
-    grammar = ActionGrammar.of(ClapRepresentation(template_order="xzy"), tokenizer, ids)
+    grammar = ActionGrammar(
+        bind_segments(ClapRepresentation(template_order="xzy").segments(), tokenizer, ids), ids
+    )
     assert isinstance(grammar.segments[0], TemplateText) and grammar.segments[0].order == (0, 2, 1, 3, 4, 5)
-    free = ActionGrammar.of(ClapRepresentation(think_grammar=False, max_think_tokens=7), tokenizer, ids)
+    free_text = ClapRepresentation(think_grammar=False, max_think_tokens=7).segments()
+    free = ActionGrammar(bind_segments(free_text, tokenizer, ids), ids)
     assert type(free.segments[0]) is FreeText and free.segments[0].max_length == 7
     # the text it parses back as reasoning
     reasoning, _ = ClapRepresentation().split("<think>\nmove up 2 cm, open gripper\n</think>\n\n1 2 3")

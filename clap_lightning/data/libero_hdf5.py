@@ -17,12 +17,6 @@ from clap_lightning.template import ActionUnits
 _BDDL_LANGUAGE = re.compile(r"\(:language\s+([^)]*)\)")
 
 
-def instruction_from_filename(path: str | Path) -> str:
-    """LIBERO names files after the task: ``KITCHEN_SCENE3_turn_on_the_stove_demo.hdf5`` → "turn on the stove"
-    (the task's ``task.language``)."""
-    return task_language(Path(path).name)
-
-
 def _attr(data, key: str) -> str | None:
     value = data.attrs.get(key)
     return value.decode() if isinstance(value, bytes) else (None if value is None else str(value))

@@ -122,10 +122,6 @@ class Representation(ABC):
             return f"integers (0-{self.num_bins} each, zero-padded to {width} digits)"
         return f"integers (0-{self.num_bins} each)"
 
-    def numbers_text(self, bins: np.ndarray) -> str:
-        write = self.integers().format
-        return " ".join(write(int(b)) for b in np.asarray(bins).reshape(-1))
-
     @property
     def num_integers(self) -> int:
         return self.horizon * self.action_dim

@@ -60,11 +60,6 @@ class ActionGrammar:
         self._first = [s.options(f) for s, f in zip(self.segments, fresh, strict=True)]
         self._may_be_empty = [s.can_end(f) for s, f in zip(self.segments, fresh, strict=True)]
 
-    @classmethod
-    def of(cls, representation, tokenizer, ids: TokenIds) -> ActionGrammar:
-        """The grammar of a representation."""
-        return cls(bind_segments(representation.segments(), tokenizer, ids), ids)
-
     # -- rows -------------------------------------------------------------------------------------------
     def _fresh(self) -> _Row:
         return _Row(0, [s.start() for s in self.segments])
