@@ -11,8 +11,8 @@ import torch
 
 from clap_lightning.data import ActionChunkDataModule, LiberoHdf5Source
 from clap_lightning.data.dataset import chunk_at
-from clap_lightning.instruction import task_language
 from clap_lightning.observation import ImagePreprocessing
+from clap_lightning.sim.instruction import task_language
 from tests.conftest import random_episode, write_libero_hdf5
 
 
@@ -52,7 +52,7 @@ def test_instruction_conventions_task_language_by_default_or_problem_info(tmp_pa
 
 
 def test_task_language_rule_matches_libero_names():
-    from clap_lightning.instruction import task_instruction, task_language
+    from clap_lightning.sim.instruction import task_instruction, task_language
 
     assert task_language("KITCHEN_SCENE10_close_the_top_drawer_of_the_cabinet.bddl") == (
         "close the top drawer of the cabinet"

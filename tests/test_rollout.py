@@ -13,8 +13,9 @@ import torch
 from callbacks import LiberoRolloutCallback
 from clap_lightning.sim.evaluate import evaluate, summarize, wilson_interval
 from clap_lightning.sim.fake_env import FakeChunkPolicy, FakeExpert, FakeLiberoEnv, fake_env_factory
-from clap_lightning.sim.protocol import RolloutProtocol, base_suite, episode_keys, shard, validate_selection
+from clap_lightning.sim.protocol import RolloutProtocol, episode_keys, shard, validate_selection
 from clap_lightning.sim.rollout import run_episode
+from clap_lightning.sim.suites import Suite
 from clap_lightning.sim.workers import WorkerPool, run_episodes
 
 torch.set_num_threads(1)
@@ -99,7 +100,7 @@ def test_published_step_limits():
     }
     assert limits == {"libero_spatial": 220, "libero_object": 280, "libero_goal": 300, "libero_10": 520}
     assert protocol.step_limit("libero_90") == 400
-    assert protocol.step_limit("libero_object_lan") == 280 and base_suite("libero_10_task") == "libero_10"
+    assert protocol.step_limit("libero_object_lan") == 280 and Suite.of("libero_10_task").base == "libero_10"
 
 
 def test_episode_exceptions_and_bad_chunks_are_failures():

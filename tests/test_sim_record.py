@@ -13,8 +13,9 @@ pytest.importorskip("libero.libero", reason="needs the [sim] extra (libero-pro-b
 h5py = pytest.importorskip("h5py")
 
 from clap_lightning.sim import record as record_module  # noqa: E402
-from clap_lightning.sim.env import WAIT_ACTION, LiberoEnv, suite_names  # noqa: E402
+from clap_lightning.sim.env import WAIT_ACTION, LiberoEnv  # noqa: E402
 from clap_lightning.sim.record import record_demos  # noqa: E402
+from clap_lightning.sim.suites import suite_names  # noqa: E402
 
 pytestmark = pytest.mark.sim
 
@@ -85,7 +86,7 @@ def test_unknown_suite_fails_before_building_an_env(tmp_path, monkeypatch):
     monkeypatch.setattr(record_module, "LiberoEnv", _refuse_env)
     with pytest.raises(ValueError, match="'libero_spatail' is not a LIBERO.*libero_spatial.*libero_10_swap"):
         record_demos(str(tmp_path), suite="libero_spatail")
-    with pytest.raises(ValueError, match="task id 10 is out of range for 'libero_spatial'"):
+    with pytest.raises(ValueError, match="task id 10 is out of range for suite 'libero_spatial'"):
         record_demos(str(tmp_path), task_ids=[10])
     with pytest.raises(ValueError, match=r"init states \[50\] are out of range"):
         record_demos(str(tmp_path), init_states=[50])

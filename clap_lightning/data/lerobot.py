@@ -16,9 +16,9 @@ import numpy as np
 
 from clap_lightning.actions import ActionStats
 from clap_lightning.data.source import EpisodeInfo, EpisodeSource
-from clap_lightning.instruction import TASK_LANGUAGE, check_convention
 from clap_lightning.observation import upright
 from clap_lightning.plugins import records_init_args
+from clap_lightning.sim.instruction import TASK_LANGUAGE, check_convention
 from clap_lightning.template import ActionUnits
 
 _CAMERA_DTYPES = ("image", "video")

@@ -9,9 +9,9 @@ from pathlib import Path
 import numpy as np
 
 from clap_lightning.data.source import EpisodeInfo, EpisodeSource
-from clap_lightning.instruction import TASK_LANGUAGE, check_convention, task_instruction, task_language
 from clap_lightning.observation import upright
 from clap_lightning.plugins import records_init_args
+from clap_lightning.sim.instruction import TASK_LANGUAGE, check_convention, task_instruction, task_language
 from clap_lightning.template import ActionUnits
 
 _BDDL_LANGUAGE = re.compile(r"\(:language\s+([^)]*)\)")

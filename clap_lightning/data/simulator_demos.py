@@ -5,8 +5,8 @@ from __future__ import annotations
 from pathlib import Path
 
 from clap_lightning.data.libero_hdf5 import LiberoHdf5Source
-from clap_lightning.instruction import TASK_LANGUAGE
 from clap_lightning.plugins import records_init_args
+from clap_lightning.sim.instruction import TASK_LANGUAGE
 from clap_lightning.template import ActionUnits
 
 

@@ -13,13 +13,10 @@ from importlib import metadata
 
 import numpy as np
 
-from clap_lightning.instruction import TASK_LANGUAGE, check_convention, task_instruction
 from clap_lightning.observation import Observation, upright
+from clap_lightning.sim.instruction import TASK_LANGUAGE, check_convention, task_instruction
+from clap_lightning.sim.suites import check_task_ids, suite_names
 
-BASE_SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10", "libero_90")
-"""The five original LIBERO suites."""
-PRO_PERTURBATIONS = ("lan", "object", "swap", "task")
-"""LIBERO-PRO variants of the four 10-task suites: ``<suite>_lan``, ``_object``, ``_swap``, ``_task``."""
 REFERENCE_MUJOCO = "2.3.7"
 """The MuJoCo version LIBERO's reference numbers were produced with."""
 CAMERAS = ("agentview", "robot0_eye_in_hand")
@@ -42,12 +39,6 @@ model = mujoco.MjModel.from_xml_string("<mujoco><worldbody><geom size='0.1'/></w
 mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150)
 ctx.free()
 """
-
-
-def suite_names() -> list[str]:
-    """The standard suite names: the five LIBERO suites and the LIBERO-PRO variants of the four 10-task ones."""
-    pro = [f"{base}_{p}" for base in BASE_SUITES if base != "libero_90" for p in PRO_PERTURBATIONS]
-    return [*BASE_SUITES, *pro]
 
 
 def validate_suite(suite: str) -> None:
@@ -187,10 +178,7 @@ def libero_benchmark(suite: str):
 
 def _task_and_init_states(suite: str, task_id: int):
     benchmark_suite = libero_benchmark(suite)
-    if not 0 <= task_id < benchmark_suite.n_tasks:
-        raise ValueError(
-            f"task id {task_id} is out of range for {suite!r} (0..{benchmark_suite.n_tasks - 1})"
-        )
+    check_task_ids(suite, [task_id], benchmark_suite.n_tasks)
     return benchmark_suite.get_task(task_id), benchmark_suite.get_task_init_states(task_id)
 
 
@@ -211,7 +199,7 @@ class LiberoEnv:
     private: LIBERO seeds numpy's global RNG, which is saved and restored around every reset.
 
     Args:
-        suite: benchmark suite name (see :func:`suite_names`).
+        suite: benchmark suite name (see ``suites.suite_names``; the installed package's other variants too).
         task_id: task index within the suite.
         camera_size: height and width of both camera frames.
         seed: env seed; part of the protocol (it places the fixtures).

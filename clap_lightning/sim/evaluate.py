@@ -16,16 +16,10 @@ from datetime import datetime, timezone
 from pathlib import Path
 
 from clap_lightning.progress import EpisodeProgress
-from clap_lightning.sim.protocol import (
-    DEFAULT_SUITES,
-    RolloutProtocol,
-    base_suite,
-    episode_keys,
-    perturbation,
-    shard,
-)
+from clap_lightning.sim.protocol import RolloutProtocol, episode_keys, shard
 from clap_lightning.sim.rollout import EnvFactory, EpisodeResult, libero_env
 from clap_lightning.sim.shards import Shards
+from clap_lightning.sim.suites import DEFAULT_SUITES, Suite
 
 RESULTS_VERSION = 1
 POLICIES = ("model", "expert", "replay")
@@ -79,8 +73,8 @@ def summarize(episodes: list[dict]) -> dict:
     # the LIBERO-PRO table: one row per base suite, columns original / lan / object / swap / task
     table: dict[str, dict[str, float | None]] = {}
     for suite, summary in suites.items():
-        column = perturbation(suite) or "original"
-        table.setdefault(base_suite(suite), {})[column] = summary["success_rate"]
+        entry = Suite.of(suite)
+        table.setdefault(entry.base, {})[entry.perturbation or "original"] = summary["success_rate"]
     overall = _rate(sum(s["successes"] for s in suites.values()), sum(s["episodes"] for s in suites.values()))
     return {"tasks": tasks, "suites": suites, "pro_table": table, "overall": overall}
 

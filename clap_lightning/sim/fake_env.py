@@ -16,7 +16,8 @@ from pathlib import Path
 import numpy as np
 
 from clap_lightning.observation import Observation
-from clap_lightning.sim.protocol import INIT_STATES_PER_TASK, RolloutProtocol, check_suite
+from clap_lightning.sim.protocol import RolloutProtocol
+from clap_lightning.sim.suites import Suite
 
 
 class FakeLiberoEnv:
@@ -48,12 +49,12 @@ class FakeLiberoEnv:
         render_delay: float = 0.0,
         start_barrier: tuple[str, int] | None = None,
     ):
-        check_suite(suite)
+        known = Suite.of(suite)
         if start_barrier is not None:
             _wait_at_barrier(*start_barrier)
         self.suite, self.task_id, self.camera_size, self.seed = suite, task_id, camera_size, seed
         self.instruction = f"fake instruction for {suite} task {task_id}"
-        self.num_init_states = INIT_STATES_PER_TASK
+        self.num_init_states = known.init_states
         self.faults = faults or {}
         self.fault_once_dir = fault_once_dir
         self.step_delay, self.render_delay = step_delay, render_delay

@@ -1,4 +1,4 @@
-"""The closed-loop evaluation protocol for LIBERO / LIBERO-PRO as explicit config, plus the suite table.
+"""The closed-loop evaluation protocol for LIBERO / LIBERO-PRO as explicit config, and the episodes it selects.
 
 Defaults match the published openvla-oft / openpi / VLA-0 evaluation scripts; every field is recorded in
 the results file so that two numbers are only compared when their protocols agree.
@@ -9,56 +9,9 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 
-from clap_lightning.instruction import TASK_LANGUAGE, check_convention
-from clap_lightning.sim.env import BASE_SUITES, NUM_WAIT_STEPS, WAIT_ACTION, suite_names
-
-TASKS_PER_SUITE: dict[str, int] = {
-    "libero_spatial": 10,
-    "libero_object": 10,
-    "libero_goal": 10,
-    "libero_10": 10,
-    "libero_90": 90,
-}
-"""Base suite → number of tasks (each LIBERO-PRO variant has its base suite's 10)."""
-
-STEP_LIMITS: dict[str, int] = {
-    "libero_spatial": 220,
-    "libero_object": 280,
-    "libero_goal": 300,
-    "libero_10": 520,
-    "libero_90": 400,
-}
-"""Base suite → policy step limit (not counting the wait steps), as in the published scripts."""
-
-INIT_STATES_PER_TASK = 50
-DEFAULT_SUITES: list[str] = ["libero_spatial", "libero_object", "libero_goal", "libero_10"]
-
-SUPPORTED_SUITES: tuple[str, ...] = tuple(suite_names())
-"""The five LIBERO suites and the LIBERO-PRO ``<suite>_lan / _object / _swap / _task`` variants."""
-
-
-def base_suite(suite: str) -> str:
-    """The base suite a (possibly LIBERO-PRO) suite derives from: ``libero_goal_swap`` → ``libero_goal``."""
-    check_suite(suite)
-    if suite in BASE_SUITES:
-        return suite
-    return suite.rsplit("_", 1)[0]
-
-
-def perturbation(suite: str) -> str | None:
-    """The LIBERO-PRO perturbation of ``suite`` (``"lan"``, ``"object"``, ...) or ``None`` for a base suite."""
-    check_suite(suite)
-    return None if suite in BASE_SUITES else suite.rsplit("_", 1)[1]
-
-
-def check_suite(suite: str) -> None:
-    if suite not in SUPPORTED_SUITES:
-        raise ValueError(f"{suite!r} is not a supported suite; supported: {', '.join(SUPPORTED_SUITES)}")
-
-
-def num_tasks(suite: str) -> int:
-    """Number of tasks of ``suite``."""
-    return TASKS_PER_SUITE[base_suite(suite)]
+from clap_lightning.sim.env import NUM_WAIT_STEPS, WAIT_ACTION
+from clap_lightning.sim.instruction import TASK_LANGUAGE, check_convention
+from clap_lightning.sim.suites import SUITES, Suite, check_task_ids
 
 
 @dataclass
@@ -133,7 +86,7 @@ class RolloutProtocol:
 
     def step_limit(self, suite: str) -> int:
         """Policy step limit of ``suite`` (wait steps not included)."""
-        return self.max_steps if self.max_steps is not None else STEP_LIMITS[base_suite(suite)]
+        return self.max_steps if self.max_steps is not None else Suite.of(suite).step_limit
 
     def for_policy(self, trained: str | None) -> RolloutProtocol:
         """This protocol with its instruction convention settled: the one given, else the one the policy's
@@ -149,20 +102,16 @@ class RolloutProtocol:
 def validate_selection(suites: list[str], task_ids: list[int] | None, episodes_per_task: int) -> None:
     """Fail before any env is built: unknown suites, out-of-range task ids, too many episodes per task."""
     if not suites:
-        raise ValueError("suites is empty; pick at least one of: " + ", ".join(SUPPORTED_SUITES))
-    for suite in suites:
-        check_suite(suite)
+        raise ValueError("suites is empty; pick at least one of: " + ", ".join(SUITES))
+    table = [Suite.of(name) for name in suites]
     if len(set(suites)) != len(suites):
         raise ValueError(f"suites has duplicates: {suites}")
-    if not 1 <= episodes_per_task <= INIT_STATES_PER_TASK:
-        raise ValueError(
-            f"episodes_per_task must be in 1..{INIT_STATES_PER_TASK} (one init state each), got {episodes_per_task}"
-        )
-    for suite in suites:
-        n = num_tasks(suite)
-        for task_id in task_ids or []:
-            if not 0 <= task_id < n:
-                raise ValueError(f"task id {task_id} is out of range for suite {suite!r} (tasks 0..{n - 1})")
+    for entry in table:
+        if not 1 <= episodes_per_task <= entry.init_states:
+            raise ValueError(
+                f"episodes_per_task must be in 1..{entry.init_states} (one init state each), got {episodes_per_task}"
+            )
+        check_task_ids(entry.name, task_ids or [], entry.num_tasks)
 
 
 def episode_keys(
@@ -173,7 +122,7 @@ def episode_keys(
     return [
         (suite, task_id, episode)
         for suite in suites
-        for task_id in (task_ids if task_ids is not None else range(num_tasks(suite)))
+        for task_id in (task_ids if task_ids is not None else range(Suite.of(suite).num_tasks))
         for episode in range(episodes_per_task)
     ]
 

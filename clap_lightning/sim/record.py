@@ -13,6 +13,7 @@ import numpy as np
 from clap_lightning.progress import EpisodeProgress
 from clap_lightning.sim.env import NUM_WAIT_STEPS, WAIT_ACTION, LiberoEnv, libero_benchmark, package_versions
 from clap_lightning.sim.expert import ScriptedExpert
+from clap_lightning.sim.suites import check_init_states, check_task_ids
 
 FORMAT_VERSION = 1
 """Bumped when the layout of the files or the recording procedure changes (invalidates cached files)."""
@@ -66,18 +67,10 @@ def cached_config(path: str) -> dict | None:
 def _task_info(suite: str, task_ids: list[int], init_states: list[int]) -> list:
     """Validate suite, task ids and init-state indices before any env is built; return the tasks."""
     bench = libero_benchmark(suite)
-    tasks = []
+    check_task_ids(suite, task_ids, bench.n_tasks)
     for task_id in task_ids:
-        if not 0 <= task_id < bench.n_tasks:
-            raise ValueError(f"task id {task_id} is out of range for {suite!r} (0..{bench.n_tasks - 1})")
-        count = len(bench.get_task_init_states(task_id))
-        bad = [i for i in init_states if not 0 <= i < count]
-        if bad:
-            raise ValueError(
-                f"init states {bad} are out of range for {suite!r} task {task_id} ({count} init states)"
-            )
-        tasks.append(bench.get_task(task_id))
-    return tasks
+        check_init_states(suite, task_id, init_states, len(bench.get_task_init_states(task_id)))
+    return [bench.get_task(task_id) for task_id in task_ids]
 
 
 def record_episode(

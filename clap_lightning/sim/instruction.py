@@ -10,18 +10,15 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
+from clap_lightning.sim.suites import BDDL_TEXT, SUITES
+
 TASK_LANGUAGE = "task_language"
 """LIBERO's ``task.language`` (from the task name); the BDDL text where LIBERO-PRO perturbs the instruction."""
 BDDL = "bddl"
 """The BDDL file's ``(:language ...)`` text everywhere (``env.language_instruction``, HDF5 ``problem_info``)."""
 INSTRUCTION_CONVENTIONS = (TASK_LANGUAGE, BDDL)
 
-PERTURBED_INSTRUCTIONS = ("lan", "task")
-"""LIBERO-PRO perturbations whose instruction differs from the base task's: ``task.language`` there still names
-the unperturbed task (it comes from the file name), so only the BDDL text is right."""
-
 _SCENE = re.compile(r"^(?:[A-Z]+_)*SCENE\d+_")
-_PERTURBED_SUITE = re.compile(rf"^libero_(?:spatial|object|goal|10)_(?:{'|'.join(PERTURBED_INSTRUCTIONS)})$")
 
 
 def check_convention(convention: str, option: str) -> str:
@@ -48,11 +45,13 @@ def task_language(task_name: str) -> str:
 
 
 def uses_bddl_text(suite: str | None, convention: str) -> bool:
-    """Whether a task of ``suite`` is prompted with its BDDL text under ``convention``."""
+    """Whether a task of ``suite`` is prompted with its BDDL text under ``convention`` (under ``task_language``:
+    where the suite table says the standard scripts do; a suite it does not know counts as a base suite)."""
     check_convention(convention, "instruction")
     if convention == BDDL:
         return True
-    return suite is not None and _PERTURBED_SUITE.match(suite) is not None
+    known = SUITES.get(suite) if suite is not None else None
+    return known is not None and known.instruction_source == BDDL_TEXT
 
 
 def task_instruction(
