@@ -1,4 +1,5 @@
-"""The project's modules import each other without a circle: each depends only on what it needs, lazily or not."""
+"""The project's modules import each other without a circle, lazily or not, and so do its folders: the layers
+(core modules, representations, data, decoding, the policy, the tools and commands above it) only import down."""
 
 import ast
 from pathlib import Path
@@ -16,6 +17,11 @@ def _modules() -> dict[str, Path]:
                 parts = parts[:-1]
             modules[".".join(parts)] = path
     return modules
+
+
+def packages() -> set[str]:
+    """The project's packages (folders with an ``__init__.py``), as module names."""
+    return {name for name, path in _modules().items() if path.name == "__init__.py"}
 
 
 def import_graph() -> dict[str, set[str]]:
@@ -48,6 +54,25 @@ def import_graph() -> dict[str, set[str]]:
             edges |= {t for t in map(resolve, targets) if t is not None and t != name}
         graph[name] = edges
     return graph
+
+
+def folder(module: str, packages: set[str]) -> str:
+    """The node a module counts as in the folder graph: ``backbones`` and ``callbacks`` whole, each subpackage of
+    ``clap_lightning`` whole (``clap_lightning.sim``), every top-level module of ``clap_lightning`` on its own."""
+    parts = module.split(".")
+    if parts[0] != "clap_lightning":
+        return parts[0]
+    subpackage = ".".join(parts[:2])
+    return subpackage if subpackage in packages else module
+
+
+def folder_graph(graph: dict[str, set[str]], packages: set[str]) -> dict[str, set[str]]:
+    """The module graph with each folder one node (``folder``); imports inside a folder drop out."""
+    folded: dict[str, set[str]] = {}
+    for module, imports in graph.items():
+        node = folded.setdefault(folder(module, packages), set())
+        node |= {folder(m, packages) for m in imports} - {folder(module, packages)}
+    return folded
 
 
 def cycles(graph: dict[str, set[str]]) -> list[list[str]]:
@@ -106,3 +131,45 @@ def test_the_cycle_check_finds_circles():
     graph = {"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}, "e": {"e"}}
     assert cycles(graph) == [["a", "b", "c"]]
     assert cycles({"a": {"b"}, "b": set()}) == []
+
+
+def test_no_folders_import_each_other_in_a_circle():
+    graph, found = import_graph(), packages()
+    folded = folder_graph(graph, found)
+    assert {"backbones", "callbacks", "clap_lightning.sim", "clap_lightning.policy"} <= set(folded)
+    circles = cycles(folded)
+    crossing = [  # the module imports that make the circles, to say what to move
+        f"{module} -> {imported}"
+        for module, imports in sorted(graph.items())
+        for imported in sorted(imports)
+        if folder(module, found) != folder(imported, found)
+        and any({folder(module, found), folder(imported, found)} <= set(circle) for circle in circles)
+    ]
+    assert circles == [], "\n".join(crossing)
+
+
+def test_the_folder_graph_folds_subpackages_and_keeps_top_level_modules():
+    graph = {
+        "clap_lightning": set(),
+        "clap_lightning.policy": {"clap_lightning.sim.rollout", "backbones.hf"},
+        "clap_lightning.sim": set(),
+        "clap_lightning.sim.evaluate": {"clap_lightning.sim.rollout", "clap_lightning.policy"},
+        "clap_lightning.sim.rollout": set(),
+        "clap_lightning.sim.deep.part": {"clap_lightning.plugins"},
+        "backbones.hf": {"clap_lightning.plugins", "backbones.base"},
+        "backbones.base": set(),
+        "callbacks.rollout": {"clap_lightning.sim.evaluate"},
+        "clap_lightning.plugins": set(),
+    }
+    folded = folder_graph(graph, {"clap_lightning", "clap_lightning.sim", "clap_lightning.sim.deep"})
+    assert folded == {
+        "clap_lightning": set(),
+        "clap_lightning.policy": {"clap_lightning.sim", "backbones"},
+        "clap_lightning.sim": {"clap_lightning.policy", "clap_lightning.plugins"},
+        "backbones": {"clap_lightning.plugins"},
+        "callbacks": {"clap_lightning.sim"},
+        "clap_lightning.plugins": set(),
+    }
+    # no circle among the modules, one between the folders: the policy imports from sim, sim from the policy
+    assert cycles(graph) == []
+    assert cycles(folded) == [["clap_lightning.policy", "clap_lightning.sim"]]
