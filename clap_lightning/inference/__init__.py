@@ -1,1 +1,2 @@
-"""Inference: fast constrained decoding, latency benchmark and export to a plain HF folder."""
+"""Tools above the policy: the latency benchmark, export to a plain HF folder with its model card, the
+open-loop chunk error (decoding itself is ``clap_lightning.decoding``, below the policy)."""
