@@ -119,8 +119,10 @@ def main(argv: list[str] | None = None) -> tuple[bool, int]:
 
     from clap_lightning.serving.client import PolicyClient
     from clap_lightning.sim.env import LiberoEnv
+    from clap_lightning.sim.protocol import RolloutProtocol
 
-    env = LiberoEnv(args.suite, args.task_id, camera_size=args.camera_size)
+    # the fast reset: one episode per run, so only its placement matters (the same as the hard reset's)
+    env = LiberoEnv(args.suite, args.task_id, RolloutProtocol(camera_size=args.camera_size, hard_reset=False))
     try:
         robot = SimulatedRobot(env, args.episode)
         instruction = args.instruction or env.instruction

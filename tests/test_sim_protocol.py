@@ -12,9 +12,9 @@ import torch
 pytestmark = pytest.mark.sim
 pytest.importorskip("libero.libero")
 
-from clap_lightning.sim.env import NUM_WAIT_STEPS, WAIT_ACTION, LiberoEnv  # noqa: E402
+from clap_lightning.sim.env import LiberoEnv  # noqa: E402
 from clap_lightning.sim.evaluate import evaluate  # noqa: E402
-from clap_lightning.sim.protocol import RolloutProtocol  # noqa: E402
+from clap_lightning.sim.protocol import NUM_WAIT_STEPS, WAIT_ACTION, RolloutProtocol  # noqa: E402
 
 torch.set_num_threads(1)
 SIZE = 64
@@ -77,7 +77,7 @@ def test_episode_i_matches_the_sequential_run_in_any_order(suite, task_id):
     """The protocol's hard reset reproduces the standard run bit for bit, whichever episode runs first."""
     reference = _standard_sequential_run(suite, task_id, 4)
     assert not np.array_equal(reference[3]["body_pos"], reference[0]["body_pos"])  # the stream moves fixtures
-    hard = LiberoEnv(suite, task_id, camera_size=SIZE, hard_reset=True)
+    hard = LiberoEnv(suite, task_id, RolloutProtocol(camera_size=SIZE, hard_reset=True))
     try:
         for episode in (3, 1, 0):  # last first, then backwards
             _assert_same_scene(
@@ -86,7 +86,7 @@ def test_episode_i_matches_the_sequential_run_in_any_order(suite, task_id):
         assert hard.num_resets == 1
     finally:
         hard.close()
-    fast = LiberoEnv(suite, task_id, camera_size=SIZE, hard_reset=False)
+    fast = LiberoEnv(suite, task_id, RolloutProtocol(camera_size=SIZE, hard_reset=False))
     try:
         for episode in (2, 0, 2):
             _assert_same_scene(
@@ -99,8 +99,8 @@ def test_episode_i_matches_the_sequential_run_in_any_order(suite, task_id):
 def test_fast_reset_differs_from_the_hard_one_in_the_last_bits_on_libero_object():
     """Why the protocol defaults to the hard reset: same placements and first frames, but the contact solver's
     warm start carries over the fast reset, and the joint state drifts apart in its last bits."""
-    hard = LiberoEnv("libero_object", 5, camera_size=SIZE, hard_reset=True)
-    fast = LiberoEnv("libero_object", 5, camera_size=SIZE, hard_reset=False)
+    hard = LiberoEnv("libero_object", 5, RolloutProtocol(camera_size=SIZE, hard_reset=True))
+    fast = LiberoEnv("libero_object", 5, RolloutProtocol(camera_size=SIZE, hard_reset=False))
     try:
         a, b = _episode_scene(hard, 0), _episode_scene(fast, 0)
     finally:
@@ -118,13 +118,15 @@ def test_instruction_convention_of_the_env():
     from libero.libero import benchmark
 
     task = benchmark.get_benchmark_dict()["libero_spatial"]().get_task(0)
-    env = LiberoEnv("libero_spatial", 0, camera_size=SIZE)
+    env = LiberoEnv("libero_spatial", 0, RolloutProtocol(camera_size=SIZE, hard_reset=False))
     try:
         assert env.instruction == task.language and env.instruction != env.bddl_instruction
         assert env.instruction_convention == "task_language"
     finally:
         env.close()
-    bddl = LiberoEnv("libero_spatial", 0, camera_size=SIZE, instruction="bddl")
+    bddl = LiberoEnv(
+        "libero_spatial", 0, RolloutProtocol(camera_size=SIZE, hard_reset=False, instruction="bddl")
+    )
     try:
         assert bddl.instruction == " ".join(bddl.env.language_instruction.split())
     finally:

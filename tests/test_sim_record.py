@@ -13,7 +13,8 @@ pytest.importorskip("libero.libero", reason="needs the [sim] extra (libero-pro-b
 h5py = pytest.importorskip("h5py")
 
 from clap_lightning.sim import record as record_module  # noqa: E402
-from clap_lightning.sim.env import WAIT_ACTION, LiberoEnv  # noqa: E402
+from clap_lightning.sim.env import LiberoEnv  # noqa: E402
+from clap_lightning.sim.protocol import WAIT_ACTION, RolloutProtocol  # noqa: E402
 from clap_lightning.sim.record import record_demos  # noqa: E402
 from clap_lightning.sim.suites import suite_names  # noqa: E402
 
@@ -96,7 +97,7 @@ def test_unknown_suite_fails_before_building_an_env(tmp_path, monkeypatch):
 def test_render_off_keeps_physics_and_frames():
     """Stepping without rendering must leave the physics, and the frames of rendered steps, unchanged."""
     actions = np.tile(np.array([0.5, -0.3, 0.2, 0.0, 0.1, 0.0, 1.0]), (6, 1))
-    env = LiberoEnv("libero_spatial", 0, camera_size=32)
+    env = LiberoEnv("libero_spatial", 0, RolloutProtocol(camera_size=32, hard_reset=False))
     try:
         runs = []
         for render_every in (1, 3):
@@ -141,7 +142,7 @@ def test_same_state_gives_the_same_model_input_through_the_file_and_through_the_
     with h5py.File(path, "r") as f:
         actions = f["data/demo_0/actions"][:3]
         raw_stored = f["data/demo_0/obs/agentview_rgb"][3]
-    env = LiberoEnv("libero_spatial", 0, camera_size=64)
+    env = LiberoEnv("libero_spatial", 0, RolloutProtocol(camera_size=64, hard_reset=False))
     try:
         raw = env.reset(0, render=False)
         for i in range(10):  # the recorder's protocol: 10 unrecorded wait steps, then the demo's actions

@@ -14,17 +14,14 @@ from importlib import metadata
 import numpy as np
 
 from clap_lightning.observation import Observation, upright
-from clap_lightning.sim.instruction import TASK_LANGUAGE, check_convention, task_instruction
+from clap_lightning.sim.instruction import TASK_LANGUAGE, task_instruction
+from clap_lightning.sim.protocol import RolloutProtocol
 from clap_lightning.sim.suites import check_task_ids, suite_names
 
 REFERENCE_MUJOCO = "2.3.7"
 """The MuJoCo version LIBERO's reference numbers were produced with."""
 CAMERAS = ("agentview", "robot0_eye_in_hand")
 """The two cameras every LIBERO task renders (observation keys ``<camera>_image``)."""
-NUM_WAIT_STEPS = 10
-"""Steps of :data:`WAIT_ACTION` the standard protocol runs after ``set_init_state`` before the policy acts."""
-WAIT_ACTION = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0)
-"""Do nothing with the gripper open: lets the objects settle after the init state is set."""
 
 _RENDERERS = ("egl", "osmesa")
 _RENDERER_PACKAGES = {
@@ -201,27 +198,21 @@ class LiberoEnv:
     Args:
         suite: benchmark suite name (see ``suites.suite_names``; the installed package's other variants too).
         task_id: task index within the suite.
-        camera_size: height and width of both camera frames.
-        seed: env seed; part of the protocol (it places the fixtures).
-        hard_reset: rebuild the MuJoCo model on every reset (LIBERO's and the evaluation protocol's default;
-            ≈ 5.5 s instead of ≈ 0.3 s). The fast reset gives the same placements and first frames, but the
-            contact solver's warm start may differ in its last bits (``tests/test_sim_protocol.py``).
-        instruction: ``task_language`` (the standard scripts' ``task.language``; the BDDL text for LIBERO-PRO
-            suites that perturb the instruction) or ``bddl`` (the BDDL text, ``env.language_instruction``).
+        protocol: the rollout protocol whose env fields it follows: ``camera_size`` (both camera frames),
+            ``seed`` (it places the fixtures), ``hard_reset`` (rebuild the MuJoCo model on every reset, the
+            protocol's default; ``False`` is ≈ 20 times faster with the same placements and first frames, but the
+            contact solver's warm start may differ in its last bits, see ``tests/test_sim_protocol.py``) and
+            ``instruction`` (``task_language``: the standard scripts' ``task.language``, the BDDL text for
+            LIBERO-PRO suites that perturb the instruction; ``bddl``: the BDDL text, ``env.language_instruction``;
+            None: ``task_language``). None is the standard protocol.
         renderer: ``MUJOCO_GL`` backend; None chooses one (see :func:`select_renderer`).
     """
 
     def __init__(
-        self,
-        suite: str,
-        task_id: int,
-        camera_size: int = 256,
-        seed: int = 7,
-        hard_reset: bool = False,
-        instruction: str = TASK_LANGUAGE,
-        renderer: str | None = None,
+        self, suite: str, task_id: int, protocol: RolloutProtocol | None = None, renderer: str | None = None
     ) -> None:
-        check_convention(instruction, "instruction")
+        protocol = protocol if protocol is not None else RolloutProtocol()
+        camera_size, instruction = protocol.camera_size, protocol.instruction or TASK_LANGUAGE
         self.renderer = select_renderer(renderer)
         mujoco_version_warning()
         task, init_states = _task_and_init_states(suite, task_id)
@@ -235,8 +226,8 @@ class LiberoEnv:
         self.task_id = task_id
         self.task_name: str = task.name
         self.camera_size = camera_size
-        self.seed = seed
-        self.hard_reset = hard_reset
+        self.seed = protocol.seed
+        self.hard_reset = protocol.hard_reset
         self.init_states = init_states
         self.num_init_states: int = len(init_states)
         self.bddl_file = os.path.join(get_libero_path("bddl_files"), task.problem_folder, task.bddl_file)
@@ -244,10 +235,10 @@ class LiberoEnv:
             "bddl_file_name": self.bddl_file,
             "camera_heights": camera_size,
             "camera_widths": camera_size,
-            "hard_reset": hard_reset,
+            "hard_reset": protocol.hard_reset,
         }
         self.env = OffScreenRenderEnv(**self.env_kwargs)
-        self.reseed(seed)
+        self.reseed(protocol.seed)
         self.instruction_convention = instruction
         self.bddl_instruction: str = self.env.language_instruction
         """The BDDL file's ``(:language ...)`` text (what LIBERO's HDF5 files store in ``problem_info``)."""

@@ -9,9 +9,13 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 
-from clap_lightning.sim.env import NUM_WAIT_STEPS, WAIT_ACTION
 from clap_lightning.sim.instruction import TASK_LANGUAGE, check_convention
 from clap_lightning.sim.suites import SUITES, Suite, check_task_ids
+
+NUM_WAIT_STEPS = 10
+"""Steps of :data:`WAIT_ACTION` the standard protocol runs after ``set_init_state`` before the policy acts."""
+WAIT_ACTION = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0)
+"""Do nothing with the gripper open: lets the objects settle after the init state is set."""
 
 
 @dataclass

@@ -11,8 +11,9 @@ from dataclasses import dataclass, fields
 import numpy as np
 
 from clap_lightning.progress import EpisodeProgress
-from clap_lightning.sim.env import NUM_WAIT_STEPS, WAIT_ACTION, LiberoEnv, libero_benchmark, package_versions
+from clap_lightning.sim.env import LiberoEnv, libero_benchmark, package_versions
 from clap_lightning.sim.expert import ScriptedExpert
+from clap_lightning.sim.protocol import NUM_WAIT_STEPS, WAIT_ACTION, RolloutProtocol
 from clap_lightning.sim.suites import check_init_states, check_task_ids
 
 FORMAT_VERSION = 1
@@ -95,7 +96,6 @@ def record_episode(
     Raises:
         RuntimeError: the episode raised (the expert, the env); the message names the step.
     """
-    from clap_lightning.sim.protocol import RolloutProtocol
     from clap_lightning.sim.rollout import drive, episode_loop
 
     protocol = RolloutProtocol(
@@ -394,9 +394,8 @@ class _Settings:
     action_noise: float
 
     def env(self) -> LiberoEnv:
-        return LiberoEnv(
-            self.suite, self.task_id, camera_size=self.camera_size, seed=self.seed, hard_reset=False
-        )
+        protocol = RolloutProtocol(seed=self.seed, camera_size=self.camera_size, hard_reset=False)
+        return LiberoEnv(self.suite, self.task_id, protocol)
 
 
 @dataclass(frozen=True)

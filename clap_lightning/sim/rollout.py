@@ -340,14 +340,7 @@ def libero_env(suite: str, task_id: int, protocol: RolloutProtocol) -> EnvLike:
     """Build the real LIBERO env for ``(suite, task_id)`` under ``protocol`` (imports the simulator)."""
     from clap_lightning.sim.env import LiberoEnv
 
-    return LiberoEnv(
-        suite,
-        task_id,
-        camera_size=protocol.camera_size,
-        seed=protocol.seed,
-        hard_reset=protocol.hard_reset,
-        instruction=protocol.instruction,
-    )
+    return LiberoEnv(suite, task_id, protocol)
 
 
 class _ExpertStepPolicy:

@@ -55,7 +55,12 @@ _BASES = {  # name: (tasks, step limit of the published scripts)
     "libero_10": (10, 520),
     "libero_90": (90, 400),
 }
-PRO_PERTURBATIONS: dict[str, str] = {"lan": BDDL_TEXT, "object": TASK_NAME, "swap": TASK_NAME, "task": BDDL_TEXT}
+PRO_PERTURBATIONS: dict[str, str] = {
+    "lan": BDDL_TEXT,
+    "object": TASK_NAME,
+    "swap": TASK_NAME,
+    "task": BDDL_TEXT,
+}
 """LIBERO-PRO's variants of the four 10-task suites (``<suite>_<perturbation>``) → their instruction source."""
 
 
