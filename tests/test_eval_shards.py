@@ -9,8 +9,8 @@ import socket
 import pytest
 
 from clap_lightning.sim.evaluate import evaluate
-from clap_lightning.sim.fake_env import FakeChunkPolicy, fake_env_factory
 from clap_lightning.sim.shards import Shards
+from tests.fake_env import FakeChunkPolicy, fake_env_factory
 
 COMMON = dict(suites=["libero_goal"], task_ids=[0, 1], num_workers=0, progress=False)
 

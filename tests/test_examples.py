@@ -23,7 +23,7 @@ def _example():
 
 def test_robot_client_executes_whole_chunks_at_the_control_rate_and_reports_latency(server):  # noqa: F811
     from clap_lightning.serving.client import PolicyClient
-    from clap_lightning.sim.fake_env import FakeLiberoEnv
+    from tests.fake_env import FakeLiberoEnv
 
     example = _example()
 

@@ -9,10 +9,8 @@ import pytest
 
 
 @pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory):
-    from tests.inference_helpers import train_checkpoint
-
-    return train_checkpoint(tmp_path_factory.mktemp("export_ckpt"), "clap", steps=2, samples=2)
+def checkpoint(clap_checkpoint):
+    return clap_checkpoint
 
 
 def test_export_loads_with_plain_from_pretrained_and_acts_identically(checkpoint, tmp_path):
@@ -56,7 +54,7 @@ def test_export_refuses_a_non_empty_folder_and_a_folder_checkpoint(checkpoint, t
 def test_export_writes_a_model_card_with_statistics_training_and_the_evaluation_table(checkpoint, tmp_path):
     from clap_lightning.commands.export import export
     from clap_lightning.sim.evaluate import evaluate
-    from clap_lightning.sim.fake_env import FakeChunkPolicy, fake_env_factory
+    from tests.fake_env import FakeChunkPolicy, fake_env_factory
 
     results = tmp_path / "eval.json"
     evaluate(

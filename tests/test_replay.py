@@ -7,10 +7,10 @@ import pytest
 
 from clap_lightning.data.source import EpisodeInfo, EpisodeSource
 from clap_lightning.sim.evaluate import evaluate
-from clap_lightning.sim.fake_env import fake_env_factory
 from clap_lightning.sim.protocol import RolloutProtocol
 from clap_lightning.sim.replay import ReplayFactory, mean_action_sequences
 from clap_lightning.template import ActionUnits
+from tests.fake_env import fake_env_factory
 
 FAKE = "fake instruction for libero_goal task 0"
 

@@ -12,11 +12,11 @@ import torch
 
 from callbacks import LiberoRolloutCallback
 from clap_lightning.sim.evaluate import evaluate, summarize, wilson_interval
-from clap_lightning.sim.fake_env import FakeChunkPolicy, FakeExpert, FakeLiberoEnv, fake_env_factory
 from clap_lightning.sim.protocol import RolloutProtocol, episode_keys, shard, validate_selection
 from clap_lightning.sim.rollout import run_episode
 from clap_lightning.sim.suites import Suite
 from clap_lightning.sim.workers import WorkerPool, run_episodes
+from tests.fake_env import FakeChunkPolicy, FakeExpert, FakeLiberoEnv, fake_env_factory
 
 torch.set_num_threads(1)
 STILL = [0, 0, 0, 0, 0, 0, -1]
