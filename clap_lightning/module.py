@@ -247,10 +247,31 @@ class VLAModule(L.LightningModule):
         optimizer = self.optimizer_factory(params)
         if self.scheduler_factory is None:
             return optimizer
-        return {
-            "optimizer": optimizer,
-            "lr_scheduler": {"scheduler": self.scheduler_factory(optimizer), "interval": "step"},
-        }
+        scheduler = self.scheduler_factory(optimizer)
+        self._check_schedule_covers_the_run(scheduler)
+        return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step"}}
+
+    def _check_schedule_covers_the_run(self, scheduler) -> None:
+        """A scheduler of fixed length (``OneCycleLR``'s ``total_steps``) raises at the first step past its end:
+        refuse, before training, a run that the trainer will make longer than that."""
+        total = getattr(scheduler, "total_steps", None)
+        trainer = self._trainer
+        if not isinstance(total, int) or trainer is None:
+            return
+        steps = trainer.estimated_stepping_batches
+        if steps != float("inf") and steps > total:
+            limit = (
+                f"trainer.max_steps {trainer.max_steps}"
+                if trainer.max_steps != -1
+                else f"trainer.max_epochs {trainer.max_epochs} of {steps // max(trainer.max_epochs, 1)} "
+                "optimizer steps each"
+            )
+            raise ValueError(
+                f"model.lr_scheduler.init_args.total_steps is {total}, but the trainer will take {int(steps)} "
+                f"optimizer steps ({limit}); {type(scheduler).__name__} cannot step past its end: set "
+                f"model.lr_scheduler.init_args.total_steps to {int(steps)} or limit the run with "
+                f"trainer.max_steps {total}"
+            )
 
     # -- checkpoints ---------------------------------------------------------------------------------
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:

@@ -1,9 +1,17 @@
-"""Shared fixtures: one CPU thread, the tiny offline model, small LIBERO-format files and in-memory episodes."""
+"""Shared fixtures: one CPU thread, the tiny offline model, small LIBERO-format files and in-memory episodes.
+
+The suite runs on every core (pytest-xdist, `addopts` in pyproject.toml). Expensive artefacts (recorded demos, a
+trained checkpoint) are built once per run for all workers: `shared_artifact` builds into a folder every worker
+sees, under a file lock, and the others wait for it. Tests are dispatched longest first (`slow`, then `sim`), so
+that the workers finish together.
+"""
 
 from __future__ import annotations
 
 import json
 import os
+from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,6 +21,35 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
 os.environ.setdefault("WANDB_MODE", "disabled")
 torch.set_num_threads(1)
+
+
+def pytest_collection_modifyitems(config, items):
+    """Longest first: ``slow`` tests, then the simulator's, then the rest, each in collection order."""
+
+    def rank(item) -> int:
+        return 0 if item.get_closest_marker("slow") else 1 if item.get_closest_marker("sim") else 2
+
+    items.sort(key=rank)  # stable; every worker collects the same order, as xdist requires
+
+
+def shared_artifact(tmp_path_factory, name: str, build: Callable[[Path], object]) -> Path:
+    """A folder ``name`` built once per test run by ``build(folder)``, whichever worker asks first.
+
+    Under xdist each worker has its own base temp folder below one shared by the run; without it the base temp
+    folder is the shared one. The lock serialises builders; a finished build is marked by a ``.done`` file, so a
+    failed build is retried by the next caller instead of being read half-written.
+    """
+    from filelock import FileLock
+
+    base = tmp_path_factory.getbasetemp()
+    root = base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
+    folder = root / f"shared-{name}"
+    with FileLock(str(folder) + ".lock"):
+        if not (folder / ".done").is_file():
+            folder.mkdir(parents=True, exist_ok=True)
+            build(folder)
+            (folder / ".done").touch()
+    return folder
 
 
 def write_libero_hdf5(
@@ -65,3 +102,13 @@ def tiny_backbone(tiny_model_dir):
 def libero_file(tmp_path) -> str:
     episodes = [random_episode(12, seed=s) for s in range(3)]
     return write_libero_hdf5(tmp_path / "KITCHEN_SCENE1_put_the_black_bowl_on_the_plate_demo.hdf5", episodes)
+
+
+@pytest.fixture(scope="session")
+def clap_checkpoint(tmp_path_factory) -> str:
+    """One small CLAP checkpoint trained on smooth demos (`inference_helpers.train_checkpoint`), built once per run
+    for the bench, export and compile tests; its training data lies in ``data/`` beside it."""
+    from tests.inference_helpers import train_checkpoint
+
+    folder = shared_artifact(tmp_path_factory, "clap-checkpoint", lambda f: train_checkpoint(f, "clap"))
+    return str(folder / "model.ckpt")

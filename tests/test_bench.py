@@ -10,14 +10,13 @@ import torch
 from clap_lightning.commands.bench import bench
 from clap_lightning.inference.bench import bench_policy
 from clap_lightning.policy import Policy
-from tests.inference_helpers import train_checkpoint
 
 torch.set_num_threads(1)
 
 
 @pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory):
-    return train_checkpoint(tmp_path_factory.mktemp("bench"), "clap", steps=40)
+def checkpoint(clap_checkpoint):
+    return clap_checkpoint
 
 
 def test_bench_runs_every_path_on_the_same_queries(checkpoint, tmp_path):

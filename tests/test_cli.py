@@ -102,6 +102,19 @@ def test_missing_data_file_fails_before_training(tmp_path):
     assert not (tmp_path / "run").exists() or not list((tmp_path / "run").rglob("*.ckpt"))
 
 
+def test_a_schedule_shorter_than_the_run_fails_before_the_first_step(tmp_path, libero_file):
+    """OneCycleLR raises at its first step past ``total_steps``: refused before training, naming both keys."""
+    config = write_config(tmp_path, libero_file)
+    override = tmp_path / "schedule.yaml"
+    override.write_text(
+        "model:\n  lr_scheduler:\n    class_path: torch.optim.lr_scheduler.OneCycleLR\n"
+        "    init_args: {max_lr: 0.001, total_steps: 2}\n"
+    )
+    with pytest.raises(ValueError, match=r"total_steps is 2, but the trainer will take 3 .*trainer.max_epochs 1"):
+        main(["fit", "--config", str(config), "--config", str(override)])
+    assert not list(tmp_path.rglob("*.ckpt")) and not list(tmp_path.rglob("metrics.csv"))
+
+
 def test_unknown_command_names_the_known_ones():
     with pytest.raises(SystemExit, match="known commands: fit, validate"):
         main(["train"])

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 import torch
 
@@ -54,7 +56,7 @@ def test_compile_path_pads_to_fixed_widths_and_keeps_tokens(representation, monk
 
 
 @pytest.mark.slow
-def test_torch_compile_decodes_the_same_tokens(tmp_path_factory, monkeypatch):
+def test_torch_compile_decodes_the_same_tokens(clap_checkpoint, monkeypatch):
     """Real ``torch.compile`` (inductor on CPU) against the eager fast path on a trained checkpoint's stream.
 
     One chunk width (so one graph, about a minute or two of compilation on a small CPU): the KV length grows
@@ -63,10 +65,10 @@ def test_torch_compile_decodes_the_same_tokens(tmp_path_factory, monkeypatch):
     from torch._dynamo.utils import counters
 
     from clap_lightning.policy import Policy
-    from tests.inference_helpers import stream_observations, train_checkpoint
+    from tests.inference_helpers import stream_observations
 
-    folder = tmp_path_factory.mktemp("compile")
-    checkpoint = train_checkpoint(folder, "clap")
+    checkpoint = clap_checkpoint
+    folder = Path(checkpoint).parent
     monkeypatch.setattr(decoding, "COMPILE_WIDTHS", ())
     torch._dynamo.reset()
     counters.clear()
