@@ -69,13 +69,14 @@ def bench_learning(
     Returns:
         One row per (demos, steps).
     """
+    from clap_lightning.commands.evaluate import evaluate
     from clap_lightning.data import LiberoHdf5Source
     from clap_lightning.inference.open_loop import chunk_error, mean_chunk_error
     from clap_lightning.lightning_cli import build_cli
     from clap_lightning.policy import Policy
-    from clap_lightning.sim.evaluate import evaluate, wilson_interval
     from clap_lightning.sim.protocol import RolloutProtocol
     from clap_lightning.sim.record import record_demos
+    from clap_lightning.sim.summary import wilson_interval
 
     if not demos or not steps or held_out < 1:
         raise ValueError("demos and steps need at least one entry each and held_out must be >= 1")

@@ -167,7 +167,7 @@ def _evaluate(size, device, dtype, workers, episodes, max_steps) -> list[dict]:
     except ImportError:
         print("[evaluate] skipped: the simulator is not installed (pip install '.[sim]')", flush=True)
         return []
-    from clap_lightning.sim.evaluate import evaluate
+    from clap_lightning.commands.evaluate import evaluate
     from clap_lightning.sim.protocol import RolloutProtocol
 
     policy = _policy(size, device, dtype, False)

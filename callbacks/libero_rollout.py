@@ -1,7 +1,8 @@
 """`LiberoRolloutCallback`: closed-loop LIBERO success rate of the model being trained, at train epoch ends.
 
 Configured under ``trainer.callbacks`` with ``class_path: callbacks.LiberoRolloutCallback``. Under DDP each
-rank runs its own shard of the episodes (rank r takes episodes r, r + W, ...) and the counts are all-reduced.
+rank runs its own shard of the episodes (rank r takes episodes r, r + W, ...); the episodes' records are
+gathered and summarized as ``evaluate`` summarizes its results file (``clap_lightning.sim.summary``).
 """
 
 from __future__ import annotations
@@ -9,11 +10,16 @@ from __future__ import annotations
 import logging
 
 import lightning.pytorch as pl
-import torch
 from lightning.pytorch.callbacks import Callback
 
 from clap_lightning.progress import EpisodeProgress
-from clap_lightning.sim.protocol import RolloutProtocol, episode_keys, shard, validate_selection
+from clap_lightning.sim.protocol import (
+    RolloutProtocol,
+    episode_keys,
+    settle_protocol,
+    shard,
+    validate_selection,
+)
 from clap_lightning.sim.rollout import EnvFactory, EpisodeResult, libero_env
 
 log = logging.getLogger(__name__)
@@ -38,7 +44,8 @@ class LiberoRolloutCallback(Callback):
             camera size, hard reset, ...); None is the standard protocol. For a cheaper training-time signal set
             ``hard_reset: false`` (≈ 0.3 s instead of ≈ 5.5 s per reset: same placements and first frames,
             physics equal up to the contact solver's last bits) and a smaller ``camera_size`` the data was
-            recorded at. Its instruction convention, when not given, is the one the training data declares.
+            recorded at. It is settled with the policy as ``evaluate`` settles it (``settle_protocol``): its
+            instruction convention, when not given, is the one the training data declares.
         worker_timeout_s: a worker silent this long while working is killed and its episode retried once.
         env_factory: advanced / tests: ``(suite, task_id, protocol) -> env`` instead of the LIBERO env.
     """
@@ -65,7 +72,7 @@ class LiberoRolloutCallback(Callback):
         self.every_n_epochs, self.num_workers = every_n_epochs, num_workers
         self.record_video, self.max_videos = record_video, max_videos
         self.configured = protocol if protocol is not None else RolloutProtocol()
-        self.protocol = self.configured.for_policy(None)  # settled per rollout from the module's metadata
+        self.protocol = settle_protocol(self.configured)  # settled again per rollout with the module's policy
         self.worker_timeout_s = worker_timeout_s
         self.env_factory = env_factory or libero_env
         self.last_results: list[EpisodeResult] = []
@@ -87,7 +94,7 @@ class LiberoRolloutCallback(Callback):
             from clap_lightning.sim.workers import run_episodes
 
             policy = pl_module.as_policy()
-            self._set_instruction(policy)
+            self._settle_protocol(policy)
             # a bar where the trainer shows one (rank 0; not when its progress bar is off)
             shown = getattr(trainer, "progress_bar_callback", None) is not None and trainer.global_rank == 0
             title = f"rollout at epoch {trainer.current_epoch}"
@@ -105,15 +112,12 @@ class LiberoRolloutCallback(Callback):
                 )
         finally:
             pl_module.train(was_training)
-        self._log(trainer, pl_module, all_keys)
+        self._log(trainer, pl_module)
 
-    def _set_instruction(self, policy) -> None:
-        """Prompt like the training data: its declared convention unless one was given (then it must agree)."""
-        from clap_lightning.sim.evaluate import check_instruction_convention
-
-        trained = getattr(getattr(policy, "metadata", None), "instruction", None)
-        self.protocol = self.configured.for_policy(trained)
-        check_instruction_convention(policy, self.protocol)
+    def _settle_protocol(self, policy) -> None:
+        """Run ``policy`` under the protocol ``evaluate`` would (its training data's instruction convention unless
+        one was given, then they must agree; a horizon that covers the executed steps)."""
+        self.protocol = settle_protocol(self.configured, policy)
 
     def _video_keys(self, keys: list[tuple[str, int, int]]) -> set:
         chosen, tasks = set(), set()
@@ -123,51 +127,33 @@ class LiberoRolloutCallback(Callback):
                 tasks.add(key[:2])
         return chosen
 
-    def _log(self, trainer: pl.Trainer, pl_module: pl.LightningModule, all_keys: list) -> None:
-        from torchmetrics import MeanMetric, SumMetric
-
-        device = pl_module.device
-        groups: dict[str, list[bool]] = {"rollout/success": []}
-        tasks = sorted({key[:2] for key in all_keys})
-        for suite in self.suites:
-            groups[f"rollout/success/{suite}"] = []
-        for suite, task_id in tasks:
-            groups[f"rollout/success/{suite}/task_{task_id}"] = []
-        for result in self.last_results:
-            for name in ("rollout/success", f"rollout/success/{result.suite}"):
-                groups[name].append(result.success)
-            groups[f"rollout/success/{result.suite}/task_{result.task_id}"].append(result.success)
-        # every rank updates and computes the same metrics in the same order (each compute all-reduces)
-        metrics: dict[str, float] = {}
-        counts: dict[str, float] = {}
-        for name, successes in groups.items():
-            mean, total = MeanMetric().to(device), SumMetric().to(device)
-            values = torch.tensor([float(s) for s in successes] or [0.0], device=device)
-            weights = torch.ones_like(values) if successes else torch.zeros_like(values)
-            mean.update(values, weights)
-            total.update(torch.tensor(float(len(successes)), device=device))
-            counts[name] = float(total.compute())
-            metrics[name] = float(mean.compute()) if counts[name] else float("nan")
-        self.last_metrics = metrics
-        pl_module.log_dict({k: v for k, v in metrics.items() if counts[k]}, on_epoch=True, sync_dist=False)
+    def _log(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
         from lightning.pytorch.utilities import rank_zero_info
 
-        per_suite = ", ".join(
-            f"{suite} {metrics[f'rollout/success/{suite}']:.0%}"
-            for suite in self.suites
-            if counts[f"rollout/success/{suite}"]
-        )
+        from clap_lightning.sim.summary import summarize
+
+        summary = summarize(_gathered([result.record() for result in self.last_results], trainer))
+        rates = {"rollout/success": summary["overall"]}
+        rates |= {f"rollout/success/{suite}": row for suite, row in summary["suites"].items()}
+        rates |= {f"rollout/success/{t['suite']}/task_{t['task_id']}": t for t in summary["tasks"]}
+        # every rank has every record, so every rank logs the same values
+        metrics = {name: row["success_rate"] for name, row in rates.items() if row["episodes"]}
+        self.last_metrics = metrics
+        pl_module.log_dict(metrics, on_epoch=True, sync_dist=False)
+        suites = summary["suites"]
+        per_suite = ", ".join(f"{s} {suites[s]['success_rate']:.0%}" for s in self.suites if s in suites)
         # The vision gap beside the success: a blind model (gap ≈ 0) explains a 0 % success at once.
         gap = trainer.callback_metrics.get("val/vision_gap")
         seen = f", val/vision_gap {float(gap):.3f}" if gap is not None else ""
+        overall = summary["overall"]
         rank_zero_info(
-            f"rollout at epoch {trainer.current_epoch}: success {metrics['rollout/success']:.0%} over "
-            f"{int(counts['rollout/success'])} episodes ({per_suite}){seen}"
+            f"rollout at epoch {trainer.current_epoch}: success {overall['success_rate'] or 0.0:.0%} over "
+            f"{overall['episodes']} episodes ({per_suite}){seen}"
         )
         if trainer.is_global_zero:
-            self._log_wandb(trainer, metrics, counts, tasks)
+            self._log_wandb(trainer, summary)
 
-    def _log_wandb(self, trainer: pl.Trainer, metrics: dict, counts: dict, tasks: list) -> None:
+    def _log_wandb(self, trainer: pl.Trainer, summary: dict) -> None:
         from lightning.pytorch.loggers import WandbLogger
 
         loggers = [lg for lg in trainer.loggers if isinstance(lg, WandbLogger)]
@@ -177,12 +163,10 @@ class LiberoRolloutCallback(Callback):
 
         from clap_lightning.sim.video import write_episode_video
 
-        instructions = {r.key[:2]: r.instruction for r in self.last_results}
         table = wandb.Table(columns=["suite", "task_id", "instruction", "episodes", "success_rate"])
-        for suite, task_id in tasks:
-            name = f"rollout/success/{suite}/task_{task_id}"
+        for task in summary["tasks"]:
             table.add_data(
-                suite, task_id, instructions.get((suite, task_id), ""), int(counts[name]), metrics[name]
+                task["suite"], task["task_id"], task["instruction"], task["episodes"], task["success_rate"]
             )
         payload = {"rollout/tasks": table}
         for result in self.last_results:
@@ -196,3 +180,14 @@ class LiberoRolloutCallback(Callback):
                 )
         for logger in loggers:
             logger.experiment.log(payload | {"trainer/global_step": trainer.global_step})
+
+
+def _gathered(records: list[dict], trainer: pl.Trainer) -> list[dict]:
+    """Every rank's episode records, on every rank (this rank's alone outside DDP)."""
+    import torch.distributed as dist
+
+    if trainer.world_size < 2 or not (dist.is_available() and dist.is_initialized()):
+        return records
+    gathered: list = [None] * trainer.world_size
+    dist.all_gather_object(gathered, records)
+    return [record for part in gathered for record in part]

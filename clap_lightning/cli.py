@@ -8,7 +8,8 @@ import sys
 # Plain-function commands, parsed by jsonargparse from their signatures (docstrings become --help).
 # Imported lazily so that `fit` never pays for the simulator or the server.
 COMMANDS: dict[str, str] = {
-    "evaluate": "clap_lightning.sim.evaluate:evaluate",
+    "evaluate": "clap_lightning.commands.evaluate:evaluate",
+    "compare": "clap_lightning.commands.compare:compare",
     "record": "clap_lightning.sim.record:record_demos",
     "make-tiny-model": "clap_lightning.commands.make_tiny_model:make_tiny_model",
     "serve": "clap_lightning.commands.serve:serve",

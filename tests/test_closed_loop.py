@@ -71,10 +71,10 @@ class TextRoundTripReplay:
 def test_expert_chunks_through_the_representation_text_keep_the_expert_success(workdir, tmp_path):
     from backbones import TinyBackbone
     from clap_lightning.actions import ActionStats, Discretizer
+    from clap_lightning.commands.evaluate import evaluate
     from clap_lightning.data import SimulatorDemoSource
     from clap_lightning.representations import ClapRepresentation
     from clap_lightning.representations.base import TokenIds
-    from clap_lightning.sim.evaluate import evaluate
 
     source = SimulatorDemoSource(**{**RECORDING, "root": str(workdir / RECORDING["root"])})
     actions = np.concatenate([source.actions(e) for e in range(len(source.episodes()))])
@@ -107,7 +107,7 @@ def test_the_quickstart_recipe_learns_a_policy_that_succeeds_from_its_init_state
     validation loop and the rollout callback: ≈ 7 min), then ``evaluate`` from the training init states with
     hard resets: at least 2 of 3 succeed."""
     from clap_lightning.cli import main
-    from clap_lightning.sim.evaluate import evaluate
+    from clap_lightning.commands.evaluate import evaluate
 
     monkeypatch.chdir(workdir)  # the config's relative data paths resolve to the fixture's recording
     run = workdir / "run"

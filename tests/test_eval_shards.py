@@ -8,7 +8,7 @@ import socket
 
 import pytest
 
-from clap_lightning.sim.evaluate import evaluate
+from clap_lightning.commands.evaluate import evaluate
 from clap_lightning.sim.shards import Shards
 from tests.fake_env import FakeChunkPolicy, fake_env_factory
 

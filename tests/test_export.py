@@ -52,8 +52,8 @@ def test_export_refuses_a_non_empty_folder_and_a_folder_checkpoint(checkpoint, t
 
 
 def test_export_writes_a_model_card_with_statistics_training_and_the_evaluation_table(checkpoint, tmp_path):
+    from clap_lightning.commands.evaluate import evaluate
     from clap_lightning.commands.export import export
-    from clap_lightning.sim.evaluate import evaluate
     from tests.fake_env import FakeChunkPolicy, fake_env_factory
 
     results = tmp_path / "eval.json"

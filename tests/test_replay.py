@@ -5,8 +5,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from clap_lightning.commands.evaluate import evaluate
 from clap_lightning.data.source import EpisodeInfo, EpisodeSource
-from clap_lightning.sim.evaluate import evaluate
 from clap_lightning.sim.protocol import RolloutProtocol
 from clap_lightning.sim.replay import ReplayFactory, mean_action_sequences
 from clap_lightning.template import ActionUnits

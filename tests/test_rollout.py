@@ -11,10 +11,11 @@ import pytest
 import torch
 
 from callbacks import LiberoRolloutCallback
-from clap_lightning.sim.evaluate import evaluate, summarize, wilson_interval
+from clap_lightning.commands.evaluate import evaluate
 from clap_lightning.sim.protocol import RolloutProtocol, episode_keys, shard, validate_selection
 from clap_lightning.sim.rollout import run_episode
 from clap_lightning.sim.suites import Suite
+from clap_lightning.sim.summary import summarize, wilson_interval
 from clap_lightning.sim.workers import WorkerPool, run_episodes
 from tests.fake_env import FakeChunkPolicy, FakeExpert, FakeLiberoEnv, fake_env_factory
 
@@ -410,7 +411,7 @@ def test_callback_prompts_with_the_training_datas_convention():
     from types import SimpleNamespace
 
     callback = LiberoRolloutCallback(suites=["libero_goal"], task_ids=[0], num_workers=0)
-    callback._set_instruction(SimpleNamespace(metadata=SimpleNamespace(instruction="bddl")))
+    callback._settle_protocol(SimpleNamespace(metadata=SimpleNamespace(instruction="bddl")))
     assert callback.protocol.instruction == "bddl"
     pinned = LiberoRolloutCallback(
         suites=["libero_goal"],
@@ -419,7 +420,7 @@ def test_callback_prompts_with_the_training_datas_convention():
         protocol=RolloutProtocol(instruction="task_language"),
     )
     with pytest.raises(ValueError, match="'bddl' convention"):
-        pinned._set_instruction(SimpleNamespace(metadata=SimpleNamespace(instruction="bddl")))
+        pinned._settle_protocol(SimpleNamespace(metadata=SimpleNamespace(instruction="bddl")))
 
 
 def test_checkpoint_metadata_records_instruction_tiling_and_state_and_reads_old_orientation_flags():

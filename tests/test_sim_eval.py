@@ -16,7 +16,7 @@ import torch
 pytestmark = pytest.mark.sim
 pytest.importorskip("libero.libero")
 
-from clap_lightning.sim.evaluate import evaluate  # noqa: E402
+from clap_lightning.commands.evaluate import evaluate  # noqa: E402
 from clap_lightning.sim.protocol import RolloutProtocol  # noqa: E402
 
 torch.set_num_threads(1)

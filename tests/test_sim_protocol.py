@@ -12,8 +12,8 @@ import torch
 pytestmark = pytest.mark.sim
 pytest.importorskip("libero.libero")
 
+from clap_lightning.commands.evaluate import evaluate  # noqa: E402
 from clap_lightning.sim.env import LiberoEnv  # noqa: E402
-from clap_lightning.sim.evaluate import evaluate  # noqa: E402
 from clap_lightning.sim.protocol import NUM_WAIT_STEPS, WAIT_ACTION, RolloutProtocol  # noqa: E402
 
 torch.set_num_threads(1)

@@ -1,4 +1,4 @@
-"""Paired comparison of two ``evaluate`` results files (``evaluate --compare '[A.json, B.json]'``).
+"""Paired comparison of two ``evaluate`` results files (the ``compare`` command: ``compare --a A.json --b B.json``).
 
 Episode ``i`` of a task starts from the same init state and fixture placement in every run of the protocol,
 so two policies' episodes pair up by ``(suite, task_id, episode)``. Only the discordant pairs (one succeeds,

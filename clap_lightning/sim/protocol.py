@@ -7,7 +7,9 @@ the results file so that two numbers are only compared when their protocols agre
 from __future__ import annotations
 
 import dataclasses
+import warnings
 from dataclasses import dataclass, field
+from typing import Any
 
 from clap_lightning.sim.instruction import TASK_LANGUAGE, check_convention
 from clap_lightning.sim.suites import SUITES, Suite, check_task_ids
@@ -31,7 +33,8 @@ class RolloutProtocol:
         max_steps: policy step limit for every suite; ``None`` takes each base suite's published limit
             (220 / 280 / 300 / 520, 400 for libero_90; PRO suites take their base suite's).
         action_horizon: steps of each predicted chunk that are executed open-loop before the policy is
-            queried again (CLAP executes all 8).
+            queried again: the published CLAP / VLA-0 protocol executes 8 (a policy must predict at least as
+            many; ``settle_protocol`` checks it).
         replan_steps: overrides ``action_horizon`` (e.g. 5 as in openpi); ``None`` uses ``action_horizon``.
         ensemble: temporal ensembling (VLA-0's LIBERO protocol): the policy is queried at every step and the
             executed action is the weighted mean of every chunk that covers the step, the newest with weight 1
@@ -92,15 +95,47 @@ class RolloutProtocol:
         """Policy step limit of ``suite`` (wait steps not included)."""
         return self.max_steps if self.max_steps is not None else Suite.of(suite).step_limit
 
-    def for_policy(self, trained: str | None) -> RolloutProtocol:
-        """This protocol with its instruction convention settled: the one given, else the one the policy's
-        training data declares (``trained``), else ``task_language``."""
-        if self.instruction is not None:
-            return self
-        return dataclasses.replace(self, instruction=trained or TASK_LANGUAGE)
-
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
+
+
+def settle_protocol(protocol: RolloutProtocol, policy: Any = None) -> RolloutProtocol:
+    """The protocol ``policy`` is run under: the one place ``evaluate`` and the rollout callback settle it.
+
+    The instruction convention is the protocol's when given, else the one the policy's training data declares
+    (``policy.metadata.instruction``), else ``task_language``; a given one that differs from the declared one is
+    refused (a policy with metadata but no declared convention passes with a warning). A policy that predicts
+    fewer steps (``policy.horizon``, else ``policy.metadata.horizon``) than the protocol executes per query is
+    refused.
+
+    Args:
+        protocol: the configured protocol.
+        policy: what the policy declares: a loaded policy, a checkpoint's ``PolicySpec`` (read before loading),
+            or None for a policy that declares nothing (the scripted expert, a replay, a test double).
+    """
+    metadata = getattr(policy, "metadata", None)
+    declared = getattr(metadata, "instruction", None)
+    if protocol.instruction is None:
+        protocol = dataclasses.replace(protocol, instruction=declared or TASK_LANGUAGE)
+    elif declared is not None and declared != protocol.instruction:
+        raise ValueError(
+            f"the checkpoint was trained on instructions following the {declared!r} convention but the evaluation "
+            f"prompts with {protocol.instruction!r}; pass --protocol.instruction {declared} (or retrain)"
+        )
+    if metadata is not None and declared is None:
+        warnings.warn(
+            f"the checkpoint does not record the instruction convention it was trained with; evaluating with "
+            f"--protocol.instruction {protocol.instruction}",
+            stacklevel=1,  # one location: shown once, whether settled from the spec, the policy or both
+        )
+    horizon = getattr(policy, "horizon", None)
+    horizon = getattr(metadata, "horizon", None) if horizon is None else horizon
+    if horizon is not None and horizon < protocol.steps_per_query:
+        raise ValueError(
+            f"the policy predicts {horizon} steps per query but the protocol executes "
+            f"{protocol.steps_per_query}; lower --protocol.action_horizon / --protocol.replan_steps"
+        )
+    return protocol
 
 
 def validate_selection(suites: list[str], task_ids: list[int] | None, episodes_per_task: int) -> None:

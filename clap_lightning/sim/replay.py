@@ -1,6 +1,7 @@
-"""A blind baseline: the demonstrations' mean action sequence, replayed open-loop.
+"""Replaying a fixed action sequence open-loop (then holding its last action): the blind baseline of the
+demonstrations' mean action sequence, and ``record``'s re-recording of binned demos.
 
-It sees nothing (no camera, no robot state): at env step ``t`` after the wait steps it executes the mean of the
+The baseline sees nothing (no camera, no robot state): at env step ``t`` after the wait steps it executes the mean of the
 demos' ``t``-th actions (each demo padded with its last action, the gripper command snapped to open / close).
 Evaluated from unseen init states (``evaluate --policy replay --demos …``) it says how much of a policy's
 success the task's init-state variation leaves to perception: where it scores high, a high success rate shows
@@ -9,20 +10,26 @@ the demos were fitted, not that the policy sees.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
 import numpy as np
 
 from clap_lightning.sim.expert import GRIPPER_CLOSE, GRIPPER_OPEN
 
-if TYPE_CHECKING:
-    from clap_lightning.data.source import EpisodeSource
-
 GRIPPER = 6
 """Index of the gripper command (−1 opens, +1 closes) in a 7-D LIBERO action."""
 
 
-def mean_action_sequences(source: EpisodeSource) -> dict[str, np.ndarray]:
+class Demos(Protocol):
+    """The part of an ``EpisodeSource`` (``clap_lightning.data``) the means read: each demo's instruction and
+    actions."""
+
+    def episodes(self) -> list: ...
+
+    def actions(self, episode: int) -> np.ndarray: ...
+
+
+def mean_action_sequences(source: Demos) -> dict[str, np.ndarray]:
     """Per instruction, the step-wise mean of the source's demos (T×7, T the longest demo).
 
     Raises:
@@ -48,21 +55,35 @@ def mean_action_sequences(source: EpisodeSource) -> dict[str, np.ndarray]:
 
 
 class ReplayPolicy:
-    """Step policy replaying the mean sequence of the env's instruction (last action held once it ends)."""
+    """Step policy executing a fixed action sequence open-loop, then holding its last action.
 
-    def __init__(self, sequences: dict[str, np.ndarray]) -> None:
-        self.sequences = sequences
-        self.sequence: np.ndarray | None = None
+    Args:
+        sequence: the actions (T×7) every episode replays; or
+        by_instruction: instruction → actions: each episode replays the sequence of its env's instruction.
+    """
+
+    def __init__(
+        self, sequence: np.ndarray | None = None, by_instruction: dict[str, np.ndarray] | None = None
+    ) -> None:
+        if (sequence is None) == (by_instruction is None):
+            raise ValueError(
+                "ReplayPolicy replays a sequence or one sequence per instruction, not both or none"
+            )
+        self.by_instruction = by_instruction
+        self.sequence = None if sequence is None else np.asarray(sequence, dtype=np.float64)
         self.t = 0
 
     def reset(self, env: Any, raw_obs: dict) -> None:
-        if env.instruction not in self.sequences:
-            known = "; ".join(sorted(self.sequences))
+        self.t = 0
+        if self.by_instruction is None:
+            return
+        if env.instruction not in self.by_instruction:
+            known = "; ".join(sorted(self.by_instruction))
             raise ValueError(
                 f"replay: no demo has the instruction {env.instruction!r} of {env.suite} task {env.task_id}; "
                 f"the demos' instructions: {known}"
             )
-        self.sequence, self.t = self.sequences[env.instruction], 0
+        self.sequence = self.by_instruction[env.instruction]
 
     def act(self, raw_obs: dict) -> np.ndarray:
         if self.sequence is None:
@@ -73,10 +94,10 @@ class ReplayPolicy:
 
 
 class ReplayFactory:
-    """Picklable ``() -> ReplayPolicy`` (built in each simulator worker)."""
+    """Picklable ``() -> ReplayPolicy`` of per-instruction sequences (built in each simulator worker)."""
 
     def __init__(self, sequences: dict[str, np.ndarray]) -> None:
         self.sequences = sequences
 
     def __call__(self) -> ReplayPolicy:
-        return ReplayPolicy(self.sequences)
+        return ReplayPolicy(by_instruction=self.sequences)

@@ -1,0 +1,94 @@
+"""The results file of ``evaluate``: per-episode records and their summary, rewritten atomically after every
+episode (so an interrupted run resumes), under the fingerprint of everything that makes two runs comparable."""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from datetime import datetime, timezone
+from pathlib import Path
+
+from clap_lightning.sim.protocol import RolloutProtocol
+from clap_lightning.sim.rollout import EpisodeResult
+from clap_lightning.sim.summary import summarize
+
+RESULTS_VERSION = 1
+
+
+def protocol_fingerprint(protocol: RolloutProtocol, suites: list[str], renderer: str | None) -> dict:
+    """Everything that must match for two results to be comparable (and for a file to be resumed)."""
+    from clap_lightning.sim.env import package_versions
+
+    return {
+        "protocol": protocol.to_dict(),
+        "step_limits": {suite: protocol.step_limit(suite) for suite in suites},
+        "versions": package_versions(),
+        "renderer": renderer,
+        "instruction": protocol.instruction,
+        "frames": "upright: the env wrapper rotates LIBERO's raw frames by 180°, the policy never flips",
+        "episode_placement": "episode i: init state i and the i-th reset of the seeded stream (sequential run)",
+    }
+
+
+class ResultsFile:
+    """The JSON results file, rewritten atomically after every episode so an interrupted run can resume.
+
+    Args:
+        path: the file.
+        header: ``{"policy": ..., "fingerprint": ...}``; an existing file is resumed only under the same.
+        overwrite: discard an existing file instead of resuming it.
+    """
+
+    def __init__(self, path: str | Path, header: dict, overwrite: bool = False):
+        self.path = Path(path)
+        self.header = header
+        self.episodes: dict[tuple[str, int, int], dict] = {}
+        if self.path.exists() and not overwrite:
+            self._load()
+
+    def _load(self) -> None:
+        try:
+            data = json.loads(self.path.read_text())
+        except (OSError, json.JSONDecodeError) as error:
+            raise ValueError(
+                f"cannot resume from {self.path}: {error}; pass --overwrite true to start over"
+            ) from error
+        stored_fp, current_fp = data.get("fingerprint", {}), self.header["fingerprint"]
+        checks = {"policy": (data.get("policy"), self.header["policy"])}
+        for name in ("protocol", "versions", "renderer", "instruction", "frames", "episode_placement"):
+            checks[name] = (stored_fp.get(name), current_fp.get(name))
+        # suites may be added on resume; the limits of the suites in both must agree
+        shared = set(stored_fp.get("step_limits", {})) & set(current_fp["step_limits"])
+        checks["step_limits"] = tuple(
+            {s: fp.get("step_limits", {})[s] for s in shared} for fp in (stored_fp, current_fp)
+        )
+        for name, (stored, current) in checks.items():
+            if stored != current:
+                raise ValueError(
+                    f"{self.path} was written with a different {name}: {stored!r} (file) vs {current!r} (now); "
+                    "use another --output or pass --overwrite true"
+                )
+        for record in data.get("episodes", []):
+            self.episodes[(record["suite"], record["task_id"], record["episode"])] = record
+
+    def add(self, result: EpisodeResult) -> None:
+        self.episodes[result.key] = result.record()
+        self.write()
+
+    def write(self, complete: bool = False) -> dict:
+        episodes = [self.episodes[k] for k in sorted(self.episodes)]
+        data = {
+            "version": RESULTS_VERSION,
+            **self.header,
+            "updated": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+            "complete": complete,
+            **summarize(episodes),
+            "episodes": episodes,
+        }
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=self.path.parent, prefix=f".{self.path.name}.", suffix=".tmp")
+        with os.fdopen(fd, "w") as handle:
+            json.dump(data, handle, indent=1)
+        os.replace(tmp, self.path)
+        return data
