@@ -48,6 +48,11 @@ class Backbone(nn.Module, ABC):
         relies on what it sees (``val/vision_gap``)."""
         return None
 
+    def image_rows(self, inputs: dict) -> list[torch.Tensor] | None:
+        """Each row's image inputs as one tensor (equal tensors: the same picture), or None when ``permute_images``
+        cannot exchange them. ``val/vision_gap`` swaps images only between rows whose pictures differ."""
+        return None
+
     def generate(self, **kwargs) -> torch.Tensor:
         return self.model.generate(**kwargs)
 

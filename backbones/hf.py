@@ -137,16 +137,27 @@ class HFBackbone(Backbone):
         return self.base_model.get_output_embeddings()
 
     def permute_images(self, inputs: dict, order: list[int]) -> dict | None:
+        per_image = self._per_image(inputs, len(order))
+        if per_image is None:
+            return None
+        return {**inputs, "pixel_values": per_image[list(order)].reshape(inputs["pixel_values"].shape)}
+
+    def image_rows(self, inputs: dict) -> list[torch.Tensor] | None:
+        grids = inputs.get("image_grid_thw")
+        per_image = None if grids is None else self._per_image(inputs, len(grids))
+        return None if per_image is None else list(per_image)
+
+    @staticmethod
+    def _per_image(inputs: dict, rows: int) -> torch.Tensor | None:
         # Qwen-VL processors flatten every image's patches into one `pixel_values` tensor, in row order, with
         # one (t, h, w) grid per image: rows exchange images when all grids are equal.
         grids = inputs.get("image_grid_thw")
-        if grids is None or "pixel_values" not in inputs or len(grids) != len(order):
+        if grids is None or "pixel_values" not in inputs or len(grids) != rows:
             return None
         if not bool((grids == grids[0]).all()):
             return None
         pixels = inputs["pixel_values"]
-        per_image = pixels.reshape(len(order), -1, *pixels.shape[1:])
-        return {**inputs, "pixel_values": per_image[list(order)].reshape(pixels.shape)}
+        return pixels.reshape(rows, -1, *pixels.shape[1:])
 
 
 def _vision_tower(model: nn.Module) -> nn.Module | None:

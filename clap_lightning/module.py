@@ -102,6 +102,7 @@ class VLAModule(L.LightningModule):
         self.val_loss, self.val_token_acc = MeanMetric(), MeanMetric()
         self.val_l1, self.val_parse_failure = MeanMetric(), MeanMetric()
         self.val_vision_gap = MeanMetric()
+        self._gap_batches, self._gap_skipped = 0, []
 
     # -- data wiring ---------------------------------------------------------------------------------
     def setup(self, stage: str) -> None:
@@ -229,18 +230,41 @@ class VLAModule(L.LightningModule):
             self.log("val/parse_failure_rate", self.val_parse_failure, batch_size=size)
 
     def _vision_gap(self, batch: dict, loss: torch.Tensor, size: int) -> None:
-        """``val/vision_gap``: the loss with every row given another row's image, minus the true loss.
+        """``val/vision_gap``: the loss with every row given another row's (different) image, minus the true loss.
 
         About 0 means the model ignores what it sees: it writes the same actions whatever the cameras show,
-        which teacher-forced token accuracy does not reveal but a closed-loop rollout does.
+        which teacher-forced token accuracy does not reveal but a closed-loop rollout does. Rows exchange images
+        only with rows whose pictures differ (the validation loader mixes episodes in each batch); a batch where
+        that is impossible is left out, and an epoch with no usable batch warns instead of logging.
         """
-        if size < 2:
+        rows = self.backbone.image_rows(self.backbone.model_inputs(batch)) if size > 1 else None
+        order = None if rows is None else derangement_between_different(rows)
+        if order is None:
+            self._gap_skipped.append(
+                "batches of one row"
+                if size < 2
+                else "rows whose images cannot be exchanged (different image sizes, or a backbone without "
+                "permute_images)"
+                if rows is None
+                else "batches whose rows mostly show the same picture"
+            )
             return
-        shuffled = self.forward_loss(batch, image_order=[(i + 1) % size for i in range(size)])
-        if shuffled is None:
-            return
+        shuffled = self.forward_loss(batch, image_order=order)
+        self._gap_batches += 1
         self.val_vision_gap.update(shuffled[0] - loss, weight=size)
         self.log("val/vision_gap", self.val_vision_gap, prog_bar=True, batch_size=size)
+
+    def on_validation_epoch_start(self) -> None:
+        self._gap_batches, self._gap_skipped = 0, []
+
+    def on_validation_epoch_end(self) -> None:
+        if self._gap_batches == 0 and self._gap_skipped:
+            warnings.warn(
+                f"val/vision_gap was not computed: no validation batch could swap images between rows, "
+                f"only {sorted(set(self._gap_skipped))}; validate on several episodes with a batch size of 2 or "
+                "more (data.val_episodes / data.val_source, data.batch_size)",
+                stacklevel=2,
+            )
 
     def configure_optimizers(self):
         params = [p for p in self.parameters() if p.requires_grad]
@@ -283,3 +307,20 @@ class VLAModule(L.LightningModule):
         if CHECKPOINT_KEY in checkpoint:
             self.metadata = spec_of_checkpoint(checkpoint, "the checkpoint being loaded").metadata
         self.nonfinite_steps = int(checkpoint.get(NONFINITE_STEPS_KEY, 0))
+
+
+def derangement_between_different(rows: list[torch.Tensor]) -> list[int] | None:
+    """An order in which row ``i`` gets the image of a row ``order[i]`` whose picture differs from its own, or
+    None when the most frequent picture fills more than half the rows (then no such order exists)."""
+    keys: list[int] = []
+    for row in rows:
+        match = next((keys[j] for j in range(len(keys)) if torch.equal(rows[j], row)), None)
+        keys.append(len(set(keys)) if match is None else match)
+    largest = max(keys.count(k) for k in set(keys))
+    if 2 * largest > len(rows):
+        return None
+    by_picture = sorted(range(len(rows)), key=lambda i: keys[i])  # each picture's rows side by side
+    order = [0] * len(rows)
+    for position, row in enumerate(by_picture):
+        order[row] = by_picture[(position + largest) % len(rows)]  # a shift past the largest group
+    return order

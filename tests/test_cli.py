@@ -79,6 +79,7 @@ def test_seeded_fit_logs_exact_losses_and_its_checkpoint_acts(tmp_path, capfd, r
     assert len(losses) == 3
     np.testing.assert_allclose(losses, EXPECTED_LOSSES, rtol=1e-4)
     assert any(r.get("val/action_l1") for r in rows) and any(r.get("val/parse_failure_rate") for r in rows)
+    assert any(r.get("val/vision_gap") for r in rows)  # logged through validation_step, epoch end
     (checkpoint,) = tmp_path.rglob("*.ckpt")
     # `validate` on the checkpoint through the same CLI (statistics come back from the checkpoint).
     main(["validate", "--config", str(config), f"--ckpt_path={checkpoint}"])
@@ -110,7 +111,9 @@ def test_a_schedule_shorter_than_the_run_fails_before_the_first_step(tmp_path, l
         "model:\n  lr_scheduler:\n    class_path: torch.optim.lr_scheduler.OneCycleLR\n"
         "    init_args: {max_lr: 0.001, total_steps: 2}\n"
     )
-    with pytest.raises(ValueError, match=r"total_steps is 2, but the trainer will take 3 .*trainer.max_epochs 1"):
+    with pytest.raises(
+        ValueError, match=r"total_steps is 2, but the trainer will take 3 .*trainer.max_epochs 1"
+    ):
         main(["fit", "--config", str(config), "--config", str(override)])
     assert not list(tmp_path.rglob("*.ckpt")) and not list(tmp_path.rglob("metrics.csv"))
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pytest
 import torch
@@ -124,19 +126,46 @@ def test_the_small_tiny_model_tells_apart_samples_that_differ_only_in_their_imag
     module, episodes, samples = build(ClapRepresentation(), lr=1e-3, size="small", same_instruction=True)
     assert samples[0]["instruction"] == samples[1]["instruction"]
     batch = module.collator(train=False)(samples)
-    module.eval()
-    with torch.no_grad():
-        blind_gap = (module.forward_loss(batch, image_order=[1, 0])[0] - module.forward_loss(batch)[0]).item()
+    blind_gap = validation_gap(module, batch)
     overfit(module, samples, steps=100)
-    module.eval()
-    with torch.no_grad():
-        gap = (module.forward_loss(batch, image_order=[1, 0])[0] - module.forward_loss(batch)[0]).item()
+    gap = validation_gap(module, batch)
     assert abs(blind_gap) < 0.05 < gap  # untrained: the images change nothing; trained: swapping them hurts
+    # a batch whose rows all show one picture has no gap to measure: it warns instead of logging 0
+    same = module.collator(train=False)([samples[0], samples[0]])
+    with pytest.warns(UserWarning, match="val/vision_gap was not computed.*same picture"):
+        assert validation_gap(module, same) is None
     policy = module.as_policy()
     chunks, parsed, texts = policy.act_with_details(observations(episodes))
     for i, sample in enumerate(samples):
         assert parsed[i].status == "ok", texts[i]
         np.testing.assert_allclose(chunks[i], sample["actions"].numpy(), atol=2 / 1000 + 1e-6)
+
+
+def validation_gap(module, batch) -> float | None:
+    """``val/vision_gap`` of one validation epoch over ``batch`` through ``validation_step`` (no decoding)."""
+    module.eval()
+    module.val_vision_gap.reset()
+    module.on_validation_epoch_start()
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.filterwarnings("ignore", "You are trying to `self.log()`")  # no Trainer here
+        module.validation_step(batch, batch_idx=module.val_generate_batches)
+    module.on_validation_epoch_end()
+    return module.val_vision_gap.compute().item() if module._gap_batches else None
+
+
+def test_vision_gap_swaps_only_between_different_pictures_and_batches_mix_episodes():
+    from clap_lightning.data.datamodule import interleave_episodes
+    from clap_lightning.module import derangement_between_different
+
+    a, b, c = torch.zeros(2), torch.ones(2), torch.full((2,), 2.0)
+    for rows in ([a, b], [a, a, b, b], [a, a, b, c], [a, b, c, a, b, c, a]):
+        order = derangement_between_different(rows)
+        assert sorted(order) == list(range(len(rows)))  # a permutation
+        assert all(not torch.equal(rows[i], rows[order[i]]) for i in range(len(rows))), order
+    assert derangement_between_different([a, a, a, b]) is None  # 3 of 4 rows show the same picture
+    assert derangement_between_different([a, a]) is None
+    keys = [(0, 0), (0, 8), (0, 16), (1, 0), (1, 8), (2, 0)]
+    assert interleave_episodes(keys, [10, 11, 12, 13, 14, 15]) == [10, 13, 15, 11, 14, 12]
 
 
 def test_loss_uses_only_supervised_positions_and_matches_full_logits():

@@ -250,15 +250,28 @@ class ActionChunkDataModule(L.LightningDataModule):
         dataset = self._dataset(train=False)
         if len(dataset) == 0:
             return []
-        if self.val_max_samples is not None and len(dataset) > self.val_max_samples:
-            from torch.utils.data import Subset
+        from torch.utils.data import Subset
 
-            picks = np.linspace(0, len(dataset) - 1, self.val_max_samples).round().astype(int)
-            dataset = Subset(dataset, sorted(set(picks.tolist())))
+        picks = list(range(len(dataset)))
+        if self.val_max_samples is not None and len(dataset) > self.val_max_samples:
+            spread = np.linspace(0, len(dataset) - 1, self.val_max_samples).round().astype(int)
+            picks = sorted(set(spread.tolist()))
+        # Episodes in turn, so that each batch mixes episodes (``val/vision_gap`` swaps images between its rows)
         return DataLoader(
-            dataset,
+            Subset(dataset, interleave_episodes([dataset.index[i] for i in picks], picks)),
             batch_size=self.batch_size,
             shuffle=False,
             num_workers=self.num_workers,
             collate_fn=self._collate("val"),
         )
+
+
+def interleave_episodes(keys: list[tuple[int, int]], items: list[int]) -> list[int]:
+    """``items`` (whose ``(episode, step)`` are ``keys``) reordered to take each episode in turn: the first step of
+    every episode, then the second of every episode, and so on; deterministic."""
+    rank: dict[int, int] = {}
+    places = []
+    for (episode, _), item in zip(keys, items, strict=True):
+        places.append((rank.get(episode, 0), episode, item))
+        rank[episode] = rank.get(episode, 0) + 1
+    return [item for _, _, item in sorted(places)]
