@@ -28,6 +28,12 @@ class ClapLightningCLI(LightningCLI):
         # Bad data must fail before the model is built: a hub download of the backbone takes minutes.
         check_data_sources(self.config[self.subcommand] if self.subcommand else self.config)
 
+    def instantiate_classes(self) -> None:
+        super().instantiate_classes()
+        data, model = getattr(self, "datamodule", None), getattr(self, "model", None)
+        if getattr(data, "horizon", 0) is None and hasattr(model, "representation"):
+            data.horizon = model.representation.horizon  # the action format's owner says the chunk length
+
     def before_fit(self) -> None:
         from clap_lightning.resume import check_ckpt_path
 

@@ -35,7 +35,6 @@ data:
         - data/libero/libero_10
       instruction: task_language
   val_episodes: 0
-  horizon: 8
   batch_size: 16
   num_workers: 8
   val_max_samples: 256

@@ -99,7 +99,9 @@ def test_chunks_pad_the_episode_end_with_its_last_action():
 
 
 def test_datamodule_splits_stats_cache_and_samples(libero_file, tmp_path):
-    dm = ActionChunkDataModule(LiberoHdf5Source([libero_file]), val_episodes=1, batch_size=2, num_workers=0)
+    dm = ActionChunkDataModule(
+        LiberoHdf5Source([libero_file]), val_episodes=1, horizon=8, batch_size=2, num_workers=0
+    )
     dm.setup("fit")
     train, val = dm.splits()
     assert train == [0, 1] and val == [2]
@@ -118,6 +120,9 @@ def test_datamodule_splits_stats_cache_and_samples(libero_file, tmp_path):
     cached["min"][0] = -5.0
     cache_path.write_text(json.dumps(cached))
     assert ActionChunkDataModule(LiberoHdf5Source([libero_file])).action_stats().min[0] == -5.0
+    # the chunk length is the representation's unless given: alone, the datamodule cannot know it
+    with pytest.raises(ValueError, match="data.horizon is None, which takes the model's representation's"):
+        ActionChunkDataModule(LiberoHdf5Source([libero_file])).metadata()
 
 
 def test_missing_file_and_folder_are_named(tmp_path):
@@ -159,7 +164,11 @@ def test_statistics_cover_a_separate_validation_source(tmp_path, libero_file):
         tmp_path / "val" / "KITCHEN_SCENE1_put_the_black_bowl_on_the_plate_demo.hdf5", [wide]
     )
     dm = ActionChunkDataModule(
-        LiberoHdf5Source([libero_file]), val_source=LiberoHdf5Source([val_file]), batch_size=2, num_workers=0
+        LiberoHdf5Source([libero_file]),
+        val_source=LiberoHdf5Source([val_file]),
+        horizon=8,
+        batch_size=2,
+        num_workers=0,
     )
     train = np.concatenate([random_episode(12, seed=s) for s in range(3)])
     np.testing.assert_allclose(dm.action_stats().min, np.minimum(train.min(0), wide.min(0)), rtol=1e-6)
@@ -286,7 +295,7 @@ def test_robot_state_comes_from_ee_and_gripper_states_and_enters_the_prompt(tmp_
         expected = np.concatenate(
             [f["data/demo_1/obs/ee_states"][:], f["data/demo_1/obs/gripper_states"][:]], 1
         )
-    dm = ActionChunkDataModule(LiberoHdf5Source([path]), batch_size=2, num_workers=0, state=True)
+    dm = ActionChunkDataModule(LiberoHdf5Source([path]), horizon=8, batch_size=2, num_workers=0, state=True)
     dm.setup("fit")
     np.testing.assert_allclose(dm._dataset(train=True)[8]["state"].numpy(), expected[2], rtol=1e-6)
     stats = dm.metadata().state_stats
@@ -326,7 +335,7 @@ def test_state_bins_write_the_state_on_a_coarser_grid_recorded_in_the_checkpoint
     with h5py.File(path, "a") as f:
         f["data/demo_0/obs/ee_states"] = np.zeros((6, 6))
         f["data/demo_0/obs/gripper_states"] = np.zeros((6, 2))
-    dm = ActionChunkDataModule(LiberoHdf5Source([path]), num_workers=0, state=True, state_bins=50)
+    dm = ActionChunkDataModule(LiberoHdf5Source([path]), horizon=8, num_workers=0, state=True, state_bins=50)
     dm.setup("fit")
     assert dm.metadata().state_bins == 50
     with pytest.raises(ValueError, match="data.state_bins=50 needs data.state: true"):
@@ -345,7 +354,9 @@ def test_state_noise_perturbs_training_states_by_a_share_of_their_range(tmp_path
         f["data/demo_0/obs/gripper_states"] = np.stack([steps % 2 * 0.03, steps % 3 * 0.02], axis=1)
         raw = np.concatenate([f["data/demo_0/obs/ee_states"][:], f["data/demo_0/obs/gripper_states"][:]], 1)
     torch.manual_seed(0)
-    dm = ActionChunkDataModule(LiberoHdf5Source([path]), num_workers=0, state=True, state_noise=0.01)
+    dm = ActionChunkDataModule(
+        LiberoHdf5Source([path]), horizon=8, num_workers=0, state=True, state_noise=0.01
+    )
     dm.setup("fit")
     noisy = np.stack([dm._dataset(train=True)[t]["state"].numpy() for t in range(40)])
     spread = (noisy - raw).std(0) / (raw.max(0) - raw.min(0))
@@ -356,11 +367,12 @@ def test_state_noise_perturbs_training_states_by_a_share_of_their_range(tmp_path
 
 def test_simulator_demos_refuse_negative_after_success_before_any_env():
     from clap_lightning.data import SimulatorDemoSource
+    from clap_lightning.sim.recording import DemoRecording
 
-    with pytest.raises(ValueError, match="data.source.after_success must be >= 0, got -1"):
-        SimulatorDemoSource(after_success=-1).check()
-    with pytest.raises(ValueError, match="data.source.replay_bins must be >= 0, got -2"):
-        SimulatorDemoSource(replay_bins=-2).check()
+    with pytest.raises(ValueError, match="after_success must be >= 0 .*got -1"):
+        SimulatorDemoSource(recording=DemoRecording(after_success=-1)).check()
+    with pytest.raises(ValueError, match="replay_bins must be >= 0 .*got -2"):
+        SimulatorDemoSource(recording=DemoRecording(replay_bins=-2)).check()
 
 
 def test_prompts_are_the_rendered_template_without_rendering_each_one(tiny_backbone):

@@ -31,7 +31,8 @@ class ActionChunkDataModule(L.LightningDataModule):
         val_source: separate validation episodes; when None, the last ``val_episodes`` episodes of ``source``
             are held out.
         val_episodes: episodes of ``source`` held out for validation when ``val_source`` is None.
-        horizon: actions per chunk (must equal the representation's horizon).
+        horizon: actions per chunk; None (the default) takes the model's representation's, which owns the
+            action format. Given, it must equal the representation's.
         image: the image preprocessing shared by training, rollouts and the server.
         batch_size: samples per batch on each device.
         num_workers: DataLoader worker processes.
@@ -59,7 +60,7 @@ class ActionChunkDataModule(L.LightningDataModule):
         source: EpisodeSource,
         val_source: EpisodeSource | None = None,
         val_episodes: int = 0,
-        horizon: int = 8,
+        horizon: int | None = None,
         image: ImagePreprocessing = ImagePreprocessing(),  # noqa: B008 - a config value, shown by --help
         batch_size: int = 16,
         num_workers: int = 4,
@@ -75,7 +76,7 @@ class ActionChunkDataModule(L.LightningDataModule):
         super().__init__()
         if train_stride < 1:
             raise ValueError(f"data.train_stride must be positive, got {train_stride}")
-        if horizon < 1:
+        if horizon is not None and horizon < 1:
             raise ValueError(f"data.horizon must be positive, got {horizon}")
         if batch_size < 1:
             raise ValueError(f"data.batch_size must be positive, got {batch_size}")
@@ -96,6 +97,20 @@ class ActionChunkDataModule(L.LightningDataModule):
         self._splits: tuple[list[int], list[int]] | None = None
 
     # -- metadata -------------------------------------------------------------------------------------
+    def chunk_horizon(self) -> int:
+        """Actions per chunk: ``data.horizon``, or by default the model's representation's (its action format's
+        owner), read through the trainer."""
+        if self.horizon is not None:
+            return self.horizon
+        module = self.trainer.lightning_module if self.trainer is not None else None
+        representation = getattr(module, "representation", None)
+        if representation is None:
+            raise ValueError(
+                "data.horizon is None, which takes the model's representation's horizon, but this datamodule is "
+                "not attached to a VLA module's trainer: give ActionChunkDataModule(horizon=...)"
+            )
+        return representation.horizon
+
     def metadata(self) -> DataMetadata:
         convention = getattr(self.source, "instruction_convention", None)
         if self.val_source is not None:
@@ -109,7 +124,7 @@ class ActionChunkDataModule(L.LightningDataModule):
             self.action_stats(),
             self.source.units,
             self.image,
-            self.horizon,
+            self.chunk_horizon(),
             convention,
             self.state_stats() if self.state else None,
             self.state_bins,
@@ -207,7 +222,7 @@ class ActionChunkDataModule(L.LightningDataModule):
             return ChunkDataset(
                 self.source,
                 train_ids,
-                self.horizon,
+                self.chunk_horizon(),
                 self.image,
                 train=True,
                 stride=self.train_stride,
@@ -219,7 +234,7 @@ class ActionChunkDataModule(L.LightningDataModule):
             source, ids = self.val_source, list(range(len(self.val_source.episodes())))
         else:
             source, ids = self.source, val_ids
-        return ChunkDataset(source, ids, self.horizon, self.image, train=False, state=self.state)
+        return ChunkDataset(source, ids, self.chunk_horizon(), self.image, train=False, state=self.state)
 
     def _collate(self, split: str):
         if split not in self.collate_fns:

@@ -36,7 +36,6 @@ data:
       rotate_180: false
       instruction: task_language
   val_episodes: 8
-  horizon: 8
   batch_size: 16
   num_workers: 8
 trainer:
