@@ -14,6 +14,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from clap_lightning.representations.base import HORIZON
+
 if TYPE_CHECKING:
     from clap_lightning.data.source import EpisodeSource
     from clap_lightning.policy import Policy
@@ -62,7 +64,7 @@ def mean_chunk_error(
     demos: EpisodeSource,
     source: EpisodeSource,
     episodes: list[int],
-    horizon: int = 8,
+    horizon: int = HORIZON,
     stride: int = 16,
 ) -> dict:
     """``chunk_error`` of the blind baseline: at step ``t`` the ``demos``' mean actions ``t .. t + horizon - 1``.
@@ -75,7 +77,7 @@ def mean_chunk_error(
         demos: the demos whose mean is taken, per instruction (e.g. the training demos).
         source: the demos compared against.
         episodes: the source's episode indices to compare.
-        horizon: chunk length.
+        horizon: chunk length (the action format's default, which a policy's representation may change).
         stride: steps between compared chunks.
 
     Returns:

@@ -17,6 +17,9 @@ if TYPE_CHECKING:
     from clap_lightning.actions import ActionStats
 
 IGNORE_INDEX = -100
+# The action format's defaults (the paper's: 8-step chunks of 7-D actions on 1000 bins; with masking on, 40 % of
+# samples stay unmasked), written once: every representation's constructor and the data read them from here.
+HORIZON, ACTION_DIM, NUM_BINS, UNMASKED_PROB = 8, 7, 1000, 0.4
 
 
 @dataclass
@@ -60,7 +63,7 @@ class Representation(ABC):
     num_bins: int
     enable_thinking: bool
     mask_p_max: float = 0.0
-    unmasked_prob: float = 0.4
+    unmasked_prob: float = UNMASKED_PROB
     fixed_width: bool = False
 
     @abstractmethod

@@ -5,7 +5,15 @@ from __future__ import annotations
 import numpy as np
 
 from clap_lightning.plugins import records_init_args
-from clap_lightning.representations.base import Completion, Representation, TokenIds
+from clap_lightning.representations.base import (
+    ACTION_DIM,
+    HORIZON,
+    NUM_BINS,
+    UNMASKED_PROB,
+    Completion,
+    Representation,
+    TokenIds,
+)
 from clap_lightning.representations.segments import FreeText, Literal, Segment
 from clap_lightning.representations.template_text import TemplateText
 from clap_lightning.representations.vla0 import _check
@@ -51,11 +59,11 @@ class ClapRepresentation(Representation):
 
     def __init__(
         self,
-        horizon: int = 8,
-        action_dim: int = 7,
-        num_bins: int = 1000,
+        horizon: int = HORIZON,
+        action_dim: int = ACTION_DIM,
+        num_bins: int = NUM_BINS,
         mask_p_max: float = 0.0,
-        unmasked_prob: float = 0.4,
+        unmasked_prob: float = UNMASKED_PROB,
         max_think_tokens: int = 96,
         template_order: str = "xyz",
         template_units: str = "physical",

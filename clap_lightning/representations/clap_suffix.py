@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from clap_lightning.plugins import records_init_args
-from clap_lightning.representations.base import Representation
+from clap_lightning.representations.base import ACTION_DIM, HORIZON, NUM_BINS, UNMASKED_PROB, Representation
 from clap_lightning.representations.clap import check_clap_options, description_span, template_limits
 from clap_lightning.representations.segments import Literal, Segment
 from clap_lightning.template import ActionUnits, describe_chunk
@@ -38,11 +38,11 @@ class ClapSuffixRepresentation(Representation):
 
     def __init__(
         self,
-        horizon: int = 8,
-        action_dim: int = 7,
-        num_bins: int = 1000,
+        horizon: int = HORIZON,
+        action_dim: int = ACTION_DIM,
+        num_bins: int = NUM_BINS,
         mask_p_max: float = 0.0,
-        unmasked_prob: float = 0.4,
+        unmasked_prob: float = UNMASKED_PROB,
         max_description_tokens: int = 96,
         template_order: str = "xyz",
         template_units: str = "physical",

@@ -47,8 +47,8 @@ class RenderContext:
 
     bins: np.ndarray
     reasoning: str | None
-    mask_p_max: float = 0.0
-    unmasked_prob: float = 0.4
+    mask_p_max: float
+    unmasked_prob: float
     rng: np.random.Generator | None = None
 
 
