@@ -76,6 +76,7 @@ def bench_learning(
     from clap_lightning.policy import Policy
     from clap_lightning.sim.protocol import RolloutProtocol
     from clap_lightning.sim.record import record_demos
+    from clap_lightning.sim.recording import DemoRecording
     from clap_lightning.sim.summary import wilson_interval
 
     if not demos or not steps or held_out < 1:
@@ -109,10 +110,10 @@ def bench_learning(
     unseen_source = None
     if unseen:
         unseen_root = out / f"unseen_{unseen}"
-        record_demos(
-            str(unseen_root), "libero_spatial", [task_id], list(range(unseen)), camera_size=camera_size,
+        record_demos(str(unseen_root), DemoRecording(
+            "libero_spatial", [task_id], list(range(unseen)), camera_size=camera_size,
             replay_bins=replay_bins, num_workers=num_workers,
-        )  # fmt: skip
+        ))  # fmt: skip
         unseen_source = LiberoHdf5Source([str(unseen_root)])
     unseen_episodes = list(range(unseen))
     rows = []
@@ -120,10 +121,10 @@ def bench_learning(
         init_states = list(range(held_out, held_out + n))
         root = out / f"demos_{n}"
         start = time.perf_counter()
-        record_demos(
-            str(root), "libero_spatial", [task_id], init_states, camera_size=camera_size,
+        record_demos(str(root), DemoRecording(
+            "libero_spatial", [task_id], init_states, camera_size=camera_size,
             replay_bins=replay_bins, action_noise=action_noise, num_workers=num_workers,
-        )  # fmt: skip
+        ))  # fmt: skip
         record_s = time.perf_counter() - start
         blind = evaluate(
             policy="replay", demos=[str(root)], output=str(out / f"replay_{n}.json"), **held_out_episodes
@@ -139,11 +140,11 @@ def bench_learning(
         args = ["fit", *(a for c in CONFIGS for a in ("--config", str(c)))]
         args += [
             f"--data.source.init_args.root={root}",
-            f"--data.source.init_args.task_ids=[{task_id}]",
-            f"--data.source.init_args.init_states={json.dumps(init_states)}",
-            f"--data.source.init_args.camera_size={camera_size}",
-            f"--data.source.init_args.replay_bins={replay_bins}",
-            f"--data.source.init_args.action_noise={action_noise}",
+            f"--data.source.init_args.recording.task_ids=[{task_id}]",
+            f"--data.source.init_args.recording.init_states={json.dumps(init_states)}",
+            f"--data.source.init_args.recording.camera_size={camera_size}",
+            f"--data.source.init_args.recording.replay_bins={replay_bins}",
+            f"--data.source.init_args.recording.action_noise={action_noise}",
             f"--trainer.max_steps={max(steps)}",
             f"--model.lr_scheduler.init_args.total_steps={max(steps)}",
             f"--trainer.default_root_dir={run}",

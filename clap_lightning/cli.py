@@ -10,7 +10,7 @@ import sys
 COMMANDS: dict[str, str] = {
     "evaluate": "clap_lightning.commands.evaluate:evaluate",
     "compare": "clap_lightning.commands.compare:compare",
-    "record": "clap_lightning.sim.record:record_demos",
+    "record": "clap_lightning.commands.record:record",
     "make-tiny-model": "clap_lightning.commands.make_tiny_model:make_tiny_model",
     "serve": "clap_lightning.commands.serve:serve",
     "bench": "clap_lightning.commands.bench:bench",

@@ -38,17 +38,18 @@ data:
     class_path: clap_lightning.data.SimulatorDemoSource
     init_args:
       root: data/simulator_demos
-      suite: libero_spatial
-      task_ids: [0]
-      # 0-2 train; 3 is held out (val_episodes): its loss, decoded L1 and vision gap.
-      init_states: [0, 1, 2, 3]
-      camera_size: 128
-      # Re-record each demo by executing its actions as the 1000-bin representation writes them: without it
-      # the binned chunks leave the robot a fraction of a millimetre off the demo, where the memorised model
-      # has never been (README, "What the quickstart learns").
-      replay_bins: 1000
-      # two processes render the replays (rendering dominates recording)
-      num_workers: 2
+      recording:
+        suite: libero_spatial
+        task_ids: [0]
+        # 0-2 train; 3 is held out (val_episodes): its loss, decoded L1 and vision gap.
+        init_states: [0, 1, 2, 3]
+        camera_size: 128
+        # Re-record each demo by executing its actions as the 1000-bin representation writes them: without it
+        # the binned chunks leave the robot a fraction of a millimetre off the demo, where the memorised model
+        # has never been (README, "What the quickstart learns").
+        replay_bins: 1000
+        # two processes render the replays (rendering dominates recording)
+        num_workers: 2
   val_episodes: 1
   horizon: 8
   # The observations the policy is queried with when it replays a demo: steps 0, 8, 16, ...

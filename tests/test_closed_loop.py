@@ -17,7 +17,8 @@ from clap_lightning.sim.protocol import RolloutProtocol  # noqa: E402
 
 QUICKSTART = Path(__file__).resolve().parents[1] / "configs" / "quickstart.yaml"
 CONFIG = yaml.safe_load(QUICKSTART.read_text())
-RECORDING = CONFIG["data"]["source"]["init_args"]
+SOURCE = CONFIG["data"]["source"]["init_args"]
+RECORDING = SOURCE["recording"]
 # The quickstart trains on the first init states and holds out the last val_episodes.
 TRAIN_INIT_STATES = RECORDING["init_states"][: len(RECORDING["init_states"]) - CONFIG["data"]["val_episodes"]]
 CAMERA = RECORDING["camera_size"]
@@ -28,10 +29,10 @@ def workdir(tmp_path_factory) -> Path:
     """The quickstart's demos, recorded as its config says (libero_spatial task 0, init states 0–3, 128 px,
     actions on the 1000-bin grid; ≈ 5 min), under a fresh folder that its relative paths then resolve against."""
     from clap_lightning.sim.record import record_demos
+    from clap_lightning.sim.recording import DemoRecording
 
     root = tmp_path_factory.mktemp("quickstart")
-    args = {k: v for k, v in RECORDING.items() if k != "root"}
-    record_demos(str(root / RECORDING["root"]), **args)
+    record_demos(str(root / SOURCE["root"]), DemoRecording(**RECORDING))
     return root
 
 
@@ -75,8 +76,9 @@ def test_expert_chunks_through_the_representation_text_keep_the_expert_success(w
     from clap_lightning.data import SimulatorDemoSource
     from clap_lightning.representations import ClapRepresentation
     from clap_lightning.representations.base import TokenIds
+    from clap_lightning.sim.recording import DemoRecording
 
-    source = SimulatorDemoSource(**{**RECORDING, "root": str(workdir / RECORDING["root"])})
+    source = SimulatorDemoSource(str(workdir / SOURCE["root"]), DemoRecording(**RECORDING))
     actions = np.concatenate([source.actions(e) for e in range(len(source.episodes()))])
     discretizer = Discretizer(ActionStats.from_actions(actions), 1000)
     # replay_bins: the stored actions are the binned ones the demos were re-recorded with

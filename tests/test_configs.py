@@ -93,7 +93,7 @@ def test_learning_benchmark_config_layers_on_the_quickstart(tmp_path):
     # every recorded step and images without crops or jitter; no robot state (the paper's inputs)
     assert data.train_stride == 1 and data.val_source is None
     assert data.image.crop_scale == 1.0 and data.image.brightness == 0.0 and data.image.image_size == 128
-    assert data.source.init_states == list(range(10, 20))
+    assert data.source.recording.init_states == list(range(10, 20)) and data.source.replay_bins == 1000
     assert cli.trainer.max_steps == 6000
     assert (
         cli.model.scheduler_factory(torch.optim.SGD([torch.zeros(1, requires_grad=True)], lr=1.0)).total_steps

@@ -9,30 +9,37 @@ from types import SimpleNamespace
 import numpy as np
 
 from clap_lightning.sim import record
+from clap_lightning.sim.recording import DemoRecording
+from clap_lightning.sim.rollout import EpisodeResult
+
+RECORDING = DemoRecording(init_states=[10, 11, 12, 11], camera_size=64, max_steps=100, action_noise=0.3)
 
 
-def _fake_episode(env, expert, episode, max_steps, action_noise, rng, after_success, render):
+def _fake_episode(env, policy, episode, protocol, action_noise, rng, after_success, render, on_step):
     """An "episode" whose actions are its noise draws; init state 12 fails."""
-    return {"actions": rng.normal(0.0, action_noise, (3, 7)), "success_step": 2}, episode != 12
+    result = EpisodeResult("libero_spatial", 0, episode, success=episode != 12, steps=3)
+    return result, {"actions": rng.normal(0.0, action_noise, (3, 7)), "success_step": 2}
 
 
-def _run(episodes):
-    settings = record._Settings("libero_spatial", 0, 64, 7, 100, 0, 0.3)
+def _run(positions):
+    """The demos the recording's episode runner keeps of ``positions``, as one process would record them."""
+    runner = record._EpisodeRecorder(RECORDING, render=True)
     env = SimpleNamespace(num_resets=0)
-    return record._run_episodes(env, lambda _: None, settings, episodes, render=True, say=lambda _: None)
+    results = [runner(env, ("libero_spatial", 0, p), RECORDING.protocol()) for p in positions]
+    return [result.demo for result in results if result.success]
 
 
 def test_noise_and_order_follow_the_init_state_list_not_the_split(monkeypatch):
     monkeypatch.setattr(record, "record_episode", _fake_episode)
-    episodes = list(enumerate([10, 11, 12, 11]))
-    whole = _run(episodes)
-    assert [demo[:2] for demo in whole] == [(0, 10), (1, 11), (3, 11)]  # the failure (12) is dropped
-    halves = sorted(_run(episodes[0::2]) + _run(episodes[1::2]), key=lambda demo: demo[0])
-    assert [demo[:2] for demo in halves] == [demo[:2] for demo in whole]
+    monkeypatch.setattr(record, "task_attrs", lambda env: {})
+    whole = _run([0, 1, 2, 3])
+    assert [(d["position"], d["init_state"]) for d in whole] == [(0, 10), (1, 11), (3, 11)]  # 12 is dropped
+    halves = sorted(_run([0, 2]) + _run([1, 3]), key=lambda demo: demo["position"])
+    assert [d["position"] for d in halves] == [d["position"] for d in whole]
     for one, other in zip(whole, halves, strict=True):
-        np.testing.assert_array_equal(one[3]["actions"], other[3]["actions"])
+        np.testing.assert_array_equal(one["arrays"]["actions"], other["arrays"]["actions"])
     # an init state listed twice: two different noisy demos
-    assert not np.allclose(whole[1][3]["actions"], whole[2][3]["actions"])
+    assert not np.allclose(whole[1]["arrays"]["actions"], whole[2]["arrays"]["actions"])
     # the seed is part of the draw
     expected = np.random.default_rng([7, 0, 3]).normal(0.0, 0.3, (3, 7))
-    np.testing.assert_array_equal(whole[2][3]["actions"], expected)
+    np.testing.assert_array_equal(whole[2]["arrays"]["actions"], expected)

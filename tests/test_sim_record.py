@@ -16,6 +16,7 @@ from clap_lightning.sim import record as record_module  # noqa: E402
 from clap_lightning.sim.env import LiberoEnv  # noqa: E402
 from clap_lightning.sim.protocol import WAIT_ACTION, RolloutProtocol  # noqa: E402
 from clap_lightning.sim.record import record_demos  # noqa: E402
+from clap_lightning.sim.recording import DemoRecording  # noqa: E402
 from clap_lightning.sim.suites import suite_names  # noqa: E402
 
 pytestmark = pytest.mark.sim
@@ -34,7 +35,7 @@ RECORD_ARGS = {
 def recorded_demo(tmp_path_factory) -> tuple[str, dict]:
     """One expert demo of libero_spatial task 0, init state 0 (≈ 1 min: every recorded step is rendered)."""
     output = tmp_path_factory.mktemp("demos")
-    (path,) = record_demos(str(output), **RECORD_ARGS)
+    (path,) = record_demos(str(output), DemoRecording(**RECORD_ARGS))
     return path, {"output": str(output), **RECORD_ARGS}
 
 
@@ -78,7 +79,7 @@ def test_second_call_reuses_the_cache(recorded_demo, monkeypatch):
     mtime = os.path.getmtime(path)
     monkeypatch.setattr(record_module, "LiberoEnv", _refuse_env)
     start = time.time()
-    assert record_demos(**args) == [path]
+    assert record_demos(args["output"], DemoRecording(**RECORD_ARGS)) == [path]
     assert time.time() - start < 30
     assert os.path.getmtime(path) == mtime
 
@@ -86,11 +87,11 @@ def test_second_call_reuses_the_cache(recorded_demo, monkeypatch):
 def test_unknown_suite_fails_before_building_an_env(tmp_path, monkeypatch):
     monkeypatch.setattr(record_module, "LiberoEnv", _refuse_env)
     with pytest.raises(ValueError, match="'libero_spatail' is not a LIBERO.*libero_spatial.*libero_10_swap"):
-        record_demos(str(tmp_path), suite="libero_spatail")
+        record_demos(str(tmp_path), DemoRecording(suite="libero_spatail"))
     with pytest.raises(ValueError, match="task id 10 is out of range for suite 'libero_spatial'"):
-        record_demos(str(tmp_path), task_ids=[10])
+        record_demos(str(tmp_path), DemoRecording(task_ids=[10]))
     with pytest.raises(ValueError, match=r"init states \[50\] are out of range"):
-        record_demos(str(tmp_path), init_states=[50])
+        record_demos(str(tmp_path), DemoRecording(init_states=[50]))
     assert "libero_goal_task" in suite_names()
 
 

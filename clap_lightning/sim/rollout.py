@@ -96,6 +96,8 @@ class EpisodeResult:
     """With a video: per query its step, the executed chunk and what the policy said (text, status, latency)."""
     video_path: str | None = None
     """Where ``evaluate`` wrote the video (it is in the results file; the frames are not)."""
+    demo: dict | None = field(default=None, repr=False)
+    """What ``record`` keeps of a successful episode (its per-step arrays); not in the results file."""
 
     @property
     def key(self) -> tuple[str, int, int]:
@@ -103,8 +105,8 @@ class EpisodeResult:
 
     def record(self) -> dict:
         out = asdict(self)
-        out.pop("video")
-        out.pop("notes")
+        for key in ("video", "notes", "demo"):
+            out.pop(key)
         out["seconds"] = round(self.seconds, 3)
         return out
 
@@ -334,6 +336,32 @@ def step_actor(env: EnvLike, step_policy: StepPolicy) -> Callable[[Query], np.nd
 
 EnvFactory = Callable[[str, int, RolloutProtocol], EnvLike]
 StepPolicyFactory = Callable[[], StepPolicy]
+
+
+class EpisodeRunner(Protocol):
+    """Runs one whole episode beside its env, asking nothing of the parent (in a worker, or in this process):
+    ``key`` is ``(suite, task_id, index)``, the env is ``key[:2]``'s. A step policy's runner reads the index as
+    the episode (`StepPolicyRunner`); ``record``'s as a position in its init-state list."""
+
+    def __call__(
+        self,
+        env: EnvLike,
+        key: tuple[str, int, int],
+        protocol: RolloutProtocol,
+        record_video: bool = False,
+        on_step: Callable[[int], None] | None = None,
+    ) -> EpisodeResult: ...
+
+
+@dataclass(frozen=True)
+class StepPolicyRunner:
+    """Episode ``key[2]`` with a fresh step policy from ``factory`` (picklable when the factory is)."""
+
+    factory: StepPolicyFactory
+
+    def __call__(self, env, key, protocol, record_video=False, on_step=None) -> EpisodeResult:
+        loop = episode_loop(env, key[2], protocol, False, record_video, on_step)
+        return drive(loop, step_actor(env, self.factory()))
 
 
 def libero_env(suite: str, task_id: int, protocol: RolloutProtocol) -> EnvLike:

@@ -1,9 +1,10 @@
 """Parallel episodes: spawned worker processes each own one env; the parent batches their policy queries.
 
 Each worker runs `rollout.episode_loop` for the episodes it is given. A chunk policy (the model) lives in
-the parent: the queries of all workers are answered by ONE ``policy.act`` call. A privileged step policy
-(the scripted expert) is built inside each worker instead. A worker that dies or stops making progress is
-replaced and its episode retried once, then counted as failed; every wait has a timeout.
+the parent: the queries of all workers are answered by ONE ``policy.act`` call. An `EpisodeRunner` runs whole
+episodes inside each worker instead: a privileged step policy's (the scripted expert, a replay) or ``record``'s.
+A worker that dies or stops making progress is replaced and its episode retried once, then counted as failed;
+every wait has a timeout. Evaluation, the rollout callback and recording all run on this one pool.
 """
 
 from __future__ import annotations
@@ -21,14 +22,15 @@ from clap_lightning.sim.rollout import (
     ChunkPolicy,
     EnvFactory,
     EpisodeResult,
+    EpisodeRunner,
     Query,
     StepPolicyFactory,
+    StepPolicyRunner,
     act_on_batch,
     drive,
     episode_loop,
     libero_env,
     run_episode,
-    step_actor,
 )
 
 log = logging.getLogger(__name__)
@@ -45,7 +47,7 @@ def _worker_main(
     conn: Connection,
     protocol: RolloutProtocol,
     env_factory: EnvFactory,
-    step_policy_factory: StepPolicyFactory | None,
+    runner: EpisodeRunner | None,
     parent_pid: int,
 ) -> None:
     """Worker process: run the episodes the parent sends, one env at a time (≈ 1.8 GB each)."""
@@ -69,7 +71,8 @@ def _worker_main(
             message = receive()
             if message[0] == "stop":
                 break
-            _, job, suite, task_id, episode, record_video = message
+            _, job, key, record_video = message
+            suite, task_id, episode = key
             last_beat = [time.monotonic()]
 
             def on_step(t: int, job=job, last_beat=last_beat) -> None:
@@ -92,9 +95,8 @@ def _worker_main(
                     conn.send(("result", job, result))
                     continue
             conn.send(("ready", job))  # env built (or reused): this episode's queries come soon
-            if step_policy_factory is not None:
-                loop = episode_loop(env, episode, protocol, False, record_video, on_step)
-                result = drive(loop, step_actor(env, step_policy_factory()))
+            if runner is not None:
+                result = runner(env, key, protocol, record_video, on_step)
             else:
 
                 def act(query: Query, job=job) -> tuple:
@@ -119,7 +121,9 @@ def _worker_main(
 
 
 @dataclass
-class _Job:
+class _Pending:
+    """An episode to run (or running), with the tries it has had."""
+
     key: Key
     attempts: int = 0
 
@@ -128,7 +132,7 @@ class _Job:
 class _Worker:
     process: mp.process.BaseProcess
     conn: Connection
-    job: _Job | None = None
+    job: _Pending | None = None
     job_id: int = -1
     env_key: tuple[str, int] | None = None
     last_heard: float = field(default_factory=time.monotonic)
@@ -144,8 +148,8 @@ class WorkerPool:
         num_workers: worker processes (each holds one rendering env, ≈ 1.8 GB RAM).
         protocol: the rollout protocol.
         env_factory: picklable ``(suite, task_id, protocol) -> env``; the real LIBERO env by default.
-        step_policy_factory: picklable ``() -> StepPolicy`` run inside the workers (the expert); if given,
-            no chunk policy is used.
+        runner: picklable `EpisodeRunner` that runs whole episodes inside the workers (a step policy's, see
+            `StepPolicyRunner`, or ``record``'s); if given, no chunk policy is used.
         record_video: render every step and return agentview frames with each result.
         video_keys: if given, only these episodes record a video (when ``record_video``).
         worker_timeout_s: a worker that reports no progress (step heartbeat, query, result) for this long
@@ -160,7 +164,7 @@ class WorkerPool:
         num_workers: int,
         protocol: RolloutProtocol,
         env_factory: EnvFactory = libero_env,
-        step_policy_factory: StepPolicyFactory | None = None,
+        runner: EpisodeRunner | None = None,
         record_video: bool = False,
         video_keys: set[Key] | None = None,
         worker_timeout_s: float = 600.0,
@@ -171,7 +175,7 @@ class WorkerPool:
         if num_workers < 1:
             raise ValueError(f"num_workers must be >= 1, got {num_workers}")
         self.num_workers, self.protocol = num_workers, protocol
-        self.env_factory, self.step_policy_factory = env_factory, step_policy_factory
+        self.env_factory, self.runner = env_factory, runner
         self.record_video, self.video_keys = record_video, None if video_keys is None else set(video_keys)
         self.worker_timeout_s, self.batch_wait_s, self.max_attempts = (
             worker_timeout_s,
@@ -192,7 +196,7 @@ class WorkerPool:
                 child_conn,
                 self.protocol,
                 self.env_factory,
-                self.step_policy_factory,
+                self.runner,
                 os.getpid(),
             ),
             daemon=True,
@@ -209,10 +213,8 @@ class WorkerPool:
         on_result: Callable[[EpisodeResult], None] | None = None,
     ) -> list[EpisodeResult]:
         """Run all episodes ``keys`` and return their results (in completion order)."""
-        if (policy is None) == (self.step_policy_factory is None):
-            raise ValueError(
-                "WorkerPool.run needs a chunk policy, or a step_policy_factory, not both or none"
-            )
+        if (policy is None) == (self.runner is None):
+            raise ValueError("WorkerPool.run needs a chunk policy, or a runner, not both or none")
         session = _Session(self, keys, on_result)
         try:
             session.start()
@@ -297,19 +299,25 @@ def run_episodes(
     record_video: bool = False,
     video_keys: set[Key] | None = None,
     on_result: Callable[[EpisodeResult], None] | None = None,
+    runner: EpisodeRunner | None = None,
     **pool_kwargs,
 ) -> list[EpisodeResult]:
-    """Run episodes ``keys`` with a chunk policy (queried in this process) or a step policy (in the
-    workers). ``num_workers=0`` runs everything in this process (no crash isolation; for debugging).
-    ``record_video`` records every episode, or only ``video_keys`` when given."""
+    """Run episodes ``keys`` with a chunk policy (queried in this process), a step policy (in the workers) or
+    an `EpisodeRunner` (in the workers). ``num_workers=0`` runs everything in this process (no crash isolation;
+    for debugging). ``record_video`` records every episode, or only ``video_keys`` when given."""
+    if step_policy_factory is not None:
+        if runner is not None:
+            raise ValueError("run_episodes takes a step_policy_factory or a runner, not both")
+        runner = StepPolicyRunner(step_policy_factory)
+    if (policy is None) == (runner is None):
+        raise ValueError("run_episodes needs a chunk policy, a step_policy_factory or a runner (exactly one)")
     if num_workers > 0:
-        pool = WorkerPool(
-            num_workers, protocol, env_factory, step_policy_factory, record_video, video_keys, **pool_kwargs
-        )
+        pool = WorkerPool(num_workers, protocol, env_factory, runner, record_video, video_keys, **pool_kwargs)
         return pool.run(keys, policy, on_result)
     results, env, env_key = [], None, None
     try:
-        for suite, task_id, episode in keys:
+        for key in keys:
+            suite, task_id, episode = key
             if env_key != (suite, task_id):
                 if env is not None:
                     env.close()
@@ -325,9 +333,11 @@ def run_episodes(
                     if on_result is not None:
                         on_result(result)
                     continue
-            step_policy = step_policy_factory() if step_policy_factory is not None else None
-            video = record_video and (video_keys is None or (suite, task_id, episode) in video_keys)
-            result = run_episode(env, episode, protocol, policy, step_policy, video)
+            video = record_video and (video_keys is None or key in video_keys)
+            if runner is not None:
+                result = runner(env, key, protocol, video)
+            else:
+                result = run_episode(env, episode, protocol, policy, record_video=video)
             results.append(result)
             if on_result is not None:
                 on_result(result)
@@ -342,7 +352,7 @@ class _Session:
 
     def __init__(self, pool: WorkerPool, keys: list[Key], on_result) -> None:
         self.pool, self.on_result = pool, on_result
-        self.pending = [_Job(key) for key in keys]
+        self.pending = [_Pending(key) for key in keys]
         self.results: list[EpisodeResult] = []
         self.workers: list[_Worker] = []
         self.startup_deaths = 0
@@ -373,7 +383,7 @@ class _Session:
         worker.env_ready, worker.query = False, None
         worker.last_heard = time.monotonic()
         video = pool.record_video and (pool.video_keys is None or job.key in pool.video_keys)
-        worker.conn.send(("run", worker.job_id, *job.key, video))
+        worker.conn.send(("run", worker.job_id, job.key, video))
 
     def receive(self, worker: _Worker, ready: list, now: float) -> bool:
         """Read a worker's messages; True when it sent a query."""

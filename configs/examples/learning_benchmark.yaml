@@ -27,10 +27,11 @@ data:
     class_path: clap_lightning.data.SimulatorDemoSource
     init_args:
       root: data/bench_demos
-      init_states: [10, 11, 12, 13, 14, 15, 16, 17, 18, 19]
-      # the quickstart's binned replays (bench_learning.py --replay_bins sets it): the demos' actions on the
-      # policy's grid, their rendering in two processes
-      replay_bins: 1000
+      recording:
+        init_states: [10, 11, 12, 13, 14, 15, 16, 17, 18, 19]
+        # the quickstart's binned replays (bench_learning.py --replay_bins sets it): the demos' actions on the
+        # policy's grid, their rendering in two processes
+        replay_bins: 1000
   # every recorded step (the quickstart trains on every 8th): a policy queried at every step sees them all
   train_stride: 1
   val_source: null
