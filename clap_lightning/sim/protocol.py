@@ -11,6 +11,7 @@ import warnings
 from dataclasses import dataclass, field
 from typing import Any
 
+from clap_lightning.representations.base import HORIZON
 from clap_lightning.sim.instruction import TASK_LANGUAGE, check_convention
 from clap_lightning.sim.suites import SUITES, Suite, check_task_ids
 
@@ -33,8 +34,8 @@ class RolloutProtocol:
         max_steps: policy step limit for every suite; ``None`` takes each base suite's published limit
             (220 / 280 / 300 / 520, 400 for libero_90; PRO suites take their base suite's).
         action_horizon: steps of each predicted chunk that are executed open-loop before the policy is
-            queried again: the published CLAP / VLA-0 protocol executes 8 (a policy must predict at least as
-            many; ``settle_protocol`` checks it).
+            queried again: the published CLAP / VLA-0 protocol executes the action format's whole chunk
+            (``representations.base.HORIZON``, 8); a policy must predict at least as many (``settle_protocol``).
         replan_steps: overrides ``action_horizon`` (e.g. 5 as in openpi); ``None`` uses ``action_horizon``.
         ensemble: temporal ensembling (VLA-0's LIBERO protocol): the policy is queried at every step and the
             executed action is the weighted mean of every chunk that covers the step, the newest with weight 1
@@ -58,7 +59,7 @@ class RolloutProtocol:
     num_wait_steps: int = NUM_WAIT_STEPS
     wait_action: list[float] = field(default_factory=lambda: list(WAIT_ACTION))
     max_steps: int | None = None
-    action_horizon: int = 8
+    action_horizon: int = HORIZON
     replan_steps: int | None = None
     ensemble: float | None = None
     camera_size: int = 256
