@@ -51,7 +51,6 @@ data:
         # two processes render the replays (rendering dominates recording)
         num_workers: 2
   val_episodes: 1
-  horizon: 8
   # The observations the policy is queried with when it replays a demo: steps 0, 8, 16, ...
   train_stride: 8
   state: true

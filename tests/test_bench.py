@@ -21,7 +21,7 @@ def checkpoint(clap_checkpoint):
 
 def test_bench_runs_every_path_on_the_same_queries(checkpoint, tmp_path):
     out = tmp_path / "bench.json"
-    report = bench(checkpoint, queries=2, warmup=1, output=str(out))
+    report = bench(checkpoint, queries=2, warmup=0, output=str(out))  # timing is not the subject here
     methods = report["methods"]
     assert list(methods) == ["generate+grammar", "generate+digits (VLA-0)", "fast (cold)", "fast (stream)"]
     for name in ("fast (cold)", "fast (stream)"):

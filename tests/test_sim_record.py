@@ -18,6 +18,7 @@ from clap_lightning.sim.protocol import WAIT_ACTION, RolloutProtocol  # noqa: E4
 from clap_lightning.sim.record import record_demos  # noqa: E402
 from clap_lightning.sim.recording import DemoRecording  # noqa: E402
 from clap_lightning.sim.suites import suite_names  # noqa: E402
+from tests.conftest import shared_artifact  # noqa: E402
 
 pytestmark = pytest.mark.sim
 
@@ -34,8 +35,10 @@ RECORD_ARGS = {
 @pytest.fixture(scope="session")
 def recorded_demo(tmp_path_factory) -> tuple[str, dict]:
     """One expert demo of libero_spatial task 0, init state 0 (≈ 1 min: every recorded step is rendered)."""
-    output = tmp_path_factory.mktemp("demos")
-    (path,) = record_demos(str(output), DemoRecording(**RECORD_ARGS))
+    output = shared_artifact(
+        tmp_path_factory, "one-demo", lambda folder: record_demos(str(folder), DemoRecording(**RECORD_ARGS))
+    )
+    (path,) = record_demos(str(output), DemoRecording(**RECORD_ARGS))  # the cache's answer
     return path, {"output": str(output), **RECORD_ARGS}
 
 
