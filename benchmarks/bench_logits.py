@@ -11,8 +11,10 @@ own: on CUDA ``torch.cuda.max_memory_allocated`` above the memory held before th
 (VmHWM, reset before the measured steps) above the RSS before them, with glibc's mmap threshold fixed at 128 KiB in
 the variant's process (``MALLOC_MMAP_THRESHOLD_``) so that freed tensors leave the RSS: with its default, growing
 threshold the gradients of the warm-up step stay resident and later steps reuse them unseen. Tokens/s counts every
-token of the batch (image tokens included); MFU is 6 × parameters × tokens/s over ``--peak-tflops`` (given, or
-known for H100/H200 bf16), 8 × with gradient checkpointing.
+token of the batch (image tokens included). MFU and HFU count each part over the rows it sees (``flops.py``: the
+decoder per text position, the vision tower per patch, the LM head where logits are computed; HFU adds the forward
+that gradient checkpointing recomputes), over ``--peak-tflops`` or the exact device's dense peak; an unknown device
+prints no MFU.
 
     python benchmarks/bench_logits.py [--batch-size 4] [--steps 3] [--vocab-size 248320] [--size 0.8B]
 """
@@ -27,6 +29,9 @@ import sys
 import time
 
 import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # flops.py beside this file
+from flops import peak_tflops  # noqa: E402
 
 
 def random_batch(module, batch_size: int, image_size: int = 224, seed: int = 0):
@@ -127,7 +132,12 @@ def run_variant(
     seconds = (time.perf_counter() - start) / steps
     tokens = int(batch["attention_mask"].sum())
     supervised = int((batch["labels"] != -100).sum())
+    from flops import step_flops
+
+    head_positions = supervised if variant in ("supervised", "chunked") else int(inputs["input_ids"].numel())
+    counted = step_flops(module.backbone.model, inputs, head_positions, gradient_checkpointing)
     return {
+        **counted,
         "variant": variant,
         "parameters": sum(p.numel() for p in module.parameters()),
         "tokens_per_s": tokens / seconds,
@@ -138,17 +148,6 @@ def run_variant(
         "supervised_tokens": supervised,
         "device": device,
     }
-
-
-PEAK_TFLOPS = {"H100": 989.0, "H200": 989.0}
-"""Dense bf16 peak of the GPUs the suite is sized for (SXM), for MFU."""
-
-
-def peak_tflops(device_name: str, dtype: str) -> float | None:
-    """The dense peak for MFU, when the device and dtype are known (bf16 / fp16 on an H100 / H200)."""
-    if dtype not in ("bfloat16", "float16"):
-        return None
-    return next((v for k, v in PEAK_TFLOPS.items() if k in device_name), None)
 
 
 def compare(
@@ -175,10 +174,9 @@ def compare(
         if done.returncode != 0:
             raise RuntimeError(f"bench_logits variant {variant!r} failed:\n{done.stderr[-3000:]}")
         row = json.loads(done.stdout.strip().splitlines()[-1])
-        if peak is None:
-            peak = peak_tflops(row.get("device_name", ""), dtype)
-        flops = (8 if gradient_checkpointing else 6) * row["parameters"] * row["tokens_per_s"]
-        row["mfu"] = None if peak is None else flops / (peak * 1e12)
+        device_peak = peak if peak is not None else peak_tflops(row.get("device_name", ""), dtype)
+        for name, flops in (("mfu", row["model_flops"]), ("hfu", row["hardware_flops"])):
+            row[name] = None if device_peak is None else flops / row["seconds"] / (device_peak * 1e12)
         results[variant] = row
     return results
 
@@ -217,10 +215,13 @@ def main() -> None:
         f"device {f['device_name']}, size {args.size} ({f['parameters'] / 1e6:.1f} M parameters), {args.dtype}, "
         f"vocab {args.vocab_size}, batch {args.batch_size}, {f['tokens']} tokens ({f['supervised_tokens']} "
         f"supervised), gradient checkpointing {'on' if args.gradient_checkpointing else 'off'}, mean of "
-        f"{args.steps} steps"
+        f"{args.steps} steps; {f['text_parameters'] / 1e6:.1f} M decoder weights over {f['text_positions']} "
+        f"positions, {f['vision_parameters'] / 1e6:.1f} M vision weights over {f['patches']} patches, "
+        f"{f['head_parameters'] / 1e6:.1f} M LM-head weights"
     )
     print(
-        f"{'variant':<40}{'step time (s)':>14}{'tokens/s':>10}{'MFU':>7}{'peak memory (MiB)':>20}{'loss':>10}"
+        f"{'variant':<40}{'step time (s)':>14}{'tokens/s':>10}{'MFU':>7}{'HFU':>7}{'peak memory (MiB)':>20}"
+        f"{'loss':>10}"
     )
     names = {
         "full": "model(**batch, labels=...)",
@@ -231,9 +232,9 @@ def main() -> None:
         if key not in results:
             continue
         r = results[key]
-        mfu = "—" if r["mfu"] is None else f"{r['mfu']:.1%}"
+        mfu, hfu = ("—" if r[k] is None else f"{r[k]:.1%}" for k in ("mfu", "hfu"))
         print(
-            f"{name:<40}{r['seconds']:>14.3f}{r['tokens_per_s']:>10.0f}{mfu:>7}"
+            f"{name:<40}{r['seconds']:>14.3f}{r['tokens_per_s']:>10.0f}{mfu:>7}{hfu:>7}"
             f"{r['peak_bytes'] / 2**20:>20.1f}{r['loss']:>10.4f}"
         )
     for key in [k for k in ("supervised", "chunked") if k in results]:

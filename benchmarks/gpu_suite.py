@@ -13,7 +13,8 @@ Sections, each row side by side in this one run:
   action grammar (the reference tokens) and the fast decoder (cold and with stream drafts), CLAP, batch 1 and 8,
   with ``torch.compile`` off and on; forward passes, and whether the tokens are identical to the reference.
 - ``train``: a training step (chunked cross-entropy, the module's default) with gradient checkpointing off and
-  on: tokens/s, MFU (6 or 8 × parameters × tokens/s over the device's dense peak) and peak memory; plus
+  on: tokens/s, MFU and HFU (``flops.py``: each part over the rows it sees, over the exact device's dense peak;
+  none on an unknown device) and peak memory; plus
   ``model(**batch, labels=...)`` for the memory ratio. Each in its own process (``bench_logits.py``).
 - ``evaluate``: LIBERO episodes per minute through ``evaluate`` with 1 and N simulator workers, the policy's
   queries batched across workers (skipped when the simulator is not installed, and in ``--cpu``).
@@ -153,7 +154,7 @@ def _train(size, dtype, batch, steps) -> list[dict]:
                 {
                     "section": "train", "size": size, "method": "model(**batch, labels)" if variant == "full"
                     else "chunked CE", "setting": f"batch {batch}, checkpointing {checkpointing}",
-                    "seconds": r["seconds"], "tokens_per_s": r["tokens_per_s"], "mfu": r["mfu"],
+                    "seconds": r["seconds"], "tokens_per_s": r["tokens_per_s"], "mfu": r["mfu"], "hfu": r["hfu"],
                     "peak_mib": r["peak_bytes"] / 2**20,
                     "ratio": None if full is None or variant == "full" else r["peak_bytes"] / max(full["peak_bytes"], 1),
                 }
@@ -218,14 +219,14 @@ def _print(rows: list[dict], device: str, seconds: float) -> None:
     print(f"\ngpu_suite on {device}, {seconds / 60:.1f} min")
     print(
         f"{'section':9} {'size':5} {'setting':28} {'method':26} {'seconds':>8} {'passes':>7} {'tok/s':>8} "
-        f"{'MFU':>6} {'peak MiB':>9} {'ident.':>6} {'ratio':>6}"
+        f"{'MFU':>6} {'HFU':>6} {'peak MiB':>9} {'ident.':>6} {'ratio':>6}"
     )
     for r in rows:
         extra = r.get("episodes_per_min")
         rate = r.get("tokens_per_s") if extra is None else extra
         print(
             f"{r['section']:9} {r['size']:5} {r['setting']:28} {r['method']:26} {cell(r['seconds'], '8.3f')} "
-            f"{cell(r.get('forward_passes'), '7.1f')} {cell(rate, '8.1f')} {cell(r.get('mfu'), '6.1%')} "
+            f"{cell(r.get('forward_passes'), '7.1f')} {cell(rate, '8.1f')} {cell(r.get('mfu'), '6.1%')} {cell(r.get('hfu'), '6.1%')} "
             f"{cell(r.get('peak_mib'), '9.0f')} {str(r.get('identical', '—')):>6} {cell(r.get('ratio'), '6.2f')}"
         )
     print("(evaluate rows: the tok/s column is episodes per minute; ratio: decode latency / plain generate, "
