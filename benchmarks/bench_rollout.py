@@ -50,7 +50,7 @@ def bench_rollout(
     renderer = select_renderer()
     # the still policy declares no instruction convention: the base suites' standard one
     protocol = RolloutProtocol(max_steps=max_steps, camera_size=camera_size, instruction="task_language")
-    keys = episode_keys([suite], [task_id], episodes)
+    keys = episode_keys([suite], [task_id], list(range(episodes)))
     rows = []
     for render_every_step in (False, True):
         for num_workers in workers:

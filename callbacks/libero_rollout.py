@@ -16,6 +16,7 @@ from clap_lightning.progress import EpisodeProgress
 from clap_lightning.sim.protocol import (
     RolloutProtocol,
     episode_keys,
+    select_init_states,
     settle_protocol,
     shard,
     validate_selection,
@@ -35,7 +36,10 @@ class LiberoRolloutCallback(Callback):
     Args:
         suites: suites to roll out (LIBERO or LIBERO-PRO names, e.g. ``libero_spatial``, ``libero_goal_swap``).
         task_ids: task indices in every suite; None takes all.
-        episodes_per_task: episodes per task (init states 0..n-1).
+        episodes_per_task: episodes per task, from init states ``0 .. n - 1``; None: 2, or ``init_states``.
+        init_states: the init states of every task instead, a list (``[30, 31]``) or a range ``"30:50"``
+            (30 .. 49); episode ``i`` starts from init state ``i`` and the ``i``-th placement of the seeded
+            stream, as in ``evaluate``.
         every_n_epochs: roll out after every n-th train epoch.
         num_workers: simulator worker processes per rank (≈ 2 GB RAM each); 0 runs in the trainer process.
         record_video: record and log videos of up to ``max_videos`` episodes (renders every step: slow).
@@ -54,7 +58,8 @@ class LiberoRolloutCallback(Callback):
         self,
         suites: list[str] = ["libero_spatial"],  # noqa: B006 (jsonargparse shows list defaults)
         task_ids: list[int] | None = None,
-        episodes_per_task: int = 2,
+        episodes_per_task: int | None = None,
+        init_states: list[int] | str | None = None,
         every_n_epochs: int = 1,
         num_workers: int = 1,
         record_video: bool = False,
@@ -63,12 +68,13 @@ class LiberoRolloutCallback(Callback):
         worker_timeout_s: float = 600.0,
         env_factory: EnvFactory | None = None,
     ):
-        validate_selection(list(suites), task_ids, episodes_per_task)
+        self.init_states = select_init_states(init_states, episodes_per_task, default=2)
+        validate_selection(list(suites), task_ids, self.init_states)
         if every_n_epochs < 1:
             raise ValueError(f"every_n_epochs must be >= 1, got {every_n_epochs}")
         if num_workers < 0:
             raise ValueError(f"num_workers must be >= 0, got {num_workers}")
-        self.suites, self.task_ids, self.episodes_per_task = list(suites), task_ids, episodes_per_task
+        self.suites, self.task_ids = list(suites), task_ids
         self.every_n_epochs, self.num_workers = every_n_epochs, num_workers
         self.record_video, self.max_videos = record_video, max_videos
         self.configured = protocol if protocol is not None else RolloutProtocol()
@@ -85,7 +91,7 @@ class LiberoRolloutCallback(Callback):
             raise TypeError(
                 f"LiberoRolloutCallback needs {type(pl_module).__name__}.as_policy() returning a policy"
             )
-        all_keys = episode_keys(self.suites, self.task_ids, self.episodes_per_task)
+        all_keys = episode_keys(self.suites, self.task_ids, self.init_states)
         keys = shard(all_keys, trainer.global_rank, trainer.world_size)
         video_keys = self._video_keys(keys) if self.record_video and trainer.global_rank == 0 else set()
         was_training = pl_module.training

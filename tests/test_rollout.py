@@ -12,7 +12,13 @@ import torch
 
 from callbacks import LiberoRolloutCallback
 from clap_lightning.commands.evaluate import evaluate
-from clap_lightning.sim.protocol import RolloutProtocol, episode_keys, shard, validate_selection
+from clap_lightning.sim.protocol import (
+    RolloutProtocol,
+    episode_keys,
+    select_init_states,
+    shard,
+    validate_selection,
+)
 from clap_lightning.sim.rollout import run_episode
 from clap_lightning.sim.suites import Suite
 from clap_lightning.sim.summary import summarize, wilson_interval
@@ -143,16 +149,30 @@ def test_wilson_interval_and_summary():
 
 def test_selection_is_validated():
     with pytest.raises(ValueError, match="'libero_foo' is not a supported suite"):
-        validate_selection(["libero_foo"], None, 2)
+        validate_selection(["libero_foo"], None, [0, 1])
     with pytest.raises(ValueError, match="task id 10 is out of range for suite 'libero_goal'"):
-        validate_selection(["libero_goal"], [10], 2)
-    validate_selection(["libero_90"], [89], 50)
-    with pytest.raises(ValueError, match="episodes_per_task"):
-        validate_selection(["libero_goal"], None, 51)
+        validate_selection(["libero_goal"], [10], [0, 1])
+    validate_selection(["libero_90"], [89], list(range(50)))
+    with pytest.raises(
+        ValueError, match=r"init states \[50\] are out of range for suite 'libero_goal' \(init states 0..49\)"
+    ):
+        validate_selection(["libero_goal"], None, select_init_states(episodes_per_task=51))
+
+
+def test_init_state_selection_lists_ranges_and_the_episodes_per_task_default():
+    assert select_init_states() == list(range(50))
+    assert select_init_states(episodes_per_task=3) == [0, 1, 2]
+    assert select_init_states("30:33") == [30, 31, 32] and select_init_states([31, 30]) == [31, 30]
+    for bad, match in (("30-50", "not a range"), ("5:5", "selects no init state"), ([3, 3], "duplicates")):
+        with pytest.raises(ValueError, match=match):
+            select_init_states(bad)
+    with pytest.raises(ValueError, match="not both"):
+        select_init_states([1], episodes_per_task=2)
+    assert [k[2] for k in episode_keys(["libero_goal"], [0], select_init_states("30:32"))] == [30, 31]
 
 
 def test_sharding_covers_every_episode_once():
-    keys = episode_keys(["libero_spatial", "libero_goal_swap"], [0, 3], 5)
+    keys = episode_keys(["libero_spatial", "libero_goal_swap"], [0, 3], list(range(5)))
     shards = [shard(keys, r, 3) for r in range(3)]
     assert sorted(k for s in shards for k in s) == sorted(keys) and len(keys) == 20
     assert shards[1] == keys[1::3]
@@ -239,7 +259,7 @@ def test_evaluate_writes_results_and_resumes(tmp_path):
 
 
 def test_workers_batch_queries_into_one_call_and_match_in_process(tmp_path):
-    keys = episode_keys(["libero_spatial"], [0, 1], 2)
+    keys = episode_keys(["libero_spatial"], [0, 1], [0, 1])
     protocol = RolloutProtocol(max_steps=24)
     policy = FakeChunkPolicy(STILL)
     # both workers' first envs are built together, however unevenly the two processes start
@@ -256,7 +276,7 @@ def test_workers_batch_queries_into_one_call_and_match_in_process(tmp_path):
 
 
 def test_killed_worker_is_retried_then_counted_failed_without_hanging(tmp_path):
-    keys = episode_keys(["libero_spatial"], [0], 3)
+    keys = episode_keys(["libero_spatial"], [0], [0, 1, 2])
     faults = {("libero_spatial", 0, 0): (15, "kill"), ("libero_spatial", 0, 2): (5, "kill")}
     once = tmp_path / "once"
     once.mkdir()
@@ -361,6 +381,43 @@ def test_callback_shards_by_rank(monkeypatch):
     )
     callback.on_train_epoch_end(trainer, module)
     assert seen["keys"] == [("libero_goal", 0, 1), ("libero_goal", 1, 0), ("libero_goal", 1, 2)]
+    callback = LiberoRolloutCallback(suites=["libero_goal"], task_ids=[0], init_states="30:33", num_workers=0)
+    trainer.global_rank = 0
+    callback.on_train_epoch_end(trainer, module)
+    assert seen["keys"] == [("libero_goal", 0, 30), ("libero_goal", 0, 32)]
+    with pytest.raises(ValueError, match=r"init states \[50\] are out of range for suite 'libero_goal'"):
+        LiberoRolloutCallback(suites=["libero_goal"], init_states=[49, 50], env_factory=_never_built)
+
+
+def test_evaluate_on_chosen_init_states_keys_results_and_resume_on_them(tmp_path):
+    output = tmp_path / "results.json"
+    common = dict(
+        suites=["libero_goal"], task_ids=[0], num_workers=0, progress=False, output=str(output),
+        env_factory=fake_env_factory(), policy_factory=FakeChunkPolicy,
+    )  # fmt: skip
+    data = evaluate(init_states="31:33", **common)
+    # episode i is init state i: the fake goal depends on it (0.5 + 0.05 * (i % 5)), so the step counts do too
+    assert [(e["episode"], e["steps"]) for e in data["episodes"]] == [(31, 10 + 11), (32, 10 + 12)]
+    assert data["fingerprint"]["init_states"] == [31, 32] and data["complete"]
+    with pytest.raises(
+        ValueError, match=r"init states \[31, 32\] that this run does not select \(init states 0..1\)"
+    ):
+        evaluate(episodes_per_task=2, **common)  # 0 .. 1 never resumes a file of 31 .. 32
+    data = evaluate(init_states=[30, 31, 32], **common)  # a selection holding the file's episodes resumes it
+    assert [e["episode"] for e in data["episodes"]] == [30, 31, 32] and data["overall"]["episodes"] == 3
+    with pytest.raises(
+        ValueError,
+        match=r"init states \[50, 51\] are out of range for suite 'libero_goal' \(init states 0..49\)",
+    ):
+        evaluate(policy="expert", suites=["libero_goal"], init_states="48:52", env_factory=_never_built)
+    with pytest.raises(ValueError, match="not both"):
+        evaluate(
+            policy="expert",
+            suites=["libero_goal"],
+            init_states=[1],
+            episodes_per_task=2,
+            env_factory=_never_built,
+        )
 
 
 def test_evaluate_refuses_a_checkpoint_trained_on_another_instruction_convention(tmp_path):

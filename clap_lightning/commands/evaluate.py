@@ -19,7 +19,8 @@ def evaluate(
     output: str = "eval_results.json",
     suites: list[str] = DEFAULT_SUITES,
     task_ids: list[int] | None = None,
-    episodes_per_task: int = 50,
+    episodes_per_task: int | None = None,
+    init_states: list[int] | str | None = None,
     num_workers: int = 1,
     protocol: RolloutProtocol | None = None,
     record_video: bool = False,
@@ -47,7 +48,11 @@ def evaluate(
             it as ``<output stem>.png``.
         suites: suites to run, e.g. libero_spatial, libero_goal_swap (LIBERO-PRO: <suite>_lan/_object/_swap/_task).
         task_ids: task indices to run in every suite; None runs all.
-        episodes_per_task: episodes per task (1..50; 50 is the comparable protocol).
+        episodes_per_task: init states ``0 .. N - 1`` of every task; None: all 50 (the comparable protocol), or
+            ``init_states``.
+        init_states: the init states of every task instead, a list (``[30, 31]``) or a range ``"30:50"``
+            (30 .. 49); episode ``i`` is init state ``i`` with the ``i``-th placement of the seeded stream
+            whichever others run. A results file is resumed only by a selection holding all its init states.
         num_workers: parallel simulator processes (≈ 2 GB RAM each); 0 runs in this process.
         protocol: how episodes are run and judged (``RolloutProtocol``: seed, wait steps, step limits, chunk
             execution or temporal ensembling, camera size, hard reset, instruction convention), given as
@@ -72,7 +77,7 @@ def evaluate(
         The results file content (with ``compare``: the comparison).
     """
     from clap_lightning.sim.evaluate import EvaluatedPolicy, checkpoint_policy, run_evaluation
-    from clap_lightning.sim.protocol import episode_keys
+    from clap_lightning.sim.protocol import episode_keys, select_init_states
 
     if compare is not None:
         from clap_lightning.commands.compare import compare as compare_files
@@ -86,6 +91,8 @@ def evaluate(
         raise ValueError(f"policy must be one of {POLICIES}, got {policy!r}")
     if demos is not None and policy != "replay":
         raise ValueError(f"--demos is read by --policy replay only; got --policy {policy}")
+    # the selection is checked against the suite table before a checkpoint or a demo is read
+    keys = episode_keys(list(suites), task_ids, select_init_states(init_states, episodes_per_task))
     record = {"kind": policy, "checkpoint": str(Path(checkpoint).resolve()) if checkpoint else None}
     if policy == "model" and policy_factory is None:
         if checkpoint is None:
@@ -99,7 +106,6 @@ def evaluate(
         evaluated = EvaluatedPolicy(
             record, step_policy_factory=policy_factory or _step_policies(policy, demos)
         )
-    keys = episode_keys(list(suites), task_ids, episodes_per_task)
     return run_evaluation(
         evaluated, keys, output, protocol, num_workers, record_video, overwrite, progress, env_factory
     )

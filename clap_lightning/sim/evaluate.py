@@ -114,7 +114,9 @@ def run_evaluation(
     else:
         renderer = getattr(env_factory, "renderer", "custom")
     suites = list(dict.fromkeys(key[0] for key in keys))
-    header = {"policy": policy.record, "fingerprint": protocol_fingerprint(protocol, suites, renderer)}
+    init_states = sorted({key[2] for key in keys})
+    fingerprint = protocol_fingerprint(protocol, suites, renderer, init_states)
+    header = {"policy": policy.record, "fingerprint": fingerprint}
     shards = Shards.from_environment()
     if shards.distributed:
         if overwrite and shards.rank == 0:

@@ -13,7 +13,7 @@ from typing import Any
 
 from clap_lightning.representations.base import HORIZON
 from clap_lightning.sim.instruction import TASK_LANGUAGE, check_convention
-from clap_lightning.sim.suites import SUITES, Suite, check_task_ids
+from clap_lightning.sim.suites import SUITES, Suite, check_init_states, check_task_ids
 
 NUM_WAIT_STEPS = 10
 """Steps of :data:`WAIT_ACTION` the standard protocol runs after ``set_init_state`` before the policy acts."""
@@ -139,31 +139,70 @@ def settle_protocol(protocol: RolloutProtocol, policy: Any = None) -> RolloutPro
     return protocol
 
 
-def validate_selection(suites: list[str], task_ids: list[int] | None, episodes_per_task: int) -> None:
-    """Fail before any env is built: unknown suites, out-of-range task ids, too many episodes per task."""
+def select_init_states(
+    init_states: list[int] | str | None = None, episodes_per_task: int | None = None, default: int = 50
+) -> list[int]:
+    """The init states a selection runs in every task: ``init_states`` (a list, or a range ``"start:stop"``:
+    ``"30:50"`` is 30 .. 49), else ``0 .. episodes_per_task - 1``, else ``0 .. default - 1``. Episode ``i``
+    starts from init state ``i`` (and the ``i``-th placement of the seeded stream), whichever others run.
+
+    Raises:
+        ValueError: both given, a malformed range, an empty list, duplicates, or fewer than one episode.
+    """
+    if init_states is not None and episodes_per_task is not None:
+        raise ValueError(
+            f"give init_states ({init_states!r}) or episodes_per_task ({episodes_per_task}), not both"
+        )
+    if init_states is None:
+        count = default if episodes_per_task is None else episodes_per_task
+        if count < 1:
+            raise ValueError(f"episodes_per_task must be >= 1 (init states 0 .. n - 1), got {count}")
+        return list(range(count))
+    if isinstance(init_states, str):
+        start, colon, stop = init_states.partition(":")
+        try:
+            if not colon:
+                raise ValueError
+            selected = list(range(int(start), int(stop)))
+        except ValueError:
+            raise ValueError(
+                f"init_states {init_states!r} is not a range 'start:stop' ('30:50' is 30 .. 49) or a list"
+            ) from None
+    else:
+        selected = [int(i) for i in init_states]
+    if not selected:
+        raise ValueError(f"init_states {init_states!r} selects no init state")
+    if len(set(selected)) != len(selected):
+        raise ValueError(f"init_states has duplicates: {selected}")
+    return selected
+
+
+def validate_selection(suites: list[str], task_ids: list[int] | None, init_states: list[int]) -> None:
+    """Fail before any env is built: unknown suites, out-of-range task ids or init states (the suite table's
+    counts), duplicates."""
     if not suites:
         raise ValueError("suites is empty; pick at least one of: " + ", ".join(SUITES))
     table = [Suite.of(name) for name in suites]
     if len(set(suites)) != len(suites):
         raise ValueError(f"suites has duplicates: {suites}")
+    if not init_states or len(set(init_states)) != len(init_states):
+        raise ValueError(f"init_states must be distinct and at least one, got {init_states}")
     for entry in table:
-        if not 1 <= episodes_per_task <= entry.init_states:
-            raise ValueError(
-                f"episodes_per_task must be in 1..{entry.init_states} (one init state each), got {episodes_per_task}"
-            )
+        check_init_states(entry.name, None, init_states, entry.init_states)
         check_task_ids(entry.name, task_ids or [], entry.num_tasks)
 
 
 def episode_keys(
-    suites: list[str], task_ids: list[int] | None, episodes_per_task: int
+    suites: list[str], task_ids: list[int] | None, init_states: list[int]
 ) -> list[tuple[str, int, int]]:
-    """All ``(suite, task_id, episode)`` of a selection, grouped by task (one env per task)."""
-    validate_selection(suites, task_ids, episodes_per_task)
+    """All ``(suite, task_id, init state)`` of a selection, grouped by task (one env per task); the third entry
+    is the episode: init state ``i`` with the ``i``-th placement of the seeded stream."""
+    validate_selection(suites, task_ids, init_states)
     return [
         (suite, task_id, episode)
         for suite in suites
         for task_id in (task_ids if task_ids is not None else range(Suite.of(suite).num_tasks))
-        for episode in range(episodes_per_task)
+        for episode in init_states
     ]
 
 

@@ -16,12 +16,16 @@ from clap_lightning.sim.summary import summarize
 RESULTS_VERSION = 1
 
 
-def protocol_fingerprint(protocol: RolloutProtocol, suites: list[str], renderer: str | None) -> dict:
-    """Everything that must match for two results to be comparable (and for a file to be resumed)."""
+def protocol_fingerprint(
+    protocol: RolloutProtocol, suites: list[str], renderer: str | None, init_states: list[int]
+) -> dict:
+    """Everything that must match for two results to be comparable (and for a file to be resumed); the init
+    states are the selection run (a file is resumed only by a selection that holds all of its episodes)."""
     from clap_lightning.sim.env import package_versions
 
     return {
         "protocol": protocol.to_dict(),
+        "init_states": sorted(init_states),
         "step_limits": {suite: protocol.step_limit(suite) for suite in suites},
         "versions": package_versions(),
         "renderer": renderer,
@@ -29,6 +33,17 @@ def protocol_fingerprint(protocol: RolloutProtocol, suites: list[str], renderer:
         "frames": "upright: the env wrapper rotates LIBERO's raw frames by 180°, the policy never flips",
         "episode_placement": "episode i: init state i and the i-th reset of the seeded stream (sequential run)",
     }
+
+
+def _ranges(values: list[int]) -> str:
+    """``[0, 1, 2, 5]`` → ``0..2, 5``: a selection in an error message."""
+    runs: list[list[int]] = []
+    for value in sorted(values):
+        if runs and value == runs[-1][1] + 1:
+            runs[-1][1] = value
+        else:
+            runs.append([value, value])
+    return ", ".join(f"{a}..{b}" if b > a else f"{a}" for a, b in runs)
 
 
 class ResultsFile:
@@ -69,7 +84,15 @@ class ResultsFile:
                     f"{self.path} was written with a different {name}: {stored!r} (file) vs {current!r} (now); "
                     "use another --output or pass --overwrite true"
                 )
-        for record in data.get("episodes", []):
+        episodes = data.get("episodes", [])
+        selected = current_fp.get("init_states")
+        outside = sorted({r["episode"] for r in episodes} - set(selected)) if selected is not None else []
+        if outside:  # the file's summary would mix them into this selection's
+            raise ValueError(
+                f"{self.path} holds episodes from init states {outside} that this run does not select "
+                f"(init states {_ranges(selected)}); select them too, use another --output or pass --overwrite true"
+            )
+        for record in episodes:
             self.episodes[(record["suite"], record["task_id"], record["episode"])] = record
 
     def add(self, result: EpisodeResult) -> None:

@@ -97,10 +97,10 @@ def check_task_ids(suite_name: str, task_ids, num_tasks: int) -> None:
             )
 
 
-def check_init_states(suite_name: str, task_id: int, init_states, count: int) -> None:
-    """Refuse init-state indices outside ``0 .. count - 1`` of one task."""
+def check_init_states(suite_name: str, task_id: int | None, init_states, count: int) -> None:
+    """Refuse init-state indices outside ``0 .. count - 1`` of one task (``task_id``) or of every task of the
+    suite (``task_id`` None: the table's count)."""
     bad = [i for i in init_states if not 0 <= i < count]
     if bad:
-        raise ValueError(
-            f"init states {bad} are out of range for {suite_name!r} task {task_id} ({count} init states)"
-        )
+        where = f"suite {suite_name!r}" if task_id is None else f"{suite_name!r} task {task_id}"
+        raise ValueError(f"init states {bad} are out of range for {where} (init states 0..{count - 1})")
