@@ -100,6 +100,35 @@ def test_temporal_ensembling_queries_every_step_and_weights_newest_one_older_hal
         RolloutProtocol(ensemble=-0.5)
 
 
+def test_ensembled_gripper_is_snapped_to_open_or_close_as_vla0_does():
+    class Flipping:
+        """Chunks of 3 steps whose gripper command is, per query, close, open, open, close, ..."""
+
+        horizon, calls = 3, 0
+
+        def act(self, observations):
+            gripper = [1.0, -1.0, -1.0, 1.0][self.calls % 4]
+            self.calls += 1
+            return np.tile([0, 0, 0, 0, 0, 0, gripper], (len(observations), self.horizon, 1))
+
+    def executed_grippers(protocol, policy):
+        env, grippers = FakeLiberoEnv("libero_spatial", 0), []
+        step = env.step
+        env.step = lambda action, render=True: grippers.append(action[6]) or step(action, render)
+        run_episode(env, 0, protocol, policy=policy)
+        return grippers
+
+    ensembled = dict(max_steps=4, num_wait_steps=0, ensemble=0.5)
+    # the weighted means 1, (0.5 - 1) / 1.5, (0.5 - 0.5 - 1) / 2 and (-0.5 - 0.5 + 1) / 2 (the first chunk expired)
+    unsnapped = executed_grippers(RolloutProtocol(**ensembled, snap_gripper=False), Flipping())
+    assert unsnapped == pytest.approx([1.0, -1 / 3, -0.5, 0.0])
+    assert executed_grippers(RolloutProtocol(**ensembled), Flipping()) == [1.0, -1.0, -1.0, -1.0]  # 0 opens
+    # without ensembling the chunks run as written; the field is in every results file's fingerprint
+    half = FakeChunkPolicy([0, 0, 0, 0, 0, 0, 0.25], horizon=3)
+    assert executed_grippers(RolloutProtocol(max_steps=2, num_wait_steps=0), half) == [0.25, 0.25]
+    assert RolloutProtocol().to_dict()["snap_gripper"] is True
+
+
 def test_published_step_limits():
     protocol = RolloutProtocol()
     limits = {

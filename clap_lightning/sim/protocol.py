@@ -41,6 +41,9 @@ class RolloutProtocol:
             executed action is the weighted mean of every chunk that covers the step, the newest with weight 1
             and each older one with this weight (VLA-0: 0.5). Every step is then rendered and queried (about
             ``action_horizon`` times the policy calls). ``None`` executes the chunks open-loop.
+        snap_gripper: with ``ensemble``, the executed gripper command (a weighted mean of the chunks' commands,
+            between −1 and +1 where they disagree) is snapped to +1 (close) when positive, else −1 (open), as
+            VLA-0's LIBERO evaluation does after averaging; without ``ensemble`` it changes nothing.
         camera_size: square resolution of both camera frames.
         hard_reset: rebuild the MuJoCo model on every reset (LIBERO's default and the standard scripts', ≈ 5.5 s)
             instead of reusing it (≈ 0.3 s). The fast reset gives the same placements and first frames, but the
@@ -62,6 +65,7 @@ class RolloutProtocol:
     action_horizon: int = HORIZON
     replan_steps: int | None = None
     ensemble: float | None = None
+    snap_gripper: bool = True
     camera_size: int = 256
     hard_reset: bool = True
     instruction: str | None = None

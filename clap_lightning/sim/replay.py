@@ -14,10 +14,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from clap_lightning.sim.expert import GRIPPER_CLOSE, GRIPPER_OPEN
-
-GRIPPER = 6
-"""Index of the gripper command (−1 opens, +1 closes) in a 7-D LIBERO action."""
+from clap_lightning.sim.rollout import snap_gripper
 
 
 class Demos(Protocol):
@@ -48,9 +45,7 @@ def mean_action_sequences(source: Demos) -> dict[str, np.ndarray]:
     for instruction, demos in by_instruction.items():
         length = max(len(a) for a in demos)
         padded = np.stack([np.concatenate([a, np.repeat(a[-1:], length - len(a), axis=0)]) for a in demos])
-        mean = padded.mean(axis=0)
-        mean[:, GRIPPER] = np.where(mean[:, GRIPPER] > 0, GRIPPER_CLOSE, GRIPPER_OPEN)
-        means[instruction] = mean
+        means[instruction] = snap_gripper(padded.mean(axis=0))
     return means
 
 

@@ -17,11 +17,22 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 
 from clap_lightning.observation import Observation
+from clap_lightning.sim.expert import GRIPPER_CLOSE, GRIPPER_OPEN
 from clap_lightning.sim.protocol import RolloutProtocol
 
 log = logging.getLogger(__name__)
 
 CAMERA_KEYS = ("agentview_image", "robot0_eye_in_hand_image")
+GRIPPER = 6
+"""Index of the gripper command (−1 opens, +1 closes) in a 7-D LIBERO action."""
+
+
+def snap_gripper(actions: np.ndarray) -> np.ndarray:
+    """``actions`` (…×7) with the gripper command snapped to close (+1) where positive, else open (−1): the
+    ensembled actions (``RolloutProtocol.snap_gripper``) and the demos' mean replay (``replay``)."""
+    snapped = np.array(actions, dtype=np.float64)
+    snapped[..., GRIPPER] = np.where(snapped[..., GRIPPER] > 0, GRIPPER_CLOSE, GRIPPER_OPEN)
+    return snapped
 
 
 @runtime_checkable
@@ -192,9 +203,9 @@ def episode_loop(
 
     ``env.reset(episode)`` starts from init state ``episode``; ``num_wait_steps`` wait actions follow, then
     the policy is queried every ``protocol.steps_per_query`` steps (or earlier if its chunk is shorter; with
-    ``protocol.ensemble`` every step, acting on the ensemble of the chunks that cover it) until the env
-    reports success (``done``) or ``step_limit + num_wait_steps`` env steps ran; with ``after_success`` the
-    episode goes on that many steps after the success (queries then say ``succeeded``: ``record`` keeps the
+    ``protocol.ensemble`` every step, acting on the ensemble of the chunks that cover it, its gripper command
+    snapped to ±1 with ``protocol.snap_gripper``) until the env reports success (``done``) or
+    ``step_limit + num_wait_steps`` env steps ran; with ``after_success`` the episode goes on that many steps after the success (queries then say ``succeeded``: ``record`` keeps the
     expert's release and retreat). Camera frames are rendered only for the steps whose observation the policy
     will see, unless a video is recorded. ``on_reset`` is called with the reset observation, before the wait
     steps; ``on_step`` with the env steps taken after each step. Any exception ends the episode as a failure
@@ -236,6 +247,8 @@ def episode_loop(
                     if ensemble is not None:
                         ensemble.add(chunk)
                         chunk = ensemble.action()[None]
+                        if protocol.snap_gripper:
+                            chunk = snap_gripper(chunk)
                     queue = list(chunk[:per_query])
                     if record_video:
                         result.notes.append({"step": t, "chunk": np.asarray(queue).tolist(), **(note or {})})
