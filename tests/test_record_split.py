@@ -1,12 +1,14 @@
-"""Recording split between processes: each episode's DART noise comes from its own place in the init-state
-list, so a demo (and the file's order) does not depend on which process records it (no simulator: the episode
-itself is faked)."""
+"""Recording without the simulator (the episode itself is faked): split between processes, each episode's DART
+noise comes from its own place in the init-state list, so a demo (and the file's order) does not depend on which
+process records it; a failed or crashed episode runs once more, and one that fails twice fails the recording."""
 
 from __future__ import annotations
 
+from collections import Counter
 from types import SimpleNamespace
 
 import numpy as np
+import pytest
 
 from clap_lightning.sim import record
 from clap_lightning.sim.recording import DemoRecording
@@ -43,3 +45,52 @@ def test_noise_and_order_follow_the_init_state_list_not_the_split(monkeypatch):
     # the seed is part of the draw
     expected = np.random.default_rng([7, 0, 3]).normal(0.0, 0.3, (3, 7))
     np.testing.assert_array_equal(whole[2]["arrays"]["actions"], expected)
+
+
+def _flaky_recording(monkeypatch, plan: dict[int, list[str]]):
+    """``record_demos`` over fakes: init state ``i``'s tries go as ``plan[i]`` says (``fail``, ``crash``), then
+    succeed. Returns the tries per init state and the init states of each written file."""
+    tries, written = Counter(), {}
+
+    def episode(env, policy, init_state, protocol, action_noise, rng, after_success, render, on_step):
+        tries[init_state] += 1
+        steps = plan.get(init_state, [])
+        what = steps[tries[init_state] - 1] if tries[init_state] <= len(steps) else "ok"
+        result = EpisodeResult(env.suite, env.task_id, init_state, success=what == "ok", steps=13, queries=3)
+        if what == "crash":
+            result.error = "RuntimeError: injected"
+        return result, {"actions": np.zeros((3, 7)), "success_step": 2} if what == "ok" else None
+
+    def env(suite, task_id, protocol):
+        return SimpleNamespace(suite=suite, task_id=task_id, num_resets=0, close=lambda: None)
+
+    monkeypatch.setattr(record, "record_episode", episode)
+    monkeypatch.setattr(record, "LiberoEnv", env)
+    monkeypatch.setattr(record, "task_attrs", lambda env: {})
+    monkeypatch.setattr(record, "cached_config", lambda path: None)
+    monkeypatch.setattr(DemoRecording, "check", lambda self: [SimpleNamespace(name="task_a")])
+
+    def write(path, task, demos, config):
+        written[path.rsplit("/", 1)[-1]] = [d["init_state"] for d in demos]
+
+    monkeypatch.setattr(record, "write_demo_file", write)
+    return tries, written
+
+
+def test_a_failed_or_crashed_episode_runs_once_more(monkeypatch, tmp_path):
+    tries, written = _flaky_recording(monkeypatch, {11: ["fail"], 13: ["crash"]})
+    recording = DemoRecording(init_states=[10, 11, 12, 13], camera_size=64)
+    record.record_demos(str(tmp_path), recording, progress=False)
+    assert written == {"task_a_demo.hdf5": [10, 11, 12, 13]}
+    assert tries == {10: 1, 11: 2, 12: 1, 13: 2}
+
+
+def test_an_episode_failing_twice_fails_the_recording_naming_suite_task_and_init_state(monkeypatch, tmp_path):
+    tries, written = _flaky_recording(monkeypatch, {12: ["fail", "fail"], 13: ["crash", "crash"]})
+    recording = DemoRecording(init_states=[10, 12, 13], camera_size=64)
+    with pytest.raises(RuntimeError, match="2 episode.s. failed twice under the scripted expert") as error:
+        record.record_demos(str(tmp_path), recording, progress=False)
+    message = str(error.value)
+    assert "'libero_spatial' task 0 (task_a), init state 12: no success in 3 steps" in message
+    assert "'libero_spatial' task 0 (task_a), init state 13: RuntimeError: injected" in message
+    assert written == {} and tries == {10: 1, 12: 2, 13: 2}  # never a file with fewer demos

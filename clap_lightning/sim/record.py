@@ -33,7 +33,8 @@ def record_demos(
 
     Raises:
         ValueError: unknown suite, task id or init state (before any env is built).
-        RuntimeError: no episode of a task succeeded.
+        RuntimeError: an episode failed twice (the expert, or a demo's binned replay), naming its suite, task
+            and init state: the files hold every demo asked for, or the recording fails.
     """
     recording = recording if recording is not None else DemoRecording()
     tasks = recording.check()
@@ -86,14 +87,16 @@ def _binned(recording: DemoRecording, demos: dict[int, list[dict]]) -> dict[tupl
 def _record(recording, files, positions, bar, replays) -> dict[int, list[dict]]:
     """One pass over the episodes ``positions`` (task id → positions in the init-state list) on the simulator
     workers: the expert's (rendered and written at once, or unrendered and kept for the replays), or the
-    ``replays``' (rendered and written). Returns task id → its successful demos, in the init-state list's order."""
+    ``replays``' (rendered and written). An episode that fails or crashes is run once more; one that fails
+    again fails the recording (a task never has fewer demos than asked). Returns task id → its demos, in the
+    init-state list's order."""
     from clap_lightning.sim.workers import run_episodes
 
     render = replays is not None or recording.replay_bins == 0
     keys = [
         (recording.suite, task_id, p) for task_id, task_positions in positions.items() for p in task_positions
     ]
-    outcomes: dict[int, list[EpisodeResult]] = {task_id: [] for task_id in positions}
+    outcomes: dict[tuple[int, int], EpisodeResult] = {}  # (task id, position) → its latest try
     demos: dict[int, list[dict]] = {}
 
     def on_result(result: EpisodeResult) -> None:
@@ -109,47 +112,63 @@ def _record(recording, files, positions, bar, replays) -> dict[int, list[dict]]:
                 f"{where}{kind}: steps={steps} success={result.success} ({result.seconds:.0f} s)", flush=True
             )
         bar.update(result.success)
-        outcomes[task_id].append(result)
-        if len(outcomes[task_id]) == len(positions[task_id]):
-            demos[task_id] = _finish_task(
-                recording, files[task_id], task_id, outcomes[task_id], render, replays
-            )
+        outcomes[(task_id, result.episode)] = result
+        mine = [outcomes.get((task_id, p)) for p in positions[task_id]]
+        if task_id not in demos and all(r is not None and r.success for r in mine):
+            demos[task_id] = _finish_task(recording, files[task_id], task_id, mine, render, replays)
 
     num_workers = 0 if recording.num_workers == 1 else recording.num_workers  # 1: this process
     runner = _EpisodeRecorder(recording, render, replays)
-    run_episodes(
-        keys,
-        recording.protocol(),
-        runner=runner,
-        num_workers=num_workers,
-        env_factory=LiberoEnv,
-        on_result=on_result,
+    for attempt in (1, 2):
+        if attempt == 2:
+            print(
+                f"[record] {recording.suite}: {len(keys)} episode(s) failed, each runs once more", flush=True
+            )
+            bar.extend(len(keys))
+        run_episodes(
+            keys,
+            recording.protocol(),
+            runner=runner,
+            num_workers=num_workers,
+            env_factory=LiberoEnv,
+            on_result=on_result,
+        )
+        keys = [key for key in keys if not outcomes[key[1:]].success]
+        if not keys:
+            return demos
+    raise RuntimeError(_failures(recording, files, [outcomes[key[1:]] for key in keys], replays))
+
+
+def _failures(recording, files, failed: list[EpisodeResult], replays) -> str:
+    """What failed twice, one line per episode: suite, task, init state and why."""
+    if replays is None:
+        what = f"the scripted expert (within {recording.max_steps} steps)"
+        remedy = "raise --recording.max_steps or leave the init state out of --recording.init_states"
+    else:
+        what = f"the replay of its demo with the actions binned to {recording.replay_bins} bins"
+        remedy = (
+            "leave the init state out of --recording.init_states or record with --recording.replay_bins 0"
+        )
+    lines = [
+        f"- {recording.suite!r} task {r.task_id} ({files[r.task_id].task_name}), init state "
+        f"{recording.init_states[r.episode]}: " + (r.error or f"no success in {r.queries} steps")
+        for r in failed
+    ]
+    return (
+        f"{len(failed)} episode(s) failed twice under {what}, so the recording would hold fewer demos than asked; "
+        f"{remedy}:\n" + "\n".join(lines)
     )
-    return demos
 
 
 def _finish_task(recording, file: _File, task_id: int, outcomes, render: bool, replays) -> list[dict]:
-    """A task's successful demos in the init-state list's order, written to its file when rendered."""
-    demos = sorted((r.demo for r in outcomes if r.success), key=lambda demo: demo["position"])
-    if not demos:
-        where = f"{recording.suite!r} task {task_id} ({file.task_name})"
-        errors = [r.error for r in outcomes if r.error is not None]
-        why = f"; {len(errors)} of them ended in an error, the first: {errors[0]}" if errors else ""
-        if replays is None:
-            raise RuntimeError(
-                f"the scripted expert solved no episode of {where} from init states {recording.init_states} "
-                f"within {recording.max_steps} steps{why}"
-            )
-        raise RuntimeError(
-            f"no demo of {where} succeeds with its actions binned to {recording.replay_bins} bins{why}"
-        )
+    """A task's demos (every episode succeeded) in the init-state list's order, written to its file when
+    rendered."""
+    demos = sorted((r.demo for r in outcomes), key=lambda demo: demo["position"])
     if render:
         write_demo_file(file.path, demos[0]["task"], demos, file.config)
         grid = "" if replays is None else f" (actions on the {recording.replay_bins}-bin grid)"
         print(
-            f"[record] {recording.suite} task {task_id}: {len(demos)}/{len(recording.init_states)} demos{grid} "
-            f"-> {file.path}",
-            flush=True,
+            f"[record] {recording.suite} task {task_id}: {len(demos)} demos{grid} -> {file.path}", flush=True
         )
     return demos
 
