@@ -154,6 +154,36 @@ def read_spec(path: str | Path) -> PolicySpec:
     return spec_of_checkpoint(checkpoint, str(path))
 
 
+DIGEST_SPAN = 2**20
+"""Bytes read from each end of a weight file for its digest."""
+
+
+def checkpoint_digest(path: str | Path) -> str:
+    """What a checkpoint is, as 16 hex digits: sha256 over its spec and, per weight file, its size and its first
+    and last MiB (an export folder: every file, by its name in the folder). The path is not part of it: a copy
+    or a moved file keeps its digest, and another checkpoint written under the same path gets another.
+
+    Hashing whole files would take tens of seconds for a multi-GB checkpoint at every ``evaluate``, ``export``
+    and ``serve``; the ends suffice: the head holds the pickled dict (spec, training counters) and the first
+    tensors, and the tail the zip's central directory, where ``torch.save`` records a CRC-32 of every tensor
+    (and a per-save serialization id), so two checkpoints differing in any weight differ there.
+    """
+    import hashlib
+
+    target = Path(path)
+    digest = hashlib.sha256(read_spec(target).to_json(sort_keys=True).encode())
+    files = sorted(p for p in target.iterdir() if p.is_file()) if target.is_dir() else [target]
+    for file in files:
+        size = file.stat().st_size
+        digest.update(f"{file.name if target.is_dir() else ''}:{size}".encode())
+        with file.open("rb") as handle:
+            digest.update(handle.read(DIGEST_SPAN))
+            if size > 2 * DIGEST_SPAN:
+                handle.seek(-DIGEST_SPAN, 2)
+            digest.update(handle.read())
+    return digest.hexdigest()[:16]
+
+
 def write_export_config(folder: Path, spec: PolicySpec, **extra) -> None:
     """Write an export's ``action_config.json``: the spec, the format version and ``extra`` fields."""
     config = {"format_version": EXPORT_FORMAT_VERSION, **spec.to_dict(), **extra}

@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
+
+from clap_lightning.spec import checkpoint_digest
 
 
 @pytest.fixture(scope="module")
@@ -58,6 +61,7 @@ def test_export_writes_a_model_card_with_statistics_training_and_the_evaluation_
 
     results = tmp_path / "eval.json"
     evaluate(
+        checkpoint=checkpoint,  # its digest goes into the file (the fake policy acts)
         output=str(results),
         suites=["libero_goal"],
         task_ids=[0],
@@ -92,6 +96,54 @@ def test_export_writes_a_model_card_with_statistics_training_and_the_evaluation_
         "- Lightning 2.6.6",
     ]
     assert "| libero_goal | 2 | 100.0 % | [34.2, 100.0] |" in card and "- seed: `7`" in card
+    digest = checkpoint_digest(checkpoint)
+    assert f"- source checkpoint: `model.ckpt` (digest `{digest}`)" in card
+    assert (
+        str(Path(checkpoint).parent) not in card
+        and str(Path(checkpoint).parent) not in (folder / "action_config.json").read_text()
+    )  # the file's name, never a local path
+    # the evaluation of another checkpoint (one weight changed) is refused before anything is written
+    other = _changed_copy(checkpoint, tmp_path / "other.ckpt")
+    with pytest.raises(
+        ValueError, match=r"holds the evaluation of another checkpoint .* not of --checkpoint"
+    ):
+        export(str(other), str(tmp_path / "other"), results=str(results))
     with pytest.raises(FileNotFoundError, match="export --results .*missing.json"):
         export(checkpoint, str(tmp_path / "other"), results=str(tmp_path / "missing.json"))
     assert not (tmp_path / "other").exists()  # refused before anything is written
+
+
+def _changed_copy(checkpoint: str, path: Path) -> Path:
+    """The checkpoint with one weight changed, at ``path``: another policy."""
+    import torch
+
+    content = torch.load(checkpoint, map_location="cpu", weights_only=False)
+    name = next(iter(content["state_dict"]))
+    content["state_dict"][name] = content["state_dict"][name] + 1.0
+    torch.save(content, path)
+    return path
+
+
+def test_a_results_file_is_keyed_on_the_checkpoints_digest_not_its_path(checkpoint, tmp_path):
+    import shutil
+
+    from clap_lightning.commands.evaluate import evaluate
+    from tests.fake_env import FakeChunkPolicy, fake_env_factory
+
+    here = tmp_path / "last.ckpt"
+    shutil.copy(checkpoint, here)
+    common = dict(
+        suites=["libero_goal"], task_ids=[0], episodes_per_task=1, num_workers=0, progress=False,
+        output=str(tmp_path / "eval.json"), env_factory=fake_env_factory(), policy_factory=FakeChunkPolicy,
+    )  # fmt: skip
+    first = evaluate(checkpoint=str(here), **common)
+    assert first["policy"]["digest"] == checkpoint_digest(checkpoint)  # a copy is the same policy
+    moved = tmp_path / "moved.ckpt"
+    shutil.move(here, moved)
+    resumed = evaluate(checkpoint=str(moved), **common)  # moved: resumed, nothing runs again
+    assert resumed["episodes"] == first["episodes"] and resumed["policy"]["checkpoint"] == str(moved)
+    _changed_copy(checkpoint, moved)  # another checkpoint under the same path
+    with pytest.raises(ValueError, match=r"holds the results of another policy .* pass --overwrite true"):
+        evaluate(checkpoint=str(moved), **common)
+    data = evaluate(checkpoint=str(moved), overwrite=True, **common)
+    assert data["policy"]["digest"] == checkpoint_digest(moved) != first["policy"]["digest"]

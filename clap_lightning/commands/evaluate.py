@@ -76,7 +76,7 @@ def evaluate(
     Returns:
         The results file content (with ``compare``: the comparison).
     """
-    from clap_lightning.sim.evaluate import EvaluatedPolicy, checkpoint_policy, run_evaluation
+    from clap_lightning.sim.evaluate import EvaluatedPolicy, checkpoint_policy, model_record, run_evaluation
     from clap_lightning.sim.protocol import episode_keys, select_init_states
 
     if compare is not None:
@@ -99,6 +99,7 @@ def evaluate(
             raise ValueError("policy='model' needs --checkpoint (or use --policy expert)")
         evaluated = checkpoint_policy(checkpoint, device)
     elif policy == "model":
+        record = model_record(checkpoint) if checkpoint else record
         evaluated = EvaluatedPolicy(record, load=lambda local_rank: policy_factory())
     else:
         if policy == "replay" and demos:

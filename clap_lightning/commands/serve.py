@@ -43,7 +43,8 @@ def serve(
     import uvicorn
 
     from clap_lightning.policy import Policy
-    from clap_lightning.serving.server import create_app, fingerprint_of
+    from clap_lightning.serving.server import create_app
+    from clap_lightning.spec import checkpoint_digest
 
     if threads is not None:
         torch.set_num_threads(threads)
@@ -55,7 +56,7 @@ def serve(
         token=token,
         max_batch=max_batch,
         max_body_mb=max_body_mb,
-        fingerprint=fingerprint_of(checkpoint),
+        fingerprint=checkpoint_digest(checkpoint),
         websocket_port=websocket_port,
         websocket_host=host,
         openpi_keys=openpi_keys,

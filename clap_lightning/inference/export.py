@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from clap_lightning.spec import ACTION_CONFIG, read_export_config, write_export_config
+from clap_lightning.spec import ACTION_CONFIG, checkpoint_digest, read_export_config, write_export_config
 
 __all__ = ["ACTION_CONFIG", "DTYPES", "export_policy", "load_action_config"]
 
@@ -63,7 +63,8 @@ def export_policy(
         action_dim=policy.representation.action_dim,
         end_of_turn_token=policy.backbone.end_of_turn_token,
         dtype=weight_dtype,
-        source_checkpoint=str(checkpoint),
+        source_checkpoint=Path(checkpoint).name,  # the file's name: a local path says nothing to a reader
+        source_checkpoint_digest=checkpoint_digest(checkpoint),
     )
     # memory-mapped: the card needs the training counters, not a second read of the weights
     counters = torch.load(checkpoint, map_location="cpu", weights_only=False, mmap=True)
@@ -71,7 +72,7 @@ def export_policy(
     card = model_card(
         policy,
         counters,
-        str(checkpoint),
+        checkpoint,
         out.resolve().name,
         results=results,
         training_config=training_config,

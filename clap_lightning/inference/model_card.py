@@ -68,8 +68,10 @@ def model_card(
     training_config: str | None = None,
 ) -> str:
     """The card's Markdown. ``checkpoint`` is the loaded Lightning checkpoint (its training counters), ``name``
-    the exported folder's, ``results`` an ``evaluate`` results file, ``training_config`` the fit's ``config.yaml``."""
+    the exported folder's, ``source`` the checkpoint file (the card names it, not its local path), ``results`` an
+    ``evaluate`` results file, ``training_config`` the fit's ``config.yaml``."""
     from clap_lightning.plugins import spec
+    from clap_lightning.spec import checkpoint_digest
 
     backbone, representation = spec(policy.backbone), spec(policy.representation)
     metadata = policy.metadata
@@ -117,7 +119,8 @@ def model_card(
             "",
             f"Robot state: {metadata.state_stats.dim} numbers, binned{bins} with their own min/max.",
         ]
-    lines += ["", "## Training", "", *_training(checkpoint), f"- source checkpoint: `{source}`"]
+    source_line = f"- source checkpoint: `{Path(source).name}` (digest `{checkpoint_digest(source)}`)"
+    lines += ["", "## Training", "", *_training(checkpoint), source_line]
     if training_config is not None:
         lines += [
             "",

@@ -10,12 +10,10 @@ one model worker batches whatever is waiting (up to ``max_batch``), so concurren
 # No `from __future__ import annotations`: FastAPI resolves the handlers' `Request` annotation at runtime.
 import contextlib
 import dataclasses
-import hashlib
 import hmac
 import json
 import logging
 import time
-from pathlib import Path
 
 from clap_lightning.serving.requests import RequestError, parse_request
 
@@ -30,22 +28,6 @@ def policy_info(policy, fingerprint: str) -> dict:
         "fast_decoding": policy.fast_decoding,
         "fingerprint": fingerprint,
     }
-
-
-def fingerprint_of(path: str) -> str:
-    """sha256 over a checkpoint's size and its first and last MiB (or an export's JSON and weight files)."""
-    digest = hashlib.sha256()
-    target = Path(path)
-    files = sorted(p for p in target.iterdir() if p.is_file()) if target.is_dir() else [target]
-    for file in files:
-        size = file.stat().st_size
-        digest.update(f"{file.name}:{size}".encode())
-        with file.open("rb") as handle:
-            digest.update(handle.read(2**20))
-            if size > 2**21:
-                handle.seek(-(2**20), 2)
-                digest.update(handle.read())
-    return digest.hexdigest()[:16]
 
 
 def create_app(
@@ -65,7 +47,7 @@ def create_app(
         token: bearer token required on ``/act`` and ``/info``; None serves without authentication.
         max_batch: most queued requests one forward batch answers.
         max_body_mb: larger request bodies are refused with 413.
-        fingerprint: identifies the loaded weights in ``/info``.
+        fingerprint: identifies the loaded checkpoint in ``/info`` (``spec.checkpoint_digest``).
         websocket_port: also speak openpi's websocket protocol on this port (``clap_lightning.serving.openpi``),
             answered through the same batching queue; None: HTTP only.
         websocket_host: interface of the websocket port.

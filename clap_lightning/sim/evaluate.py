@@ -25,8 +25,8 @@ class EvaluatedPolicy:
     """The policy `run_evaluation` runs, and how the results file names it.
 
     Args:
-        record: the results file's ``policy`` entry (``kind``, ``checkpoint``, ...); a file is resumed only by the
-            same policy.
+        record: the results file's ``policy`` entry (``kind``, ``checkpoint``, its ``digest``, ...); a file is
+            resumed only by the same policy (a checkpoint: the same digest, wherever it lies).
         declared: what the policy declares before it is loaded, to settle the protocol with
             (``settle_protocol``): a checkpoint's ``PolicySpec``; None when it declares nothing.
         load: ``(local_rank) -> ChunkPolicy``, called only in a process that has episodes to run (the model).
@@ -51,11 +51,22 @@ def checkpoint_policy(checkpoint: str, device: str | None = None) -> EvaluatedPo
     device when there is one); its spec (read without the weights) settles the protocol."""
     from clap_lightning.spec import read_spec
 
+    load = functools.partial(_load_checkpoint, checkpoint, device)
+    return EvaluatedPolicy(model_record(checkpoint), declared=read_spec(checkpoint), load=load)
+
+
+def model_record(checkpoint: str) -> dict:
+    """The results file's ``policy`` entry of a checkpoint: its path (informative) and its digest
+    (``spec.checkpoint_digest``), which a resumed file and ``export --results`` check."""
+    from clap_lightning.spec import checkpoint_digest
+
     if not Path(checkpoint).exists():
         raise FileNotFoundError(f"checkpoint {checkpoint!r} does not exist")
-    record = {"kind": "model", "checkpoint": str(Path(checkpoint).resolve())}
-    load = functools.partial(_load_checkpoint, checkpoint, device)
-    return EvaluatedPolicy(record, declared=read_spec(checkpoint), load=load)
+    return {
+        "kind": "model",
+        "checkpoint": str(Path(checkpoint).resolve()),
+        "digest": checkpoint_digest(checkpoint),
+    }
 
 
 def _load_checkpoint(checkpoint: str, device: str | None, local_rank: int) -> ChunkPolicy:

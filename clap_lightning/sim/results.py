@@ -35,6 +35,13 @@ def protocol_fingerprint(
     }
 
 
+def _policy(record: dict) -> str:
+    """A results file's ``policy`` entry in a message: its kind, checkpoint and digest."""
+    if record.get("kind") != "model":
+        return f"--policy {record.get('kind')}"
+    return f"checkpoint {record.get('checkpoint')}, digest {record.get('digest') or 'not recorded'}"
+
+
 def _ranges(values: list[int]) -> str:
     """``[0, 1, 2, 5]`` → ``0..2, 5``: a selection in an error message."""
     runs: list[list[int]] = []
@@ -70,7 +77,19 @@ class ResultsFile:
                 f"cannot resume from {self.path}: {error}; pass --overwrite true to start over"
             ) from error
         stored_fp, current_fp = data.get("fingerprint", {}), self.header["fingerprint"]
-        checks = {"policy": (data.get("policy"), self.header["policy"])}
+        stored_policy, current_policy = data.get("policy") or {}, self.header["policy"]
+        if (
+            current_policy.get("digest") is not None
+            and stored_policy.get("digest") != current_policy["digest"]
+        ):
+            raise ValueError(
+                f"{self.path} holds the results of another policy ({_policy(stored_policy)}) than --checkpoint "
+                f"{current_policy['checkpoint']} (digest {current_policy['digest']}); pass --overwrite true to "
+                "start over, or use another --output"
+            )
+        if current_policy.get("digest") is not None:  # a checkpoint is its digest, wherever it lies
+            stored_policy = {**stored_policy, "checkpoint": current_policy["checkpoint"]}
+        checks = {"policy": (stored_policy, current_policy)}
         for name in ("protocol", "versions", "renderer", "instruction", "frames", "episode_placement"):
             checks[name] = (stored_fp.get(name), current_fp.get(name))
         # suites may be added on resume; the limits of the suites in both must agree
