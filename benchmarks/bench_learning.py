@@ -1,22 +1,24 @@
 """Learning benchmark: does a policy trained here generalise? Success on init states it never saw, against the
-number of demonstrations and of training steps.
+number of demonstrations and of training steps, on three disjoint init-state ranges.
 
-For each N the scripted expert records N demos of one libero_spatial task from init states ``held_out`` ..
-``held_out + N - 1``; the small tiny Qwen3.5 is trained from scratch with CLAP
-(``configs/quickstart.yaml`` + ``configs/examples/learning_benchmark.yaml``) and each saved checkpoint is
-evaluated closed-loop through ``evaluate`` on the held-out init states ``0 .. held_out - 1`` (with VLA-0's
-temporal ensembling unless ``--ensemble null``), and open-loop on its own training demos (``chunk_error``: ≈ 0
-when it memorised them, as large as on unseen demos when it underfits) and on ``unseen`` expert demos recorded
-from the first held-out init states, against the training demos' time-indexed mean on the same demos
-(``mean_chunk_error``: a model that writes unseen chunks worse than that mean learned less than the mean holds).
-Beside it, the blind baseline: the training demos' mean action sequence replayed open-loop from the same
-held-out init states (``evaluate --policy replay``): how much success the task's init-state variation leaves
-to a policy that sees nothing::
+For each N the scripted expert records N demos of one libero_spatial task from the first N init states of the
+``--train`` range; the small tiny Qwen3.5 is trained from scratch with CLAP (``configs/quickstart.yaml`` +
+``configs/examples/learning_benchmark.yaml``) into a fresh run folder, and each saved checkpoint (``--steps``) is
+evaluated closed-loop through ``evaluate`` on the ``--validation`` init states (with VLA-0's temporal ensembling
+unless ``--ensemble null``). The checkpoint with the best validation success is then evaluated once on the
+``--test`` init states, which no choice ever saw. Open-loop, each checkpoint writes chunks of its own training
+demos (``chunk_error``: ≈ 0 when it memorised them) and of ``--unseen`` expert demos recorded from the first
+validation init states, beside the training demos' time-indexed mean on the same demos (``mean_chunk_error``).
+Beside the test success, the blind baseline on the same test init states: the training demos' mean action
+sequence replayed open-loop (``evaluate --policy replay``), how much success the task's init-state variation
+leaves to a policy that sees nothing::
 
-    python benchmarks/bench_learning.py --demos '[20]' --steps '[6000]' --held_out 10 --ensemble 0.5
+    python benchmarks/bench_learning.py --demos '[20]' --steps '[3000, 6000]' \
+      --train 10:30 --validation 0:10 --test 30:50 --ensemble 0.5
 
-prints one table (success with its 95 % Wilson interval, the chunk errors on the training and the unseen demos
-with the mean's, training minutes, the blind replay's successes) and writes it as JSON.
+prints one table per N (validation success of every checkpoint with its 95 % Wilson interval and chunk errors,
+the chosen checkpoint's test success, the blind replay's on the test range) and writes them as JSON.
+``benchmarks/bench_layouts.py`` reuses its pieces.
 """
 
 from __future__ import annotations
@@ -24,17 +26,21 @@ from __future__ import annotations
 import json
 import sys
 import time
+from itertools import combinations
 from math import gcd
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = [ROOT / "configs" / "quickstart.yaml", ROOT / "configs" / "examples" / "learning_benchmark.yaml"]
+SUITE = "libero_spatial"
 
 
 def bench_learning(
     demos: list[int] = [10, 20],  # noqa: B006 - shown by --help; never mutated
     steps: list[int] = [6000],  # noqa: B006
-    held_out: int = 10,
+    train: str = "10:30",
+    validation: str = "0:10",
+    test: str = "30:50",
     task_id: int = 0,
     output: str = "runs/bench_learning",
     camera_size: int = 128,
@@ -43,15 +49,18 @@ def bench_learning(
     num_workers: int = 2,
     unseen: int = 3,
     ensemble: float | None = 0.5,
+    max_steps: int | None = None,
 ) -> list[dict]:
-    """Train on N demos for each N, evaluate every ``steps`` checkpoint on held-out init states.
+    """Train on N demos for each N, choose a checkpoint on the validation range, report it on the test range.
 
     Args:
-        demos: numbers of training demos (init states ``held_out`` .. ``held_out + N - 1``).
-        steps: training steps at which the model is evaluated (the run trains to the largest).
-        held_out: evaluation episodes: init states ``0 .. held_out - 1``, never trained on.
+        demos: numbers of training demos (the first N init states of ``train``).
+        steps: training steps at which a checkpoint is saved and validated (the run trains to the largest).
+        train: the training init states, a range ``start:stop`` or a list.
+        validation: the init states that choose the checkpoint (and give the ``unseen`` demos).
+        test: the init states the chosen checkpoint and the blind replay are reported on, once.
         task_id: libero_spatial task.
-        output: folder of demos, runs and the results JSON.
+        output: folder of demos, runs (a fresh one per configuration and call) and ``results.json``.
         camera_size: camera resolution of the recordings and the rollouts.
         replay_bins: ``record``'s option: the demos are re-recorded executing their 1000-bin chunks (the
             observations a policy writing them meets); their rendering then runs in ``num_workers`` processes.
@@ -59,31 +68,32 @@ def bench_learning(
         action_noise: ``record``'s DART noise (std in action units on the executed translation; the stored
             actions are the expert's corrections); needs ``replay_bins`` 0 (a blind replay drops the noise).
         num_workers: simulator processes of the recording and of the evaluation.
-        unseen: expert demos recorded from the held-out init states ``0 .. unseen - 1`` (binned replays as
-            ``replay_bins`` says, no action noise) for the open-loop error off the training demos, at every 8th
-            step (0: none).
-        ensemble: the held-out rollouts' temporal ensembling (``RolloutProtocol.ensemble``, VLA-0: 0.5): the
-            policy is queried at every step and acts on the weighted mean of the chunks covering it; None executes
-            whole chunks. The blind replay always executes its actions as they are.
+        unseen: expert demos recorded from the first ``unseen`` validation init states for the open-loop error
+            off the training demos, at every 8th step (0: none).
+        ensemble: the rollouts' temporal ensembling (``RolloutProtocol.ensemble``, VLA-0: 0.5): the policy is
+            queried at every step and acts on the weighted mean of the chunks covering it; None executes whole
+            chunks. The blind replay always executes its actions as they are.
+        max_steps: the rollouts' step limit (None: the suite's, 220); a smaller one only for a quick check.
 
     Returns:
-        One row per (demos, steps).
+        One entry per N: its checkpoints' validation rows, the chosen one's test result and the blind replay's.
     """
     from clap_lightning.commands.evaluate import evaluate
     from clap_lightning.data import LiberoHdf5Source
     from clap_lightning.inference.open_loop import chunk_error, mean_chunk_error
-    from clap_lightning.lightning_cli import build_cli
     from clap_lightning.policy import Policy
     from clap_lightning.sim.protocol import RolloutProtocol
     from clap_lightning.sim.record import record_demos
     from clap_lightning.sim.recording import DemoRecording
-    from clap_lightning.sim.summary import wilson_interval
 
-    if not demos or not steps or held_out < 1:
-        raise ValueError("demos and steps need at least one entry each and held_out must be >= 1")
-    if not 0 <= unseen <= held_out:
+    split = splits({"train": train, "validation": validation, "test": test}, [SUITE], task_id)
+    if not demos or not steps or min(demos) < 1 or max(demos) > len(split["train"]):
         raise ValueError(
-            f"unseen={unseen} must lie in 0 .. held_out ({held_out}): its demos are held-out ones"
+            f"--demos {demos} must be 1 .. {len(split['train'])} (the --train range {train!r}) and --steps non-empty"
+        )
+    if not 0 <= unseen <= len(split["validation"]):
+        raise ValueError(
+            f"--unseen {unseen} must lie in 0 .. {len(split['validation'])} (the --validation range)"
         )
     if action_noise > 0 and replay_bins > 0:
         raise ValueError(
@@ -91,122 +101,222 @@ def bench_learning(
             "each demo without its noise"
         )
     out = Path(output)
-    every = 0
-    for s in steps:
-        every = gcd(every, s)
-    held_out_episodes = {
-        "suites": ["libero_spatial"],
-        "task_ids": [task_id],
-        "episodes_per_task": held_out,
-        "num_workers": num_workers,
-        "protocol": RolloutProtocol(camera_size=camera_size),
-        "progress": False,
-    }
-    # the checkpoints' rollouts; built before anything is recorded, so a bad ensemble weight fails at once
-    policy_episodes = {
-        **held_out_episodes,
-        "protocol": RolloutProtocol(camera_size=camera_size, ensemble=ensemble),
-    }
-    unseen_source = None
+    # built before anything is recorded, so a bad ensemble weight or step limit fails at once
+    policy_protocol = RolloutProtocol(camera_size=camera_size, ensemble=ensemble, max_steps=max_steps)
+    blind_protocol = RolloutProtocol(camera_size=camera_size, max_steps=max_steps)
+
+    def episodes(init_states: list[int], protocol: RolloutProtocol) -> dict:
+        return {
+            "suites": [SUITE],
+            "task_ids": [task_id],
+            "init_states": init_states,
+            "num_workers": num_workers,
+            "protocol": protocol,
+            "progress": False,
+        }
+
+    unseen_source, unseen_states = None, split["validation"][:unseen]
     if unseen:
-        unseen_root = out / f"unseen_{unseen}"
+        unseen_root = out / "unseen"
         record_demos(str(unseen_root), DemoRecording(
-            "libero_spatial", [task_id], list(range(unseen)), camera_size=camera_size,
-            replay_bins=replay_bins, num_workers=num_workers,
+            SUITE, [task_id], unseen_states, camera_size=camera_size, replay_bins=replay_bins,
+            num_workers=num_workers,
         ))  # fmt: skip
         unseen_source = LiberoHdf5Source([str(unseen_root)])
-    unseen_episodes = list(range(unseen))
-    rows = []
+    unseen_episodes = list(range(len(unseen_states)))
+    configurations = []
     for n in demos:
-        init_states = list(range(held_out, held_out + n))
+        init_states = split["train"][:n]
         root = out / f"demos_{n}"
         start = time.perf_counter()
         record_demos(str(root), DemoRecording(
-            "libero_spatial", [task_id], init_states, camera_size=camera_size,
-            replay_bins=replay_bins, action_noise=action_noise, num_workers=num_workers,
+            SUITE, [task_id], init_states, camera_size=camera_size, replay_bins=replay_bins,
+            action_noise=action_noise, num_workers=num_workers,
         ))  # fmt: skip
         record_s = time.perf_counter() - start
+        run = fresh_folder(out, f"run_{n}")
         blind = evaluate(
-            policy="replay", demos=[str(root)], output=str(out / f"replay_{n}.json"), **held_out_episodes
-        )
-        blind_successes = sum(e["success"] for e in blind["episodes"])
+            policy="replay", demos=[str(root)], output=str(run / "replay_test.json"),
+            **episodes(split["test"], blind_protocol),
+        )  # fmt: skip
         train_source = LiberoHdf5Source([str(root)])
         mean_unseen = (
             mean_chunk_error(train_source, unseen_source, unseen_episodes, stride=8)["mean"]
             if unseen_source is not None
             else None
         )
-        run = out / f"run_{n}"
-        args = ["fit", *(a for c in CONFIGS for a in ("--config", str(c)))]
-        args += [
+        data_args = [
             f"--data.source.init_args.root={root}",
             f"--data.source.init_args.recording.task_ids=[{task_id}]",
             f"--data.source.init_args.recording.init_states={json.dumps(init_states)}",
             f"--data.source.init_args.recording.camera_size={camera_size}",
             f"--data.source.init_args.recording.replay_bins={replay_bins}",
             f"--data.source.init_args.recording.action_noise={action_noise}",
-            f"--trainer.max_steps={max(steps)}",
-            f"--model.lr_scheduler.init_args.total_steps={max(steps)}",
-            f"--trainer.default_root_dir={run}",
-            "--trainer.enable_progress_bar=false",
-            f"--trainer.callbacks.dirpath={run / 'checkpoints'}",
-            f"--trainer.callbacks.every_n_train_steps={every}",
         ]
-        start = time.perf_counter()
-        sys.argv = sys.argv[:1]  # this script's own options are parsed: LightningCLI gets `args` only
-        cli = build_cli(args)
-        train_s = time.perf_counter() - start
-        gap = cli.trainer.callback_metrics.get("val/vision_gap")
+        train_s, gap = fit(run, steps, data_args)
+        rows = []
         for s in sorted(steps):
             checkpoint = run / "checkpoints" / f"step={s}.ckpt"
             results = evaluate(
-                checkpoint=str(checkpoint), output=str(run / f"eval_step{s}.json"), **policy_episodes
-            )
-            successes = sum(e["success"] for e in results["episodes"])
+                checkpoint=str(checkpoint), output=str(run / f"validation_step{s}.json"),
+                **episodes(split["validation"], policy_protocol),
+            )  # fmt: skip
             policy = Policy.from_checkpoint(str(checkpoint))
-            fit = chunk_error(policy, train_source, list(range(min(n, 5))))
+            fitted = chunk_error(policy, train_source, list(range(min(n, 5))))
             off = chunk_error(policy, unseen_source, unseen_episodes, stride=8) if unseen_source else None
-            low, high = wilson_interval(successes, held_out)
             rows.append(
                 {
-                    "demos": n,
                     "steps": s,
-                    "success": successes / held_out,
-                    "successes": successes,
-                    "episodes": held_out,
-                    "ci95": [round(low, 3), round(high, 3)],
-                    "train_minutes_total": round(train_s / 60, 1),
-                    "record_minutes": round(record_s / 60, 1),
-                    "val_vision_gap": None if gap is None else round(float(gap), 4),
-                    "train_chunk_l1": round(fit["mean"], 4),
+                    "checkpoint": str(checkpoint),
+                    "validation": rate(results),
+                    "train_chunk_l1": round(fitted["mean"], 4),
                     "unseen_chunk_l1": None if off is None else round(off["mean"], 4),
-                    "mean_unseen_chunk_l1": None if mean_unseen is None else round(mean_unseen, 4),
-                    "blind_replay_successes": blind_successes,
                 }
             )
-            _print(rows)
-    (out / "results.json").write_text(json.dumps(rows, indent=2))
-    return rows
+        chosen = choose(rows)
+        tested = evaluate(
+            checkpoint=chosen["checkpoint"], output=str(run / "test.json"),
+            **episodes(split["test"], policy_protocol),
+        )  # fmt: skip
+        configurations.append(
+            {
+                "demos": n,
+                "train_init_states": init_states,
+                "validation_init_states": split["validation"],
+                "test_init_states": split["test"],
+                "run": str(run),
+                "checkpoints": rows,
+                "chosen_steps": chosen["steps"],
+                "test": rate(tested),
+                "blind_replay_test": rate(blind),
+                "mean_unseen_chunk_l1": None if mean_unseen is None else round(mean_unseen, 4),
+                "val_vision_gap": None if gap is None else round(gap, 4),
+                "train_minutes": round(train_s / 60, 1),
+                "record_minutes": round(record_s / 60, 1),
+                "ensemble": ensemble,
+                "max_steps": max_steps,
+            }
+        )
+        _print(configurations[-1])
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "results.json").write_text(json.dumps(configurations, indent=2))
+    return configurations
 
 
-def _print(rows: list[dict]) -> None:
+def splits(ranges: dict[str, str | list[int]], suites: list[str], task_id: int) -> dict[str, list[int]]:
+    """The named init-state ranges (``"10:30"`` or lists), each within every suite's init states, pairwise
+    disjoint: a test range that shares an init state with training or with the choice would not be a test."""
+    from clap_lightning.sim.protocol import select_init_states, validate_selection
+
+    chosen = {}
+    for name, spec in ranges.items():
+        try:
+            chosen[name] = select_init_states(spec)
+            validate_selection(suites, [task_id], chosen[name])
+        except ValueError as error:
+            raise ValueError(f"--{name} {spec!r}: {error}") from None
+    for (a, first), (b, second) in combinations(chosen.items(), 2):
+        shared = sorted(set(first) & set(second))
+        if shared:
+            raise ValueError(f"--{a} and --{b} share init states {shared}; the ranges must be disjoint")
+    return chosen
+
+
+def fresh_folder(parent: Path, name: str) -> Path:
+    """A new folder ``<parent>/<name>-<date>-<time>`` for one training run: a run never writes into an earlier
+    one's, where Lightning would save ``step=N-v1.ckpt`` beside the old ``step=N.ckpt`` (and the old one would
+    be evaluated), and an earlier run's results are never resumed."""
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    for suffix in ("", *(f"-{i}" for i in range(1, 100))):
+        folder = parent / f"{name}-{stamp}{suffix}"
+        try:
+            folder.mkdir(parents=True)
+            return folder
+        except FileExistsError:
+            continue
+    raise FileExistsError(f"no fresh run folder {name}-{stamp}-* under {parent}")
+
+
+def fit(run: Path, steps: list[int], data_args: list[str]) -> tuple[float, float | None]:
+    """Train the benchmark's recipe (``CONFIGS``, with ``data_args``) into ``run`` for ``max(steps)`` steps,
+    saving ``checkpoints/step=<s>.ckpt`` at every ``s`` of ``steps``; returns the seconds and ``val/vision_gap``."""
+    from clap_lightning.lightning_cli import build_cli
+
+    every = 0
+    for s in steps:
+        every = gcd(every, s)
+    args = ["fit", *(a for c in CONFIGS for a in ("--config", str(c)))]
+    args += data_args
+    args += [
+        f"--trainer.max_steps={max(steps)}",
+        f"--model.lr_scheduler.init_args.total_steps={max(steps)}",
+        f"--trainer.default_root_dir={run}",
+        "--trainer.enable_progress_bar=false",
+        f"--trainer.callbacks.dirpath={run / 'checkpoints'}",
+        f"--trainer.callbacks.every_n_train_steps={every}",
+    ]
+    start = time.perf_counter()
+    argv, sys.argv = (
+        sys.argv,
+        sys.argv[:1],
+    )  # the script's own options are parsed: LightningCLI gets `args` only
+    try:
+        cli = build_cli(args)
+    finally:
+        sys.argv = argv
+    missing = [s for s in steps if not (run / "checkpoints" / f"step={s}.ckpt").is_file()]
+    if missing:
+        raise RuntimeError(f"training in {run} saved no checkpoint at steps {missing}")
+    gap = cli.trainer.callback_metrics.get("val/vision_gap")
+    return time.perf_counter() - start, None if gap is None else float(gap)
+
+
+def rate(results: dict, suite: str | None = None) -> dict:
+    """Successes, episodes and the 95 % Wilson interval of an ``evaluate`` results file (one suite, or all)."""
+    row = results["suites"][suite] if suite is not None else results["overall"]
+    return {"successes": row["successes"], "episodes": row["episodes"], "ci95": row["ci95"]}
+
+
+def choose(rows: list[dict]) -> dict:
+    """The checkpoint with the most validation successes; ties go to the lower open-loop error on the unseen
+    (validation) demos, then to the later checkpoint. Nothing of the test range enters the choice."""
+
+    def key(row: dict) -> tuple:
+        unseen = row.get("unseen_chunk_l1")
+        return (row["validation"]["successes"], -unseen if unseen is not None else 0.0, row["steps"])
+
+    return max(rows, key=key)
+
+
+def fraction(entry: dict) -> str:
+    """``6/10 [0.31, 0.83]``: successes of episodes and the 95 % Wilson interval."""
+    low, high = entry["ci95"]
+    return f"{entry['successes']}/{entry['episodes']} [{low:.2f}, {high:.2f}]"
+
+
+def _print(configuration: dict) -> None:
+    mean = configuration["mean_unseen_chunk_l1"]
     print(
-        f"{'demos':>5} {'steps':>6} {'success':>8} {'95% CI':>14} {'train chunk L1':>15} "
-        f"{'unseen L1 (mean)':>17} {'train min (run)':>16} {'blind replay':>13}"
+        f"\n{configuration['demos']} demos (train init states {_span(configuration['train_init_states'])}), "
+        f"validation {_span(configuration['validation_init_states'])}, test "
+        f"{_span(configuration['test_init_states'])}; {configuration['train_minutes']} min of training"
     )
-    for r in rows:
-        ci = f"[{r['ci95'][0]:.2f}, {r['ci95'][1]:.2f}]"
-        off = (
-            "—"
-            if r["unseen_chunk_l1"] is None
-            else f"{r['unseen_chunk_l1']:.3f} ({r['mean_unseen_chunk_l1']:.3f})"
-        )
+    print(f"{'steps':>6} {'validation (95% CI)':>22} {'train chunk L1':>15} {'unseen L1 (mean)':>17}")
+    for row in configuration["checkpoints"]:
+        off = "—" if row["unseen_chunk_l1"] is None else f"{row['unseen_chunk_l1']:.3f} ({mean:.3f})"
+        mark = "  <- chosen" if row["steps"] == configuration["chosen_steps"] else ""
         print(
-            f"{r['demos']:>5} {r['steps']:>6} {r['successes']:>3}/{r['episodes']:<4} {ci:>14} "
-            f"{r['train_chunk_l1']:>15.3f} {off:>17} {r['train_minutes_total']:>16} "
-            f"{r['blind_replay_successes']:>6}/{r['episodes']:<6}",
-            flush=True,
+            f"{row['steps']:>6} {fraction(row['validation']):>22} {row['train_chunk_l1']:>15.3f} {off:>17}{mark}"
         )
+    print(f"test, step {configuration['chosen_steps']}: {fraction(configuration['test'])}")
+    print(
+        f"test, blind replay of the demos' mean: {fraction(configuration['blind_replay_test'])}", flush=True
+    )
+
+
+def _span(states: list[int]) -> str:
+    contiguous = states == list(range(states[0], states[0] + len(states)))
+    return f"{states[0]}–{states[-1]}" if contiguous and len(states) > 1 else str(states)
 
 
 if __name__ == "__main__":
