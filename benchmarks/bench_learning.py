@@ -38,9 +38,9 @@ SUITE = "libero_spatial"
 def bench_learning(
     demos: list[int] = [10, 20],  # noqa: B006 - shown by --help; never mutated
     steps: list[int] = [6000],  # noqa: B006
-    train: str = "10:30",
-    validation: str = "0:10",
-    test: str = "30:50",
+    train: list[int] | str = "10:30",
+    validation: list[int] | str = "0:10",
+    test: list[int] | str = "30:50",
     task_id: int = 0,
     output: str = "runs/bench_learning",
     camera_size: int = 128,
