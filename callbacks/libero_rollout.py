@@ -34,7 +34,8 @@ class LiberoRolloutCallback(Callback):
     The module must provide ``as_policy()`` (a `ChunkPolicy` sharing its weights).
 
     Args:
-        suites: suites to roll out (LIBERO or LIBERO-PRO names, e.g. ``libero_spatial``, ``libero_goal_swap``).
+        suites: suites to roll out (LIBERO or LIBERO-PRO names, e.g. ``libero_spatial``, ``libero_goal_swap``, the
+            generated ``libero_goal_env`` or ``libero_goal+env+swap``: built and checked once at ``setup``).
         task_ids: task indices in every suite; None takes all.
         episodes_per_task: episodes per task, from init states ``0 .. n - 1``; None: 2, or ``init_states``.
         init_states: the init states of every task instead, a list (``[30, 31]``) or a range ``"30:50"``
@@ -83,6 +84,17 @@ class LiberoRolloutCallback(Callback):
         self.env_factory = env_factory or libero_env
         self.last_results: list[EpisodeResult] = []
         self.last_metrics: dict[str, float] = {}
+        self.generated: dict[str, dict] = {}
+
+    def setup(self, trainer: pl.Trainer, pl_module: pl.LightningModule, stage: str) -> None:
+        """Build and check the generated LIBERO-PRO suites before training (``validity.prepare_suites``: once for
+        every rank, under the cache's lock), so a rollout never waits on them and a bad one fails first."""
+        if stage != "fit" or self.env_factory is not libero_env:
+            return
+        from clap_lightning.sim.validity import prepare_suites
+
+        keys = episode_keys(self.suites, self.task_ids, self.init_states)
+        self.generated = prepare_suites(keys, self.protocol, progress=trainer.is_global_zero)
 
     def on_train_epoch_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
         if trainer.sanity_checking or (trainer.current_epoch + 1) % self.every_n_epochs:
@@ -138,7 +150,8 @@ class LiberoRolloutCallback(Callback):
 
         from clap_lightning.sim.summary import summarize
 
-        summary = summarize(_gathered([result.record() for result in self.last_results], trainer))
+        validity = {suite: entry["tasks"] for suite, entry in self.generated.items()}
+        summary = summarize(_gathered([result.record() for result in self.last_results], trainer), validity)
         rates = {"rollout/success": summary["overall"]}
         rates |= {f"rollout/success/{suite}": row for suite, row in summary["suites"].items()}
         rates |= {f"rollout/success/{t['suite']}/task_{t['task_id']}": t for t in summary["tasks"]}

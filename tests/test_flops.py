@@ -27,7 +27,9 @@ def test_each_part_is_counted_over_its_own_rows(tiny_backbone):
     assert counted["model_flops"] == 6 * (vision * 64 + text * 60 + head * 10)  # all trained
     assert counted["hardware_flops"] == counted["model_flops"]
     checkpointed = step_flops(model, batch, head_positions=10, gradient_checkpointing=True)
-    assert checkpointed["hardware_flops"] - checkpointed["model_flops"] == 2 * text * 60  # the recomputed forward
+    assert (
+        checkpointed["hardware_flops"] - checkpointed["model_flops"] == 2 * text * 60
+    )  # the recomputed forward
     for p in model.parameters():  # a frozen backbone (e.g. LoRA elsewhere): vision forward only, the rest 4x
         p.requires_grad_(False)
     try:

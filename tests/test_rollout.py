@@ -172,7 +172,15 @@ def test_wilson_interval_and_summary():
     ]
     summary = summarize(records)
     assert summary["suites"]["libero_goal"]["success_rate"] == 0.5
-    assert summary["pro_table"] == {"libero_goal": {"original": 0.5, "lan": 0.0}}
+    table = summary["pro_table"]
+    assert {base: {c: cell["success_rate"] for c, cell in row.items()} for base, row in table.items()} == {
+        "libero_goal": {"original": 0.5, "lan": 0.0}
+    }
+    assert table["libero_goal"]["original"]["ci95"] == [0.0945, 0.9055]
+    assert (
+        table["libero_goal"]["lan"]["suite"] == "libero_goal_lan"
+        and "expert" not in table["libero_goal"]["lan"]
+    )
     assert summary["overall"]["episodes"] == 3
 
 
@@ -243,7 +251,10 @@ def test_evaluate_writes_results_and_resumes(tmp_path):
         on_disk["fingerprint"]["protocol"]["seed"] == 7
         and on_disk["fingerprint"]["step_limits"]["libero_goal"] == 300
     )
-    assert on_disk["tasks"][0]["ci95"] == [0.3424, 1.0] and on_disk["pro_table"]["libero_goal"]["lan"] == 1.0
+    assert (
+        on_disk["tasks"][0]["ci95"] == [0.3424, 1.0]
+        and on_disk["pro_table"]["libero_goal"]["lan"]["success_rate"] == 1.0
+    )
     assert {"suite", "task_id", "episode", "success", "steps", "error", "instruction"} <= set(
         on_disk["episodes"][0]
     )

@@ -46,7 +46,12 @@ def evaluate(
         output: JSON results file (per-episode records, per-task success with 95 % Wilson intervals,
             per-suite summary, LIBERO-PRO table, protocol fingerprint); the per-task success chart goes beside
             it as ``<output stem>.png``.
-        suites: suites to run, e.g. libero_spatial, libero_goal_swap (LIBERO-PRO: <suite>_lan/_object/_swap/_task).
+        suites: suites to run, e.g. libero_spatial, libero_goal_swap (LIBERO-PRO: <suite>_lan/_object/_swap/_task);
+            generated LIBERO-PRO suites: the environment dimension ``<suite>_env`` and combinations of env, swap,
+            object and lan such as ``libero_goal+env+swap``, built on first use from
+            ``--protocol.perturbation_seed`` into the cache (``$CLAP_LIGHTNING_CACHE``, default
+            ``~/.cache/clap_lightning``), each task checked once with the scripted expert and a still robot;
+            the installed package's other suites with their files (``libero_spatial_with_mug``, ...).
         task_ids: task indices to run in every suite; None runs all.
         episodes_per_task: init states ``0 .. N - 1`` of every task; None: all 50 (the comparable protocol), or
             ``init_states``.

@@ -1,4 +1,5 @@
-"""The per-task success chart ``evaluate`` writes beside its results file (``<output>.png``)."""
+"""The success chart ``evaluate`` writes beside its results file (``<output>.png``): every task's bar and, when a
+LIBERO-PRO variant was run, the LIBERO-PRO table above them (base suites × dimensions and combinations)."""
 
 from __future__ import annotations
 
@@ -22,7 +23,17 @@ def success_chart(data: dict, path: str | Path) -> Path:
     suites = list(dict.fromkeys(t["suite"] for t in tasks))
     colours = plt.get_cmap("tab10")
     height = max(2.5, 0.32 * len(tasks) + 1.4)
-    figure, axis = plt.subplots(figsize=(9, height), dpi=110)
+    pro_table = data.get("pro_table") or {}
+    with_table = any(column != "original" for row in pro_table.values() for column in row)
+    if with_table:
+        table_height = 0.55 * len(pro_table) + 1.3
+        figure, (table_axis, axis) = plt.subplots(
+            2, 1, figsize=(9, height + table_height), dpi=110,
+            gridspec_kw={"height_ratios": [table_height, height]},
+        )  # fmt: skip
+        _pro_table(table_axis, pro_table)
+    else:
+        figure, axis = plt.subplots(figsize=(9, height), dpi=110)
     labels, positions, y = [], [], 0
     for index, suite in enumerate(suites):
         rows = [t for t in tasks if t["suite"] == suite]
@@ -65,3 +76,29 @@ def success_chart(data: dict, path: str | Path) -> Path:
     figure.savefig(path)
     plt.close(figure)
     return path
+
+
+def _pro_table(axis, pro_table: dict) -> None:
+    """The LIBERO-PRO table as a heat map: a cell's colour is its success rate, its text the rate, the 95 %
+    Wilson interval and (generated suites) the scripted expert's successes on the tasks run."""
+    from clap_lightning.sim.summary import table_columns
+
+    columns = table_columns(pro_table)
+    bases = list(pro_table)
+    rates = [[(pro_table[b].get(c) or {}).get("success_rate") for c in columns] for b in bases]
+    shown = [[float("nan") if r is None else 100 * r for r in row] for row in rates]
+    axis.imshow(shown, cmap="RdYlGn", vmin=0, vmax=100, aspect="auto")
+    for i, base in enumerate(bases):
+        for j, column in enumerate(columns):
+            cell = pro_table[base].get(column)
+            if cell is None or cell["success_rate"] is None:
+                continue
+            low, high = cell["ci95"]
+            text = f"{100 * cell['success_rate']:.0f} %\n[{100 * low:.0f}, {100 * high:.0f}]"
+            if cell.get("expert") is not None:
+                text += f"\nexpert {cell['expert']['successes']}/{cell['expert']['episodes']}"
+            axis.text(j, i, text, ha="center", va="center", fontsize=7)
+    axis.set_xticks(range(len(columns)), columns, fontsize=8)
+    axis.set_yticks(range(len(bases)), bases, fontsize=8)
+    axis.xaxis.tick_top()
+    axis.set_title("LIBERO-PRO table: success (%), 95 % Wilson interval", fontsize=9)

@@ -12,7 +12,7 @@ import json
 import math
 from pathlib import Path
 
-PROTOCOL_KEYS = ("protocol", "step_limits", "renderer", "instruction", "versions")
+PROTOCOL_KEYS = ("protocol", "step_limits", "renderer", "instruction", "versions", "generated")
 """Fingerprint entries that must agree for two results files to be compared without a warning."""
 
 
@@ -63,9 +63,9 @@ def protocol_differences(a: dict, b: dict) -> list[str]:
         va, vb = fa.get(key), fb.get(key)
         if key == "protocol" and isinstance(va, dict) and isinstance(vb, dict):
             differences += [f"protocol.{k}" for k in sorted(set(va) | set(vb)) if va.get(k) != vb.get(k)]
-        elif key == "step_limits" and isinstance(va, dict) and isinstance(vb, dict):
+        elif key in ("step_limits", "generated") and isinstance(va, dict) and isinstance(vb, dict):
             shared = set(va) & set(vb)
-            differences += [f"step_limits.{k}" for k in sorted(shared) if va[k] != vb[k]]
+            differences += [f"{key}.{k}" for k in sorted(shared) if va[k] != vb[k]]
         elif va != vb:
             differences.append(key)
     return differences
@@ -94,10 +94,13 @@ def _row(pairs: list[tuple[bool, bool]]) -> dict:
 def compare_results(a_path: str, b_path: str) -> dict:
     """Pair the episodes of two results files by ``(suite, task_id, episode)`` and compare them per suite.
 
-    Returns ``{"a", "b", "protocol_differences", "unpaired", "suites": {suite: row}, "overall": row}``; a row
-    has the pair count, both success rates, the discordant counts ``a_only`` / ``b_only``, the difference
-    ``rate(A) − rate(B)`` with its 95 % interval and McNemar's exact p-value.
+    Returns ``{"a", "b", "protocol_differences", "unpaired", "suites": {suite: row}, "pro_table": {base:
+    {column: row}}, "overall": row}``; a row has the pair count, both success rates, the discordant counts
+    ``a_only`` / ``b_only``, the difference ``rate(A) − rate(B)`` with its 95 % interval and McNemar's exact
+    p-value; the LIBERO-PRO table holds the suites' rows under their base suite and column.
     """
+    from clap_lightning.sim.suites import Suite
+
     a, b = _load(a_path, "first"), _load(b_path, "second")
     episodes_a = {(r["suite"], r["task_id"], r["episode"]): bool(r["success"]) for r in a["episodes"]}
     episodes_b = {(r["suite"], r["task_id"], r["episode"]): bool(r["success"]) for r in b["episodes"]}
@@ -109,12 +112,17 @@ def compare_results(a_path: str, b_path: str) -> dict:
     suites = {}
     for suite in sorted({key[0] for key in shared}):
         suites[suite] = _row([(episodes_a[k], episodes_b[k]) for k in shared if k[0] == suite])
+    pro_table: dict[str, dict[str, dict]] = {}
+    for suite, row in suites.items():
+        entry = Suite.of(suite)
+        pro_table.setdefault(entry.base, {})[entry.column] = row
     return {
         "a": str(a_path),
         "b": str(b_path),
         "protocol_differences": protocol_differences(a, b),
         "unpaired": {"a": len(set(episodes_a) - set(shared)), "b": len(set(episodes_b) - set(shared))},
         "suites": suites,
+        "pro_table": pro_table,
         "overall": _row([(episodes_a[k], episodes_b[k]) for k in shared]),
     }
 
@@ -153,3 +161,23 @@ def print_comparison(comparison: dict) -> None:
             f"{row['mcnemar_p']:.3g}",
         )
     console.print(table)
+    pro_table = comparison.get("pro_table") or {}
+    if any(column != "original" for row in pro_table.values() for column in row):
+        from clap_lightning.sim.summary import table_columns
+
+        columns = table_columns(pro_table)
+        pro = Table(title="LIBERO-PRO table: A − B (%) [95 % CI], paired")
+        pro.add_column("suite", no_wrap=True)
+        for column in columns:
+            pro.add_column(column, justify="right", no_wrap=True)
+        for base, row in pro_table.items():
+            cells = []
+            for column in columns:
+                cell = row.get(column)
+                if cell is None:
+                    cells.append("-")
+                    continue
+                low, high = cell["difference_ci95"]
+                cells.append(f"{100 * cell['difference']:+.1f} [{100 * low:+.0f}, {100 * high:+.0f}]")
+            pro.add_row(base, *cells)
+        console.print(pro)

@@ -43,7 +43,9 @@ def validate_suite(suite: str) -> None:
 
     Cheap: reads the benchmark table without building any environment.
     """
-    available = _libero_benchmark_module().get_benchmark_dict()
+    from clap_lightning.sim.benchmark import registered_suites
+
+    available = registered_suites()
     if suite not in available:
         others = len(set(available) - set(suite_names()))
         raise ValueError(
@@ -154,29 +156,46 @@ def robot_state(raw_obs: dict) -> np.ndarray:
     ).astype(np.float32)
 
 
-def _libero_benchmark_module():
-    """``libero.libero.benchmark``, imported without robosuite's macro-file warnings."""
-    from clap_lightning.console import quiet_robosuite
-
-    quiet_robosuite()
-    from libero.libero import benchmark
-
-    return benchmark
-
-
 def libero_benchmark(suite: str):
     """LIBERO's benchmark object of ``suite`` (validated), built without its task-order console line."""
-    from clap_lightning.console import without_libero_task_order_line
+    from clap_lightning.sim.benchmark import benchmark_suite
 
     validate_suite(suite)
-    with without_libero_task_order_line():
-        return _libero_benchmark_module().get_benchmark_dict()[suite]()
+    return benchmark_suite(suite)
 
 
-def _task_and_init_states(suite: str, task_id: int):
+def _task_files(suite: str, task_id: int, perturbation_seed: int) -> tuple[str, str, object]:
+    """Task ``task_id`` of ``suite``: its name, BDDL file and init states (indexable by init state): the
+    installed package's, or a generated suite's from the cache (``clap_lightning.sim.generated``)."""
+    from clap_lightning.sim.suites import Suite
+
+    if suite.endswith("_env") or "+" in suite:
+        if Suite.of(suite).generated:
+            from clap_lightning.sim.generated import GeneratedSuite
+
+            generated = GeneratedSuite(suite, perturbation_seed)
+            task = generated.task(task_id)
+            return task.name, str(task.bddl_file), _GeneratedStates(generated, task_id)
+    from libero.libero import get_libero_path
+
     benchmark_suite = libero_benchmark(suite)
     check_task_ids(suite, [task_id], benchmark_suite.n_tasks)
-    return benchmark_suite.get_task(task_id), benchmark_suite.get_task_init_states(task_id)
+    task = benchmark_suite.get_task(task_id)
+    bddl_file = os.path.join(get_libero_path("bddl_files"), task.problem_folder, task.bddl_file)
+    return task.name, bddl_file, benchmark_suite.get_task_init_states(task_id)
+
+
+class _GeneratedStates:
+    """A generated task's init states, read from the cache when asked for (``generated.GeneratedSuite``)."""
+
+    def __init__(self, generated, task_id: int) -> None:
+        self.generated, self.task_id = generated, task_id
+
+    def __len__(self) -> int:
+        return self.generated.suite.init_states
+
+    def __getitem__(self, init_state: int) -> np.ndarray:
+        return self.generated.init_state(self.task_id, init_state)
 
 
 class LiberoEnv:
@@ -215,22 +234,21 @@ class LiberoEnv:
         camera_size, instruction = protocol.camera_size, protocol.instruction or TASK_LANGUAGE
         self.renderer = select_renderer(renderer)
         mujoco_version_warning()
-        task, init_states = _task_and_init_states(suite, task_id)
+        task_name, bddl_file, init_states = _task_files(suite, task_id, protocol.perturbation_seed)
         from clap_lightning.console import quiet_robosuite
 
         quiet_robosuite()
-        from libero.libero import get_libero_path
         from libero.libero.envs import OffScreenRenderEnv
 
         self.suite = suite
         self.task_id = task_id
-        self.task_name: str = task.name
+        self.task_name: str = task_name
         self.camera_size = camera_size
         self.seed = protocol.seed
         self.hard_reset = protocol.hard_reset
         self.init_states = init_states
         self.num_init_states: int = len(init_states)
-        self.bddl_file = os.path.join(get_libero_path("bddl_files"), task.problem_folder, task.bddl_file)
+        self.bddl_file = bddl_file
         self.env_kwargs = {
             "bddl_file_name": self.bddl_file,
             "camera_heights": camera_size,
@@ -242,7 +260,7 @@ class LiberoEnv:
         self.instruction_convention = instruction
         self.bddl_instruction: str = self.env.language_instruction
         """The BDDL file's ``(:language ...)`` text (what LIBERO's HDF5 files store in ``problem_info``)."""
-        self.instruction: str = task_instruction(suite, task.bddl_file, self.bddl_instruction, instruction)
+        self.instruction: str = task_instruction(suite, task_name, self.bddl_instruction, instruction)
         """What the policy is prompted with, under the instruction convention."""
         self._render = True
         self._blank = np.zeros((camera_size, camera_size, 3), dtype=np.uint8)

@@ -15,7 +15,6 @@ from clap_lightning.sim.protocol import RolloutProtocol, settle_protocol, shard
 from clap_lightning.sim.results import ResultsFile, protocol_fingerprint
 from clap_lightning.sim.rollout import ChunkPolicy, EnvFactory, EpisodeResult, StepPolicyFactory, libero_env
 from clap_lightning.sim.shards import Shards
-from clap_lightning.sim.suites import PRO_PERTURBATIONS
 
 Key = tuple[str, int, int]
 
@@ -126,8 +125,20 @@ def run_evaluation(
         renderer = getattr(env_factory, "renderer", "custom")
     suites = list(dict.fromkeys(key[0] for key in keys))
     init_states = sorted({key[2] for key in keys})
-    fingerprint = protocol_fingerprint(protocol, suites, renderer, init_states)
+    generated = {}
+    if env_factory is libero_env:  # generated LIBERO-PRO suites: built and checked once, before any worker
+        from clap_lightning.sim.validity import prepare_suites
+
+        generated = prepare_suites(keys, protocol, progress=progress)
+    specs = {suite: entry["spec"] for suite, entry in generated.items()}
+    fingerprint = protocol_fingerprint(protocol, suites, renderer, init_states, specs)
     header = {"policy": policy.record, "fingerprint": fingerprint}
+    if generated:
+        # task ids as strings, as the JSON file holds them
+        header["validity"] = {
+            suite: {str(task_id): check for task_id, check in entry["tasks"].items()}
+            for suite, entry in generated.items()
+        }
     shards = Shards.from_environment()
     if shards.distributed:
         if overwrite and shards.rank == 0:
@@ -230,12 +241,34 @@ def _print_summary(data: dict) -> None:
     from rich.console import Console
     from rich.table import Table
 
-    table = Table(title="LIBERO / LIBERO-PRO success rate (%)")
-    columns = ["original", *PRO_PERTURBATIONS]
-    present = [c for c in columns if any(c in row for row in data["pro_table"].values())]
+    from clap_lightning.sim.summary import table_columns
+    from clap_lightning.sim.validity import describe
+
+    console = Console()
+    if not console.is_terminal:  # a log file or pipe: no 80-column wrap of the table
+        console = Console(width=160)
+    table = Table(title="LIBERO / LIBERO-PRO success rate (%), 95 % Wilson interval; [expert: its successes]")
+    columns = table_columns(data["pro_table"])
     table.add_column("suite")
-    for column in present:
+    for column in columns:
         table.add_column(column, justify="right")
-    for suite, row in data["pro_table"].items():
-        table.add_row(suite, *(f"{100 * row[c]:.1f}" if row.get(c) is not None else "-" for c in present))
-    Console().print(table)
+    for base, row in data["pro_table"].items():
+        table.add_row(base, *(_cell(row.get(c)) for c in columns))
+    console.print(table)
+    for task in data["tasks"]:
+        if "validity" in task:
+            console.print(
+                f"{task['suite']} task {task['task_id']}: policy {task['successes']}/{task['episodes']}; "
+                + describe(task["validity"])
+            )
+
+
+def _cell(cell: dict | None) -> str:
+    if cell is None or cell["success_rate"] is None:
+        return "-"
+    low, high = cell["ci95"]
+    text = f"{100 * cell['success_rate']:.1f} [{100 * low:.0f}, {100 * high:.0f}]"
+    expert = cell.get("expert")
+    if expert is not None:
+        text += f" [expert {expert['successes']}/{expert['episodes']}]"
+    return text

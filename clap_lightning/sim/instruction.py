@@ -10,7 +10,7 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
-from clap_lightning.sim.suites import BDDL_TEXT, SUITES
+from clap_lightning.sim.suites import BDDL_TEXT, Suite
 
 TASK_LANGUAGE = "task_language"
 """LIBERO's ``task.language`` (from the task name); the BDDL text where LIBERO-PRO perturbs the instruction."""
@@ -50,8 +50,13 @@ def uses_bddl_text(suite: str | None, convention: str) -> bool:
     check_convention(convention, "instruction")
     if convention == BDDL:
         return True
-    known = SUITES.get(suite) if suite is not None else None
-    return known is not None and known.instruction_source == BDDL_TEXT
+    if suite is None:
+        return False
+    try:
+        known = Suite.of(suite)
+    except ValueError:  # a suite the table does not know counts as a base suite
+        return False
+    return known.instruction_source == BDDL_TEXT
 
 
 def task_instruction(

@@ -49,6 +49,10 @@ class RolloutProtocol:
             instead of reusing it (≈ 0.3 s). The fast reset gives the same placements and first frames, but the
             contact solver's warm start differs in its last bits on some tasks (libero_object task 5: qpos 2e-16
             apart after the wait steps), so it is not the protocol default.
+        perturbation_seed: the seed of the generated LIBERO-PRO suites (``<suite>_env``, ``<suite>+env+swap``, ...):
+            every random choice of the package's perturbators and each generated init state follow from it
+            (``clap_lightning.sim.generated``); 28 is the seed the package's ``create_env`` documents. The
+            precomputed suites do not read it.
         instruction: the text the policy is prompted with: ``task_language`` (the standard scripts'
             ``task.language``; the perturbed BDDL text for the LIBERO-PRO ``_lan`` / ``_task`` suites) or ``bddl``
             (the BDDL file's text everywhere). Must match the checkpoint's training data; None takes the
@@ -68,6 +72,7 @@ class RolloutProtocol:
     snap_gripper: bool = True
     camera_size: int = 256
     hard_reset: bool = True
+    perturbation_seed: int = 28
     instruction: str | None = None
 
     def __post_init__(self) -> None:
@@ -183,7 +188,7 @@ def select_init_states(
 
 def validate_selection(suites: list[str], task_ids: list[int] | None, init_states: list[int]) -> None:
     """Fail before any env is built: unknown suites, out-of-range task ids or init states (the suite table's
-    counts), duplicates."""
+    counts), duplicates, tasks of an installed suite that lack their files."""
     if not suites:
         raise ValueError("suites is empty; pick at least one of: " + ", ".join(SUITES))
     table = [Suite.of(name) for name in suites]
@@ -194,6 +199,7 @@ def validate_selection(suites: list[str], task_ids: list[int] | None, init_state
     for entry in table:
         check_init_states(entry.name, None, init_states, entry.init_states)
         check_task_ids(entry.name, task_ids or [], entry.num_tasks)
+        entry.check_available(task_ids if task_ids is not None else range(entry.num_tasks))
 
 
 def episode_keys(

@@ -91,7 +91,13 @@ class DemoRecording:
         """Validate the suite, task ids and init states against the installed LIBERO without building an env;
         return the tasks."""
         from clap_lightning.sim.env import libero_benchmark
+        from clap_lightning.sim.suites import GENERATED
 
+        if self.suite.endswith("_env") or GENERATED in self.suite:
+            raise ValueError(
+                f"recording.suite {self.suite!r}: demos are recorded from the suites the package ships; generated "
+                "LIBERO-PRO suites (<suite>_env, <suite>+env+swap) are for evaluation"
+            )
         bench = libero_benchmark(self.suite)
         check_task_ids(self.suite, self.task_ids, bench.n_tasks)
         for task_id in self.task_ids:

@@ -17,13 +17,19 @@ RESULTS_VERSION = 1
 
 
 def protocol_fingerprint(
-    protocol: RolloutProtocol, suites: list[str], renderer: str | None, init_states: list[int]
+    protocol: RolloutProtocol,
+    suites: list[str],
+    renderer: str | None,
+    init_states: list[int],
+    generated: dict[str, dict] | None = None,
 ) -> dict:
     """Everything that must match for two results to be comparable (and for a file to be resumed); the init
-    states are the selection run (a file is resumed only by a selection that holds all of its episodes)."""
+    states are the selection run (a file is resumed only by a selection that holds all of its episodes);
+    ``generated``: each generated LIBERO-PRO suite's spec (``GeneratedSuite.spec``), recorded whole."""
     from clap_lightning.sim.env import package_versions
 
-    return {
+    extra = {"generated": generated} if generated else {}
+    return extra | {
         "protocol": protocol.to_dict(),
         "init_states": sorted(init_states),
         "step_limits": {suite: protocol.step_limit(suite) for suite in suites},
@@ -58,7 +64,8 @@ class ResultsFile:
 
     Args:
         path: the file.
-        header: ``{"policy": ..., "fingerprint": ...}``; an existing file is resumed only under the same.
+        header: ``{"policy": ..., "fingerprint": ...}`` and, with generated suites, their per-task ``validity``
+            (``validity.prepare_suites``); an existing file is resumed only under the same policy and fingerprint.
         overwrite: discard an existing file instead of resuming it.
     """
 
@@ -92,10 +99,14 @@ class ResultsFile:
         checks = {"policy": (stored_policy, current_policy)}
         for name in ("protocol", "versions", "renderer", "instruction", "frames", "episode_placement"):
             checks[name] = (stored_fp.get(name), current_fp.get(name))
-        # suites may be added on resume; the limits of the suites in both must agree
+        # suites may be added on resume; the limits (and generated suites' specs) of the suites in both must agree
         shared = set(stored_fp.get("step_limits", {})) & set(current_fp["step_limits"])
         checks["step_limits"] = tuple(
             {s: fp.get("step_limits", {})[s] for s in shared} for fp in (stored_fp, current_fp)
+        )
+        checks["generated"] = tuple(
+            {s: spec for s, spec in (fp.get("generated") or {}).items() if s in shared}
+            for fp in (stored_fp, current_fp)
         )
         for name, (stored, current) in checks.items():
             if stored != current:
@@ -125,7 +136,7 @@ class ResultsFile:
             **self.header,
             "updated": datetime.now(timezone.utc).isoformat(timespec="seconds"),
             "complete": complete,
-            **summarize(episodes),
+            **summarize(episodes, self.header.get("validity")),
             "episodes": episodes,
         }
         self.path.parent.mkdir(parents=True, exist_ok=True)

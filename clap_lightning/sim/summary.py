@@ -6,7 +6,7 @@ from __future__ import annotations
 import math
 from collections import defaultdict
 
-from clap_lightning.sim.suites import Suite
+from clap_lightning.sim.suites import TABLE_COLUMNS, Suite
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
@@ -30,15 +30,28 @@ def _rate(successes: int, n: int) -> dict:
     }
 
 
-def summarize(episodes: list[dict]) -> dict:
+def summarize(episodes: list[dict], validity: dict | None = None) -> dict:
     """Per-task, per-suite, LIBERO-PRO table and overall success of per-episode records (``EpisodeResult.record()``:
     ``suite``, ``task_id``, ``success``, ``error``, ``instruction``).
 
+    Args:
+        episodes: the records.
+        validity: generated suites' per-task checks (``validity.prepare_suites``: ``{suite: {task_id: record}}``,
+            task ids as ints or strings); each task of such a suite then carries its ``validity`` record, and its
+            table cell the scripted expert's successes over the tasks run.
+
     Returns:
-        ``{"tasks": [...], "suites": {suite: ...}, "pro_table": {base: {column: rate}}, "overall": ...}``; every
+        ``{"tasks": [...], "suites": {suite: ...}, "pro_table": {base: {column: cell}}, "overall": ...}``; every
         rate has its episode and success counts and its 95 % interval. The table has one row per base suite and
-        the columns ``original``, ``lan``, ``object``, ``swap``, ``task`` that were run.
+        a column per suite run of it (``original``, the dimensions ``object``, ``swap``, ``lan``, ``task``,
+        ``env``, a combination such as ``env+swap``, an installed suite's ``with_mug``); a cell is the suite's
+        rate with its ``suite`` name and, for a generated suite, ``expert``: the expert's successes and
+        episodes on the tasks run (None where it was not measured).
     """
+    validity = {
+        suite: {int(task_id): record for task_id, record in tasks.items()}
+        for suite, tasks in (validity or {}).items()
+    }
     per_task: dict[tuple[str, int], list[dict]] = defaultdict(list)
     for record in episodes:
         per_task[(record["suite"], record["task_id"])].append(record)
@@ -46,24 +59,43 @@ def summarize(episodes: list[dict]) -> dict:
     for (suite, task_id), records in sorted(per_task.items()):
         successes = sum(bool(r["success"]) for r in records)
         errors = sum(r.get("error") is not None for r in records)
-        tasks.append(
-            {
-                "suite": suite,
-                "task_id": task_id,
-                "instruction": records[0].get("instruction", ""),
-                "errors": errors,
-            }
-            | _rate(successes, len(records))
-        )
+        task = {
+            "suite": suite,
+            "task_id": task_id,
+            "instruction": records[0].get("instruction", ""),
+            "errors": errors,
+        } | _rate(successes, len(records))
+        if task_id in validity.get(suite, {}):
+            task["validity"] = validity[suite][task_id]
+        tasks.append(task)
     suites = {}
     for suite in sorted({t["suite"] for t in tasks}):
         in_suite = [t for t in tasks if t["suite"] == suite]
         suites[suite] = {"tasks": len(in_suite), "errors": sum(t["errors"] for t in in_suite)} | _rate(
             sum(t["successes"] for t in in_suite), sum(t["episodes"] for t in in_suite)
         )
-    table: dict[str, dict[str, float | None]] = {}
+    table: dict[str, dict[str, dict]] = {}
     for suite, summary in suites.items():
         entry = Suite.of(suite)
-        table.setdefault(entry.base, {})[entry.perturbation or "original"] = summary["success_rate"]
+        cell = {"suite": suite, **{k: summary[k] for k in ("episodes", "successes", "success_rate", "ci95")}}
+        if entry.generated:
+            checks = [t["validity"].get("expert") for t in tasks if t["suite"] == suite and "validity" in t]
+            measured = [c for c in checks if c is not None]
+            cell["expert"] = (
+                {
+                    "successes": sum(c["successes"] for c in measured),
+                    "episodes": sum(c["episodes"] for c in measured),
+                }
+                if measured
+                else None
+            )
+        table.setdefault(entry.base, {})[entry.column] = cell
     overall = _rate(sum(s["successes"] for s in suites.values()), sum(s["episodes"] for s in suites.values()))
     return {"tasks": tasks, "suites": suites, "pro_table": table, "overall": overall}
+
+
+def table_columns(pro_table: dict) -> list[str]:
+    """The LIBERO-PRO table's columns present in ``pro_table``: the paper's order (``suites.TABLE_COLUMNS``),
+    then combinations and installed suites' columns in name order."""
+    present = {column for row in pro_table.values() for column in row}
+    return [c for c in TABLE_COLUMNS if c in present] + sorted(present - set(TABLE_COLUMNS))
