@@ -65,6 +65,13 @@ def test_still_policy_step_count_distinct_init_states_and_resume(tmp_path):
     data = evaluate(policy_factory=lambda: resumed, episodes_per_task=3, **common)
     assert [e["episode"] for e in data["episodes"]] == [0, 1, 2] and len(resumed.observations) == 2
     assert json.loads(output.read_text())["fingerprint"]["versions"]["mujoco"]
+    # init state 1 chosen alone starts from the scene episode 1 of the sequential run started from
+    alone = StillPolicy()
+    data = evaluate(
+        policy_factory=lambda: alone, init_states=[1], **{**common, "output": str(tmp_path / "alone.json")}
+    )
+    assert [e["episode"] for e in data["episodes"]] == [1] and data["fingerprint"]["init_states"] == [1]
+    np.testing.assert_array_equal(alone.observations[0].agentview, first_frames[1])
 
 
 def test_pro_suite_uses_env_instruction(tmp_path):
@@ -87,7 +94,8 @@ def test_pro_suite_uses_env_instruction(tmp_path):
     assert record["instruction"] != base_language, (
         "PRO instructions come from the BDDL / env, not task.language"
     )
-    assert data["pro_table"] == {"libero_goal": {"lan": 0.0}}
+    assert list(data["pro_table"]) == ["libero_goal"] and list(data["pro_table"]["libero_goal"]) == ["lan"]
+    assert data["pro_table"]["libero_goal"]["lan"]["success_rate"] == 0.0
 
 
 def test_killed_worker_is_retried_and_the_run_finishes(tmp_path):
