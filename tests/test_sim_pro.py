@@ -86,6 +86,25 @@ def test_generated_combination_is_built_once_checked_and_tabled(tmp_path, monkey
     assert "libero_spatial+env+swap task 0: policy 0/2; scripted expert" in again
     assert Path(tmp_path / "still.png").is_file()
 
+    # the drift check sees an object that moves by itself: one pushed sideways with a still robot
+    from clap_lightning.sim.env import LiberoEnv
+    from clap_lightning.sim.validity import object_positions, still_drift
+
+    with LiberoEnv(SUITE, 0, protocol) as env:
+        reset, pushed = env.reset, []
+
+        def pushed_reset(*args, **kwargs):
+            raw = reset(*args, **kwargs)
+            sim = env.robosuite_env.sim
+            pushed.append(object_positions(env)[0][0])
+            body = sim.model.body_name2id(pushed[-1])
+            sim.data.xfrc_applied[body, :3] = [0.0, 3.0 * sim.model.body_mass[body] * 9.81, 0.0]
+            return raw
+
+        env.reset = pushed_reset
+        moved = still_drift(env, protocol)
+    assert moved["objects_move"] and moved["drift_mm"] > 5.0 and moved["drift_object"] == pushed[0]
+
     # deterministic from the seed: a fresh cache builds the same init state
     other = GeneratedSuite(SUITE, 28, tmp_path / "other")
     assert other.build([0], [1]) == {"bddl": 10, "init_states": 1}

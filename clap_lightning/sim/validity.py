@@ -168,7 +168,7 @@ def _expert(suite: str, task_id: int, protocol: RolloutProtocol, episodes: int) 
 
 
 def _drift(suite: str, task_id: int, protocol: RolloutProtocol) -> dict:
-    """How far the objects travel with a still robot after the wait steps (init state 0)."""
+    """The still-robot drift of init state 0 of the task (`still_drift`)."""
     from clap_lightning.sim.env import LiberoEnv
 
     env_protocol = RolloutProtocol(
@@ -176,13 +176,19 @@ def _drift(suite: str, task_id: int, protocol: RolloutProtocol) -> dict:
         perturbation_seed=protocol.perturbation_seed,
     )  # fmt: skip
     with LiberoEnv(suite, task_id, env_protocol) as env:
-        env.reset(0, render=False)
-        for _ in range(protocol.num_wait_steps):
-            env.step(protocol.wait_action, render=False)
-        names, before = object_positions(env)
-        for _ in range(STILL_STEPS):
-            env.step(protocol.wait_action, render=False)
-        _, after = object_positions(env)
+        return still_drift(env, protocol)
+
+
+def still_drift(env, protocol: RolloutProtocol, init_state: int = 0) -> dict:
+    """How far the objects of a `LiberoEnv` travel with a still robot: reset to ``init_state``, the wait steps,
+    then `STILL_STEPS` more of the wait action, over which each free body's travel is measured (mm)."""
+    env.reset(init_state, render=False)
+    for _ in range(protocol.num_wait_steps):
+        env.step(protocol.wait_action, render=False)
+    names, before = object_positions(env)
+    for _ in range(STILL_STEPS):
+        env.step(protocol.wait_action, render=False)
+    _, after = object_positions(env)
     travel = np.linalg.norm(after - before, axis=1) * 1000.0 if len(names) else np.zeros(0)
     worst = int(np.argmax(travel)) if len(travel) else None
     drift = float(travel[worst]) if worst is not None else 0.0
