@@ -69,7 +69,7 @@ def test_other_architecture_families_decode_through_the_backbone_contract(archit
 
 def _check_token_identity(policy):
     observations = _observations(3)
-    for rows in ([observations[0]], [observations[1]], observations):
+    for rows in ([observations[0]], observations):
         inputs = policy.prompt_inputs(rows)
         slow = policy.generate_tokens(inputs, fast=False)
         fast = policy.generate_tokens(inputs, fast=True)

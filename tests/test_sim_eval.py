@@ -1,5 +1,7 @@
 """Closed-loop evaluation in the real LIBERO simulator (few, short episodes): step counting, init states,
-LIBERO-PRO instructions, resume, the scripted expert in the workers, and a killed worker."""
+LIBERO-PRO instructions, resume, the scripted expert in the workers, and a killed worker. The reset is not their
+subject: they take the fast one (same placements and first frames as the protocol's hard reset, see
+``test_sim_protocol``)."""
 
 from __future__ import annotations
 
@@ -49,7 +51,7 @@ def test_still_policy_step_count_distinct_init_states_and_resume(tmp_path):
         output=str(output),
         suites=["libero_spatial"],
         task_ids=[0],
-        protocol=RolloutProtocol(max_steps=LIMIT, camera_size=128),
+        protocol=RolloutProtocol(max_steps=LIMIT, camera_size=128, hard_reset=False),
         progress=False,
     )
     data = evaluate(policy_factory=lambda: policy, episodes_per_task=2, **common)
@@ -84,7 +86,7 @@ def test_pro_suite_uses_env_instruction(tmp_path):
         suites=["libero_goal_lan"],
         task_ids=[0],
         episodes_per_task=1,
-        protocol=RolloutProtocol(max_steps=8, camera_size=128),
+        protocol=RolloutProtocol(max_steps=8, camera_size=128, hard_reset=False),
         progress=False,
     )
     record = data["episodes"][0]
@@ -107,7 +109,7 @@ def test_killed_worker_is_retried_and_the_run_finishes(tmp_path):
         suites=["libero_spatial"],
         task_ids=[1],
         episodes_per_task=1,
-        protocol=RolloutProtocol(max_steps=LIMIT, camera_size=128),
+        protocol=RolloutProtocol(max_steps=LIMIT, camera_size=128, hard_reset=False),
         progress=False,
     )
     record = data["episodes"][0]
@@ -122,6 +124,7 @@ def test_scripted_expert_runs_inside_the_workers(tmp_path):
         suites=["libero_spatial"],
         task_ids=[0],
         episodes_per_task=1,
+        protocol=RolloutProtocol(camera_size=64, hard_reset=False),  # the expert renders nothing
         progress=False,
     )
     record = data["episodes"][0]
