@@ -4,6 +4,7 @@ other suites, and the LIBERO-PRO table (cells with Wilson intervals and the expe
 from __future__ import annotations
 
 import json
+import re
 
 import pytest
 
@@ -142,3 +143,13 @@ def test_compare_pairs_the_pro_table(tmp_path):
     assert (cell["pairs"], cell["a_only"], cell["b_only"], cell["difference"]) == (2, 1, 0, 0.5)
     assert comparison["protocol_differences"] == ["generated.libero_goal+env+swap"]
     print_comparison(comparison)
+
+
+def test_demos_are_not_recorded_from_generated_suites():
+    from clap_lightning.sim.recording import DemoRecording
+
+    for suite in ("libero_goal_env", "libero_goal+env+swap"):
+        with pytest.raises(
+            ValueError, match=re.escape(f"recording.suite {suite!r}: demos are recorded from")
+        ):
+            DemoRecording(suite=suite).check()
