@@ -153,3 +153,34 @@ def test_demos_are_not_recorded_from_generated_suites():
             ValueError, match=re.escape(f"recording.suite {suite!r}: demos are recorded from")
         ):
             DemoRecording(suite=suite).check()
+
+
+def test_the_rollout_callback_builds_and_checks_generated_suites_at_setup(monkeypatch):
+    import clap_lightning.sim.validity as validity
+    from callbacks import LiberoRolloutCallback
+    from clap_lightning.sim.protocol import RolloutProtocol
+
+    calls = []
+
+    def prepare(keys, protocol, progress=True):
+        calls.append((keys, protocol.perturbation_seed, progress))
+        return {
+            "libero_goal+env+swap": {"spec": {"seed": 5}, "tasks": {0: VALIDITY["libero_goal+env+swap"]["0"]}}
+        }
+
+    monkeypatch.setattr(validity, "prepare_suites", prepare)
+    callback = LiberoRolloutCallback(
+        suites=["libero_goal+env+swap"],
+        task_ids=[0],
+        episodes_per_task=1,
+        protocol=RolloutProtocol(perturbation_seed=5),
+    )
+
+    class Trainer:
+        is_global_zero = True
+
+    callback.setup(Trainer(), None, "validate")  # only before fitting
+    assert calls == []
+    callback.setup(Trainer(), None, "fit")
+    assert calls == [([("libero_goal+env+swap", 0, 0)], 5, True)]
+    assert callback.generated["libero_goal+env+swap"]["tasks"][0]["expert"]["successes"] == 2
