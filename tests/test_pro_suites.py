@@ -71,6 +71,18 @@ def test_installed_suites_run_with_their_base_limits_or_are_refused_with_the_rea
         (),
     )
     assert mug.init_states >= 1 and mug.instruction_source == TASK_NAME
+    from clap_lightning.sim.instruction import task_language
+
+    assert task_language("MAIN_TABLE_SCENE1_pick_up_the_black_bowl_demo.hdf5") == "pick up the black bowl"
+    assert task_language("STUDY_TABLESCENE_prepare_a_meal.bddl") == "prepare a meal"  # no scene number
+    assert task_language("KITCHEN_SCENE10_close_the_top_drawer") == "close the top drawer"
+    study = Suite.of("libero_study_table")  # no base suite's prefix: LIBERO-90's step limit
+    assert (study.base, study.column, study.step_limit, study.num_tasks) == (
+        "libero_study_table",
+        "original",
+        400,
+        5,
+    )
     # a usable suite with two tasks whose init-state files are empty in the package: those are refused by name
     milk = Suite.of("libero_10_with_milk")
     assert milk.step_limit == 520 and [t for t, _ in milk.unavailable] == [3, 4]

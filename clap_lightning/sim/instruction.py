@@ -18,7 +18,7 @@ BDDL = "bddl"
 """The BDDL file's ``(:language ...)`` text everywhere (``env.language_instruction``, HDF5 ``problem_info``)."""
 INSTRUCTION_CONVENTIONS = (TASK_LANGUAGE, BDDL)
 
-_SCENE = re.compile(r"^(?:[A-Z]+_)*SCENE\d+_")
+_SCENE = re.compile(r"^(?:[A-Z]+_)*[A-Z]*SCENE\d*_")
 
 
 def check_convention(convention: str, option: str) -> str:
@@ -34,7 +34,7 @@ def check_convention(convention: str, option: str) -> str:
 def task_language(task_name: str) -> str:
     """LIBERO's ``task.language`` of a task name (or BDDL / demo file name): the words after the scene prefix.
 
-    ``KITCHEN_SCENE3_turn_on_the_stove`` → "turn on the stove";
+    ``KITCHEN_SCENE3_turn_on_the_stove`` → "turn on the stove" (``MAIN_TABLE_SCENE1_…``, ``STUDY_TABLESCENE_…`` too);
     ``pick_up_the_black_bowl_on_the_plate.bddl`` → "pick up the black bowl on the plate".
     """
     name = Path(str(task_name)).name
