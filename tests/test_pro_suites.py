@@ -196,3 +196,15 @@ def test_the_rollout_callback_builds_and_checks_generated_suites_at_setup(monkey
     callback.setup(Trainer(), None, "fit")
     assert calls == [([("libero_goal+env+swap", 0, 0)], 5, True)]
     assert callback.generated["libero_goal+env+swap"]["tasks"][0]["expert"]["successes"] == 2
+
+
+def test_the_perturbation_seed_is_in_the_fingerprint_only_with_generated_suites():
+    from clap_lightning.sim.protocol import RolloutProtocol
+    from clap_lightning.sim.results import protocol_fingerprint
+
+    protocol = RolloutProtocol(perturbation_seed=3)
+    plain = protocol_fingerprint(protocol, ["libero_goal"], "egl", [0])
+    assert "perturbation_seed" not in plain["protocol"] and "generated" not in plain
+    spec = {"libero_goal_env": {"seed": 3}}
+    generated = protocol_fingerprint(protocol, ["libero_goal", "libero_goal_env"], "egl", [0], spec)
+    assert generated["protocol"]["perturbation_seed"] == 3 and generated["generated"] == spec

@@ -25,12 +25,16 @@ def protocol_fingerprint(
 ) -> dict:
     """Everything that must match for two results to be comparable (and for a file to be resumed); the init
     states are the selection run (a file is resumed only by a selection that holds all of its episodes);
-    ``generated``: each generated LIBERO-PRO suite's spec (``GeneratedSuite.spec``), recorded whole."""
+    ``generated``: each generated LIBERO-PRO suite's spec (``GeneratedSuite.spec``), recorded whole; without
+    one the protocol's ``perturbation_seed`` is left out (it changes nothing then)."""
     from clap_lightning.sim.env import package_versions
 
+    recorded = protocol.to_dict()
+    if not generated:  # the seed of generated suites changes nothing else: files without them stay comparable
+        recorded.pop("perturbation_seed")
     extra = {"generated": generated} if generated else {}
     return extra | {
-        "protocol": protocol.to_dict(),
+        "protocol": recorded,
         "init_states": sorted(init_states),
         "step_limits": {suite: protocol.step_limit(suite) for suite in suites},
         "versions": package_versions(),
