@@ -98,7 +98,7 @@ def test_expert_chunks_through_the_representation_text_keep_the_expert_success(w
         task_ids=[0],
         episodes_per_task=len(TRAIN_INIT_STATES),
         num_workers=0,
-        protocol=RolloutProtocol(camera_size=CAMERA),
+        protocol=RolloutProtocol(camera_size=CAMERA, hard_reset=False),  # as the demos were recorded
         progress=False,
     )
     episodes = results["episodes"]
