@@ -34,3 +34,22 @@ def test_the_choice_reads_validation_alone_and_run_folders_are_fresh(tmp_path):
     assert choose([row(3000, 4), row(6000, 4)])["steps"] == 6000  # then the later checkpoint
     first, second = fresh_folder(tmp_path, "run_20"), fresh_folder(tmp_path, "run_20")
     assert first != second and first.is_dir() and second.is_dir() and not any(first.iterdir())
+
+
+def test_the_two_layout_benchmark_refuses_bad_arguments_before_any_episode(tmp_path, monkeypatch):
+    from bench_layouts import bench_layouts
+
+    import clap_lightning.commands.evaluate as evaluate_command
+
+    monkeypatch.setattr(evaluate_command, "evaluate", lambda **kwargs: pytest.fail("an episode ran"))
+    out = str(tmp_path)
+    with pytest.raises(
+        ValueError, match="--suite 'libero_spatial_swap' must be a base suite with a LIBERO-PRO _swap"
+    ):
+        bench_layouts(suite="libero_spatial_swap", output=out)
+    with pytest.raises(ValueError, match=r"--demos 21 must be 1 .. 20 \(the --train range '10:30'\)"):
+        bench_layouts(demos=21, output=out)
+    with pytest.raises(ValueError, match=r"--train and --validation share init states \[10\]"):
+        bench_layouts(train="10:30", validation="0:11", output=out)
+    with pytest.raises(ValueError, match="--steps"):
+        bench_layouts(steps=[], output=out)

@@ -1,0 +1,244 @@
+"""A benchmark where looking is required: one LIBERO task in two layouts under one instruction.
+
+LIBERO-PRO's ``<suite>_swap`` layout of a task puts its objects elsewhere and keeps the instruction, so a policy
+that does not look at the scene cannot tell the two layouts apart. The scripted expert records demos of the task
+in both layouts (the first N init states of ``--train`` in each); the small tiny Qwen3.5 is trained from scratch
+on both with the learning benchmark's recipe (``configs/quickstart.yaml`` +
+``configs/examples/learning_benchmark.yaml``, the data from both layouts' files) into a fresh run folder; each
+checkpoint is evaluated on the ``--validation`` init states of both layouts, the best one once on the
+``--test`` init states of both. Beside it, every blind baseline that does not see the layout, on the same test
+episodes: the mean of all demos replayed on both layouts, and each layout's mean replayed on both. Before any
+of it, the script checks that the instructions are equal and that the scripted expert solves both layouts from
+every validation and test init state (the recorder already fails on a training init state it cannot solve)::
+
+    python benchmarks/bench_layouts.py --suite libero_spatial --task_id 0 --demos 20 --steps '[3000, 6000]' \
+      --train 10:30 --validation 0:10 --test 30:50 --ensemble 0.5
+
+``--baselines_only true`` stops after the checks, the recordings and the blind baselines (no model: minutes).
+Success per layout and over both, with 95 % Wilson intervals, printed and written to ``results.json``.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from bench_learning import choose, fit, fraction, fresh_folder, rate, splits
+
+
+def bench_layouts(
+    suite: str = "libero_spatial",
+    task_id: int = 0,
+    demos: int = 20,
+    steps: list[int] = [6000],  # noqa: B006 - shown by --help; never mutated
+    train: list[int] | str = "10:30",
+    validation: list[int] | str = "0:10",
+    test: list[int] | str = "30:50",
+    output: str = "runs/bench_layouts",
+    camera_size: int = 128,
+    replay_bins: int = 1000,
+    num_workers: int = 2,
+    ensemble: float | None = 0.5,
+    max_steps: int | None = None,
+    baselines_only: bool = False,
+) -> dict:
+    """Train one policy on one task's demos in its base and ``_swap`` layouts; report it beside the layout-blind
+    baselines on both layouts' test init states.
+
+    Args:
+        suite: the base suite (libero_spatial, libero_object, libero_goal or libero_10); the other layout is
+            ``<suite>_swap``.
+        task_id: the task, the same in both suites (their instructions must be equal).
+        demos: demos per layout (the first N init states of ``train``).
+        steps: training steps at which a checkpoint is saved and validated (the run trains to the largest).
+        train: the training init states of each layout, a range ``start:stop`` or a list.
+        validation: the init states (of each layout) that choose the checkpoint.
+        test: the init states (of each layout) the chosen checkpoint and the blind baselines are reported on.
+        output: folder of the demos, the expert check, the runs (a fresh one per call) and ``results.json``.
+        camera_size: camera resolution of the recordings and the rollouts (the expert's and the replays' actions
+            do not depend on it: ``--baselines_only`` may record smaller).
+        replay_bins: ``record``'s binned replays (each layout's demos on the grid of its own recording); 0 stores
+            the expert's own actions.
+        num_workers: simulator processes of the recording and of the evaluation.
+        ensemble: the policy's temporal ensembling (``RolloutProtocol.ensemble``); None executes whole chunks.
+            The blind replays execute their actions as they are.
+        max_steps: the rollouts' step limit (None: the suite's); a smaller one only for a quick check.
+        baselines_only: stop after the checks, the recordings and the blind baselines (no training).
+
+    Returns:
+        What ``results.json`` holds: the expert check, the baselines and (unless ``baselines_only``) the
+        checkpoints' validation and the chosen one's test success, per layout and over both.
+    """
+    from clap_lightning.commands.evaluate import evaluate
+    from clap_lightning.data import LiberoHdf5Source
+    from clap_lightning.sim.protocol import RolloutProtocol
+    from clap_lightning.sim.record import record_demos
+    from clap_lightning.sim.recording import DemoRecording
+    from clap_lightning.sim.suites import Suite
+    from clap_lightning.sim.summary import summarize
+
+    swap = f"{suite}_swap"
+    if Suite.of(suite).perturbation is not None or Suite.of(swap).perturbation != "swap":
+        raise ValueError(f"--suite {suite!r} must be a base suite with a LIBERO-PRO _swap layout")
+    layouts = [suite, swap]
+    split = splits({"train": train, "validation": validation, "test": test}, layouts, task_id)
+    if not 1 <= demos <= len(split["train"]):
+        raise ValueError(f"--demos {demos} must be 1 .. {len(split['train'])} (the --train range {train!r})")
+    if not steps or min(steps) < 1:
+        raise ValueError(f"--steps {steps} needs at least one positive step count")
+    instruction = _one_instruction(layouts, task_id)
+    out = Path(output)
+    policy_protocol = RolloutProtocol(camera_size=camera_size, ensemble=ensemble, max_steps=max_steps)
+    blind_protocol = RolloutProtocol(camera_size=camera_size, max_steps=max_steps)
+
+    def episodes(init_states: list[int], protocol: RolloutProtocol) -> dict:
+        return {
+            "suites": layouts,
+            "task_ids": [task_id],
+            "init_states": init_states,
+            "num_workers": num_workers,
+            "protocol": protocol,
+            "progress": False,
+        }
+
+    # the expert must solve every episode the benchmark reports, in both layouts (physics only: no frames), under
+    # the suite's step limit whatever --max_steps says; its file keeps every init state it ever ran (the slowest
+    # check: resumed, and extended by a later call's other ranges)
+    checked = split["validation"] + split["test"]
+    expert_file = out / "expert" / f"{suite}_task{task_id}_camera{camera_size}.json"
+    earlier = (
+        json.loads(expert_file.read_text())["fingerprint"]["init_states"] if expert_file.is_file() else []
+    )
+    expert = evaluate(
+        policy="expert", output=str(expert_file),
+        **episodes(sorted(set(checked) | set(earlier)), RolloutProtocol(camera_size=camera_size)),
+    )  # fmt: skip
+    ran = [e for e in expert["episodes"] if e["episode"] in checked]
+    unsolved = sorted({(e["suite"], e["episode"]) for e in ran if not e["success"]})
+    if unsolved:
+        failed = {episode for _, episode in unsolved}
+        raise RuntimeError(
+            f"the scripted expert fails task {task_id} from (layout, init state) {unsolved} of the validation "
+            f"and test init states; pick init states it solves in both layouts (of these: "
+            f"validation {[i for i in split['validation'] if i not in failed]}, test "
+            f"{[i for i in split['test'] if i not in failed]}) or another task (its results: {expert_file})"
+        )
+    expert = summarize(ran)
+    roots = {}
+    for layout in layouts:
+        roots[layout] = out / f"demos_{demos}" / layout
+        record_demos(str(roots[layout]), DemoRecording(
+            layout, [task_id], split["train"][:demos], camera_size=camera_size, replay_bins=replay_bins,
+            num_workers=num_workers,
+        ))  # fmt: skip
+    files = [str(roots[layout] / layout) for layout in layouts]
+    read = {e.instruction for e in LiberoHdf5Source(files).episodes()}
+    if read != {instruction}:  # the all-demos mean and the training data need one instruction
+        raise RuntimeError(f"the demo files {files} read as instructions {sorted(read)}, not {instruction!r}")
+    run = fresh_folder(out, f"run_{demos}")
+    baselines = {}
+    for name, blind_files in (
+        ("mean of all demos", files),
+        *((f"mean of {layout}'s demos", [f]) for layout, f in zip(layouts, files, strict=True)),
+    ):
+        data = evaluate(
+            policy="replay", demos=blind_files, output=str(run / f"replay_{len(baselines)}_test.json"),
+            **episodes(split["test"], blind_protocol),
+        )  # fmt: skip
+        baselines[name] = _per_layout(data, layouts)
+    report = {
+        "suite": suite,
+        "task_id": task_id,
+        "instruction": instruction,
+        "demos_per_layout": demos,
+        "train_init_states": split["train"][:demos],
+        "validation_init_states": split["validation"],
+        "test_init_states": split["test"],
+        "run": str(run),
+        "expert": _per_layout(expert, layouts),
+        "blind_replays_test": baselines,
+        "ensemble": ensemble,
+        "max_steps": max_steps,
+    }
+    if not baselines_only:
+        data_args = [
+            "--data.source=clap_lightning.data.LiberoHdf5Source",
+            f"--data.source.init_args.files={json.dumps(files)}",
+        ]
+        train_s, _ = fit(run, steps, data_args)
+        rows = []
+        for s in sorted(steps):
+            checkpoint = run / "checkpoints" / f"step={s}.ckpt"
+            data = evaluate(
+                checkpoint=str(checkpoint), output=str(run / f"validation_step{s}.json"),
+                **episodes(split["validation"], policy_protocol),
+            )  # fmt: skip
+            per_layout = _per_layout(data, layouts)
+            rows.append(
+                {
+                    "steps": s,
+                    "checkpoint": str(checkpoint),
+                    "validation": per_layout["both"],
+                    "per_layout": per_layout,
+                }
+            )
+        chosen = choose(rows)
+        tested = evaluate(
+            checkpoint=chosen["checkpoint"],
+            output=str(run / "test.json"),
+            **episodes(split["test"], policy_protocol),
+        )
+        report |= {
+            "checkpoints": rows,
+            "chosen_steps": chosen["steps"],
+            "test": _per_layout(tested, layouts),
+            "train_minutes": round(train_s / 60, 1),
+        }
+    _print(report, layouts)
+    (run / "results.json").write_text(json.dumps(report, indent=2))
+    (out / "results.json").write_text(json.dumps(report, indent=2))
+    return report
+
+
+def _one_instruction(layouts: list[str], task_id: int) -> str:
+    """The task's instruction, the same in every layout (else a blind policy could read the layout)."""
+    from clap_lightning.sim.env import libero_benchmark
+
+    texts = {layout: libero_benchmark(layout).get_task(task_id).language for layout in layouts}
+    if len(set(texts.values())) != 1:
+        raise ValueError(f"task {task_id} has different instructions in the two layouts: {texts}")
+    return next(iter(texts.values()))
+
+
+def _per_layout(results: dict, layouts: list[str]) -> dict:
+    """Success in each layout and over both (an ``evaluate`` results file)."""
+    return {layout: rate(results, layout) for layout in layouts} | {"both": rate(results)}
+
+
+def _print(report: dict, layouts: list[str]) -> None:
+    columns = [*layouts, "both"]
+    print(
+        f"\n{report['suite']} task {report['task_id']} ({report['instruction']!r}) in two layouts; "
+        f"{report['demos_per_layout']} demos per layout (init states {report['train_init_states']}), "
+        f"validation {report['validation_init_states']}, test {report['test_init_states']}"
+    )
+    print(f"{'':44}" + "".join(f"{c:>24}" for c in columns))
+
+    def line(name: str, per_layout: dict) -> None:
+        print(f"{name:44}" + "".join(f"{fraction(per_layout[c]):>24}" for c in columns))
+
+    line("scripted expert (validation + test)", report["expert"])
+    for name, per_layout in report["blind_replays_test"].items():
+        line(f"test, blind: {name}", per_layout)
+    for row in report.get("checkpoints", []):
+        mark = " <- chosen" if row["steps"] == report["chosen_steps"] else ""
+        line(f"validation, step {row['steps']}{mark}", row["per_layout"])
+    if "test" in report:
+        line(f"test, step {report['chosen_steps']}", report["test"])
+    print(flush=True)
+
+
+if __name__ == "__main__":
+    from jsonargparse import auto_cli
+
+    auto_cli(bench_layouts, as_positional=False)
