@@ -167,15 +167,14 @@ def libero_benchmark(suite: str):
 def _task_files(suite: str, task_id: int, perturbation_seed: int) -> tuple[str, str, object]:
     """Task ``task_id`` of ``suite``: its name, BDDL file and init states (indexable by init state): the
     installed package's, or a generated suite's from the cache (``clap_lightning.sim.generated``)."""
-    from clap_lightning.sim.suites import Suite
+    from clap_lightning.sim.suites import is_generated
 
-    if suite.endswith("_env") or "+" in suite:
-        if Suite.of(suite).generated:
-            from clap_lightning.sim.generated import GeneratedSuite
+    if is_generated(suite):
+        from clap_lightning.sim.generated import GeneratedSuite
 
-            generated = GeneratedSuite(suite, perturbation_seed)
-            task = generated.task(task_id)
-            return task.name, str(task.bddl_file), _GeneratedStates(generated, task_id)
+        generated = GeneratedSuite(suite, perturbation_seed)
+        task = generated.task(task_id)
+        return task.name, str(task.bddl_file), _GeneratedStates(generated, task_id)
     from libero.libero import get_libero_path
 
     benchmark_suite = libero_benchmark(suite)

@@ -91,9 +91,9 @@ class DemoRecording:
         """Validate the suite, task ids and init states against the installed LIBERO without building an env;
         return the tasks."""
         from clap_lightning.sim.env import libero_benchmark
-        from clap_lightning.sim.suites import GENERATED
+        from clap_lightning.sim.suites import is_generated
 
-        if self.suite.endswith("_env") or GENERATED in self.suite:
+        if is_generated(self.suite):
             raise ValueError(
                 f"recording.suite {self.suite!r}: demos are recorded from the suites the package ships; generated "
                 "LIBERO-PRO suites (<suite>_env, <suite>+env+swap) are for evaluation"

@@ -60,7 +60,7 @@ class Suite:
         naming why (a malformed combination, missing files) or the supported suites."""
         if name in SUITES:
             return SUITES[name]
-        if name.endswith("_env") or GENERATED in name:
+        if is_generated(name):
             return generated_suite(name)
         return installed_suite(name)
 
@@ -132,6 +132,12 @@ COMBINABLE = ("env", "swap", "object", "lan")
 only alone)."""
 TABLE_COLUMNS: tuple[str, ...] = ("original", "object", "swap", "lan", "task", "env")
 """The LIBERO-PRO table's columns in the paper's order; combinations and installed suites' columns follow."""
+
+
+def is_generated(name: str) -> bool:
+    """Whether ``name`` names a generated LIBERO-PRO suite (``<suite>_env``, ``<suite>+env+swap``; well formed
+    or not: `generated_suite` says what is wrong)."""
+    return name.endswith("_env") or GENERATED in name
 
 
 def generated_suite(name: str) -> Suite:
