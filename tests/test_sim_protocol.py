@@ -13,6 +13,7 @@ pytestmark = pytest.mark.sim
 pytest.importorskip("libero.libero")
 
 from clap_lightning.commands.evaluate import evaluate  # noqa: E402
+from clap_lightning.sim import hard_reset as rebuild  # noqa: E402
 from clap_lightning.sim.env import LiberoEnv  # noqa: E402
 from clap_lightning.sim.protocol import NUM_WAIT_STEPS, WAIT_ACTION, RolloutProtocol  # noqa: E402
 
@@ -73,16 +74,24 @@ def _assert_same_scene(got: dict, want: dict, what: str) -> None:
 
 
 @pytest.mark.parametrize("suite, task_id", [("libero_goal", 0), ("libero_10", 2)])
-def test_episode_i_matches_the_sequential_run_in_any_order(suite, task_id):
-    """The protocol's hard reset reproduces the standard run bit for bit, whichever episode runs first."""
-    reference = _standard_sequential_run(suite, task_id, 4)
+def test_episode_i_matches_the_sequential_run_in_any_order(suite, task_id, monkeypatch):
+    """The protocol's hard reset reproduces the standard run bit for bit, whichever episode runs first, though it
+    compiles the scene once and keeps its render context (``sim.hard_reset``)."""
+    reference = _standard_sequential_run(suite, task_id, 4)  # robosuite's own hard reset
     assert not np.array_equal(reference[3]["body_pos"], reference[0]["body_pos"])  # the stream moves fixtures
     hard = LiberoEnv(suite, task_id, RolloutProtocol(camera_size=SIZE, hard_reset=True))
+    compiled = []
+    monkeypatch.setattr(
+        rebuild, "_compile", lambda xml, _compile=rebuild._compile: compiled.append(1) or _compile(xml)
+    )
     try:
+        context = id(hard.robosuite_env.sim._render_context_offscreen)  # no reference: close() frees it
         for episode in (3, 1, 0):  # last first, then backwards
             _assert_same_scene(
                 _episode_scene(hard, episode), reference[episode], f"hard reset, episode {episode}"
             )
+            # the scene compiled once per process, the render context carried over: the same scene and frames
+            assert id(hard.robosuite_env.sim._render_context_offscreen) == context and not compiled
         assert hard.num_resets == 1
     finally:
         hard.close()

@@ -14,6 +14,7 @@ from importlib import metadata
 import numpy as np
 
 from clap_lightning.observation import Observation, upright
+from clap_lightning.sim import hard_reset as rebuild
 from clap_lightning.sim.instruction import TASK_LANGUAGE, task_instruction
 from clap_lightning.sim.protocol import RolloutProtocol
 from clap_lightning.sim.suites import check_task_ids, suite_names
@@ -254,7 +255,9 @@ class LiberoEnv:
             "camera_widths": camera_size,
             "hard_reset": protocol.hard_reset,
         }
-        self.env = OffScreenRenderEnv(**self.env_kwargs)
+        # the build and every hard reset compile the scene once per process
+        with rebuild.cached_compilation():
+            self.env = OffScreenRenderEnv(**self.env_kwargs)
         self.reseed(protocol.seed)
         self.instruction_convention = instruction
         self.bddl_instruction: str = self.env.language_instruction
@@ -297,7 +300,9 @@ class LiberoEnv:
             finally:
                 inner.hard_reset = hard
             np.random.set_state(self._stream[index])
-            self.env.reset()
+            # a hard reset builds the same scene again: compiled once per process, its render context kept
+            with rebuild.cached_compilation(), rebuild.keep_render_context(inner):
+                self.env.reset()
             if len(self._stream) == index + 1:
                 self._stream.append(np.random.get_state())
         finally:
@@ -310,21 +315,38 @@ class LiberoEnv:
         return self.env.env
 
     def _gate_cameras(self) -> None:
-        """Wrap each camera sensor so it renders only while ``self._render`` is set (idempotent)."""
+        """Wrap each camera sensor so it renders only while ``self._render`` is set (idempotent), and make the
+        sensors a hard reset creates gated from the start (robosuite calls each new sensor once to check it, and
+        once more for the reset's observation, which ``reset`` replaces: frames nobody sees)."""
+        inner = self.robosuite_env
         for camera in CAMERAS:
-            observable = self.robosuite_env._observables[f"{camera}_image"]
-            real = observable._sensor
-            if getattr(real, "_clap_gated", False):
-                continue
-
-            def gated(obs_cache, _real=real):
-                return _real(obs_cache) if self._render else self._blank
-
-            gated.__modality__ = real.__modality__
-            gated._clap_gated = True
-            gated._real = real
+            observable = inner._observables[f"{camera}_image"]
             # Assigned directly: Observable.set_sensor would call (and so render with) the sensor once.
-            observable._sensor = gated
+            observable._sensor = self._gated(observable._sensor)
+        if rebuild.ENABLED and "_create_camera_sensors" not in vars(inner):
+            create = inner._create_camera_sensors
+
+            def create_gated(*args, **kwargs):
+                sensors, names = create(*args, **kwargs)
+                gated = [
+                    self._gated(s) if n.endswith("_image") else s for s, n in zip(sensors, names, strict=True)
+                ]
+                return gated, names
+
+            inner._create_camera_sensors = create_gated
+
+    def _gated(self, real):
+        """``real`` (a camera sensor) rendering only while ``self._render`` is set; a gated one as it is."""
+        if getattr(real, "_clap_gated", False):
+            return real
+
+        def gated(obs_cache, _real=real):
+            return _real(obs_cache) if self._render else self._blank
+
+        gated.__modality__ = real.__modality__
+        gated._clap_gated = True
+        gated._real = real
+        return gated
 
     def _strip(self, raw_obs: dict) -> dict:
         if not self._render:
