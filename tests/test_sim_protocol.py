@@ -164,7 +164,7 @@ def _first_frames(tmp_path, name: str, episodes: int, num_workers: int, output=N
         task_ids=[0],
         episodes_per_task=episodes,
         num_workers=num_workers,
-        # the fast reset: the same placements and first frames as the hard one (tested above), 20 times cheaper
+        # the fast reset: the same placements and first frames as the hard one (tested above), and cheaper
         protocol=RolloutProtocol(max_steps=1, camera_size=SIZE, hard_reset=False),
         progress=False,
     )
