@@ -1,6 +1,7 @@
 """A generated LIBERO-PRO combination in the real simulator: the package's perturbators and init-state generator
 build ``libero_spatial+env+swap`` once into the cache, the scripted expert and a still robot check its task, and
-``evaluate`` runs the expert and a still policy on it with 2 workers into the LIBERO-PRO table."""
+``evaluate`` runs the expert on it, then a still policy with 2 workers (which find the cache), into the
+LIBERO-PRO table."""
 
 from __future__ import annotations
 
@@ -33,8 +34,11 @@ def test_generated_combination_is_built_once_checked_and_tabled(tmp_path, monkey
     cache = tmp_path / "cache"
     monkeypatch.setenv(CACHE_VARIABLE, str(cache))  # the spawned workers read it too
     protocol = RolloutProtocol(camera_size=32, hard_reset=False)
-    common = dict(suites=[SUITE], task_ids=[0], init_states=[0, 1], num_workers=2)
-    expert = evaluate(policy="expert", output=str(tmp_path / "expert.json"), protocol=protocol, **common)
+    common = dict(suites=[SUITE], task_ids=[0], init_states=[0, 1])
+    # in this process (the still run below has the workers)
+    expert = evaluate(
+        policy="expert", output=str(tmp_path / "expert.json"), protocol=protocol, num_workers=0, **common
+    )
     built = capsys.readouterr().out
     assert f"[generate] {SUITE} (seed 28): 10 BDDL files, 2 init states of task 0" in built
     assert f"[validity] {SUITE} task 0: scripted expert" in built
@@ -72,6 +76,7 @@ def test_generated_combination_is_built_once_checked_and_tabled(tmp_path, monkey
         policy_factory=StillPolicy,
         output=str(tmp_path / "still.json"),
         protocol=RolloutProtocol(camera_size=32, hard_reset=False, max_steps=LIMIT),
+        num_workers=2,
         **common,
     )
     again = capsys.readouterr().out
