@@ -5,10 +5,12 @@ Heavy imports (libero, robosuite, mujoco) happen inside functions, after the off
 
 from __future__ import annotations
 
+import contextlib
 import os
 import subprocess
 import sys
 import warnings
+from collections.abc import Iterator
 from importlib import metadata
 
 import numpy as np
@@ -257,7 +259,9 @@ class LiberoEnv:
             "hard_reset": protocol.hard_reset,
         }
         # the build and every hard reset compile the scene once per process
-        with rebuild.cached_compilation():
+        self._render = False  # the build's own observations are never seen: their frames are not rendered
+        self._blank = np.zeros((camera_size, camera_size, 3), dtype=np.uint8)
+        with rebuild.cached_compilation(), self._new_cameras_gated():
             self.env = OffScreenRenderEnv(**self.env_kwargs)
         self.reseed(protocol.seed)
         self.instruction_convention = instruction
@@ -266,7 +270,6 @@ class LiberoEnv:
         self.instruction: str = task_instruction(suite, task_name, self.bddl_instruction, instruction)
         """What the policy is prompted with, under the instruction convention."""
         self._render = True
-        self._blank = np.zeros((camera_size, camera_size, 3), dtype=np.uint8)
         self._gate_cameras()
 
     def reseed(self, seed: int | None = None) -> None:
@@ -302,7 +305,7 @@ class LiberoEnv:
                 inner.hard_reset = hard
             np.random.set_state(self._stream[index])
             # a hard reset builds the same scene again: compiled once per process, its render context kept
-            with rebuild.cached_compilation(), rebuild.keep_render_context(inner):
+            with rebuild.cached_compilation(), rebuild.keep_render_context(inner), self._new_cameras_gated():
                 self.env.reset()
             if len(self._stream) == index + 1:
                 self._stream.append(np.random.get_state())
@@ -316,25 +319,35 @@ class LiberoEnv:
         return self.env.env
 
     def _gate_cameras(self) -> None:
-        """Wrap each camera sensor so it renders only while ``self._render`` is set (idempotent), and make the
-        sensors a hard reset creates gated from the start (robosuite calls each new sensor once to check it, and
-        once more for the reset's observation, which ``reset`` replaces: frames nobody sees)."""
-        inner = self.robosuite_env
+        """Wrap each camera sensor so it renders only while ``self._render`` is set (idempotent)."""
         for camera in CAMERAS:
-            observable = inner._observables[f"{camera}_image"]
+            observable = self.robosuite_env._observables[f"{camera}_image"]
             # Assigned directly: Observable.set_sensor would call (and so render with) the sensor once.
             observable._sensor = self._gated(observable._sensor)
-        if rebuild.ENABLED and "_create_camera_sensors" not in vars(inner):
-            create = inner._create_camera_sensors
 
-            def create_gated(*args, **kwargs):
-                sensors, names = create(*args, **kwargs)
-                gated = [
-                    self._gated(s) if n.endswith("_image") else s for s, n in zip(sensors, names, strict=True)
-                ]
-                return gated, names
+    @contextlib.contextmanager
+    def _new_cameras_gated(self) -> Iterator[None]:
+        """While inside (the build, a reset), camera sensors are gated from the start: robosuite calls each new
+        sensor once to check it and once more for the observation of the build or reset, frames nobody sees
+        (``reset`` returns the init state's observation). Off with ``sim.hard_reset.ENABLED``."""
+        if not rebuild.ENABLED:
+            yield
+            return
+        from robosuite.environments.robot_env import RobotEnv
 
-            inner._create_camera_sensors = create_gated
+        original = RobotEnv.__dict__["_create_camera_sensors"]
+
+        def create(env, *args, **kwargs):
+            sensors, names = original(env, *args, **kwargs)
+            return [
+                self._gated(s) if n.endswith("_image") else s for s, n in zip(sensors, names, strict=True)
+            ], names
+
+        RobotEnv._create_camera_sensors = create
+        try:
+            yield
+        finally:
+            RobotEnv._create_camera_sensors = original
 
     def _gated(self, real):
         """``real`` (a camera sensor) rendering only while ``self._render`` is set; a gated one as it is."""
@@ -369,7 +382,7 @@ class LiberoEnv:
         # clears; without this the previous episode's grip would leak into this one.
         for robot in self.robosuite_env.robots:
             robot.gripper.current_action = np.zeros_like(robot.gripper.current_action)
-        self._gate_cameras()  # a hard reset installs fresh sensors
+        self._gate_cameras()  # gated from the start already, unless sim.hard_reset.ENABLED is off
         self._render = render
         return self._strip(self.env.set_init_state(self.init_states[episode]))
 
