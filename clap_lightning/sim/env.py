@@ -305,7 +305,9 @@ class LiberoEnv:
                 inner.hard_reset = hard
             np.random.set_state(self._stream[index])
             # a hard reset builds the same scene again: compiled once per process, its render context kept
-            with rebuild.cached_compilation(), rebuild.keep_render_context(inner), self._new_cameras_gated():
+            if inner.hard_reset:
+                rebuild.release_render_context(inner.sim)
+            with rebuild.cached_compilation(), self._new_cameras_gated():
                 self.env.reset()
             if len(self._stream) == index + 1:
                 self._stream.append(np.random.get_state())
@@ -421,8 +423,10 @@ class LiberoEnv:
         )
 
     def close(self) -> None:
-        """Free the simulator and its GL context (call it: EGL prints tracebacks at exit otherwise)."""
+        """Free the simulator (call it: EGL prints tracebacks at exit otherwise); its render context is kept for
+        the next env of the same scene in this process (``sim.hard_reset``)."""
         if getattr(self, "env", None) is not None:
+            rebuild.release_render_context(self.robosuite_env.sim)  # for the next env of this scene
             self.env.close()
             self.env = None
 

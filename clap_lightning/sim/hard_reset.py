@@ -1,22 +1,24 @@
-"""A hard reset that rebuilds only what changes.
+"""A new simulation that rebuilds only what changes.
 
 robosuite's hard reset (the protocol's default) destroys the simulation and builds it again from the scene's XML,
 and LIBERO's XML is the same at every reset of a task. Each LIBERO scene loads three 4096² textures and hundreds
 of thousands of mesh vertices, so the rebuild costs seconds on a CPU: compiling the XML, uploading the textures
-to a new GL context. Here
+to a new GL context. Here, per process:
 
-- :func:`cached_compilation` makes robosuite's ``MjSim.from_xml_string`` compile each distinct XML once per
-  process and give every new simulation its own copy of that model (``mj_copyModel``: the same model bit for bit);
-- :func:`keep_render_context` carries the offscreen render context (GL context and uploaded assets) over a hard
-  reset to the new simulation when its model is a copy of the same compiled scene.
+- :func:`cached_compilation` makes robosuite's ``MjSim.from_xml_string`` compile each distinct XML once and give
+  every new simulation its own copy of that model (``mj_copyModel``: the same model bit for bit);
+- :func:`release_render_context` keeps a simulation's offscreen render context (GL context and uploaded assets)
+  before robosuite destroys the simulation (a hard reset, an env closed), and the next simulation of the same
+  scene built inside :func:`cached_compilation` gets it instead of a new one.
 
 The new simulation's physics and frames are those of a fresh build: ``tests/test_sim_protocol.py`` compares
 them, bit for bit, with LIBERO's own sequential run, and ``benchmarks/bench_reset.py`` measures the saving.
-The last :data:`KEEP` compiled scenes are kept per process (≈ 260 MB each).
+The last :data:`KEEP` compiled scenes (≈ 260 MB each) and one render context are kept.
 """
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import copy
 import hashlib
@@ -29,6 +31,8 @@ ENABLED = True
 """False: robosuite's own hard reset, everything rebuilt (``benchmarks/bench_reset.py`` compares the two)."""
 
 _models: OrderedDict[str, object] = OrderedDict()
+_contexts: dict[str, object] = {}  # scene digest -> a render context detached from its simulation (one kept)
+_freed_at_exit = False
 _SCENE = "_clap_scene"  # the digest of its XML, set on each simulation built inside cached_compilation
 
 
@@ -52,18 +56,21 @@ def _compile(xml: str):
     return mujoco.MjModel.from_xml_string(xml)
 
 
-def clear() -> None:
-    """Forget every compiled scene of this process."""
-    _models.clear()
-
-
 def _digest(xml: str) -> str:
     return hashlib.sha256(xml.encode()).hexdigest()
 
 
+def clear() -> None:
+    """Forget every compiled scene and free the kept render context of this process."""
+    _models.clear()
+    _contexts.clear()  # the last reference: MjRenderContext.__del__ frees its MjrContext and GL context
+
+
+
 @contextlib.contextmanager
 def cached_compilation() -> Iterator[None]:
-    """While inside, robosuite's ``MjSim.from_xml_string`` compiles each distinct scene once per process."""
+    """While inside, robosuite's ``MjSim.from_xml_string`` compiles each distinct scene once per process, and a
+    new simulation of the scene whose render context was released gets that context."""
     if not ENABLED:
         yield
         return
@@ -73,8 +80,15 @@ def cached_compilation() -> Iterator[None]:
     original = sim_class.__dict__["from_xml_string"]
 
     def from_xml_string(cls, xml):
+        scene = _digest(xml)
         sim = cls(compiled_model(xml))
-        setattr(sim, _SCENE, _digest(xml))
+        setattr(sim, _SCENE, scene)
+        context = _contexts.pop(scene, None)
+        # another scene's: freed now, before robosuite makes this simulation's context (one GL context at a
+        # time: a new one made while another lives renders black here)
+        _contexts.clear()
+        if context is not None:
+            _attach(context, sim)
         return sim
 
     sim_class.from_xml_string = classmethod(from_xml_string)
@@ -84,51 +98,31 @@ def cached_compilation() -> Iterator[None]:
         sim_class.from_xml_string = original
 
 
-@contextlib.contextmanager
-def keep_render_context(robosuite_env) -> Iterator[None]:
-    """Around one ``reset()`` of ``robosuite_env``: a hard reset that builds the same compiled scene again gets the
-    previous simulation's offscreen render context instead of a new one (no GL context, no texture upload).
-
-    Only inside :func:`cached_compilation` are scenes known to be the same; another scene, or a fast reset, leaves
-    robosuite's own behaviour: the old context is freed before the new one is made (freeing an EGL context
-    releases the current one, so a late free would leave the new context's frames undefined).
-    """
-    if not (
-        ENABLED and robosuite_env.hard_reset and _context(robosuite_env.sim) and _scene(robosuite_env.sim)
-    ):
-        yield
+def release_render_context(sim) -> None:
+    """Detach ``sim``'s offscreen render context before robosuite destroys ``sim``, and keep it for the next
+    simulation of the same scene (freeing the one kept for another scene first: freeing an EGL context releases
+    the current one, so it must happen before, not after, a new context is made). Does nothing for a simulation
+    built outside :func:`cached_compilation`."""
+    context = getattr(sim, "_render_context_offscreen", None) if sim is not None else None
+    scene = getattr(sim, _SCENE, None) if sim is not None else None
+    if not ENABLED or context is None or scene is None:
         return
+    sim._render_context_offscreen = None  # robosuite's destroy would free it with the simulation
+    global _freed_at_exit
+    if not _freed_at_exit:  # registered after robosuite's EGL display teardown, so it runs before it
+        atexit.register(clear)
+        _freed_at_exit = True
+    _contexts.clear()
+    _contexts[scene] = context
+
+
+def _attach(context, sim) -> None:
+    """What ``MjRenderContext.__init__`` does with a new simulation, minus the GL context and the MjrContext:
+    those of the same compiled scene are kept."""
     import mujoco
 
-    scene = _scene(robosuite_env.sim)
-    kept = [_context(robosuite_env.sim)]
-    robosuite_env.sim._render_context_offscreen = None  # robosuite's destroy would free it with the old sim
-    initialize = robosuite_env._initialize_sim
-
-    def initialize_sim(*args, **kwargs):
-        initialize(*args, **kwargs)
-        context, sim = kept.pop(), robosuite_env.sim
-        if _scene(sim) != scene:
-            del context  # freed here, before robosuite makes the new scene's context
-            return
-        # what MjRenderContext.__init__ does with a new simulation, minus the GL context and MjrContext
-        context.gl_ctx.make_current()
-        sim.forward()
-        sim.add_render_context(context)
-        context.sim, context.model, context.data = sim, sim.model, sim.data
-        context.scn = mujoco.MjvScene(sim.model._model, maxgeom=1000)
-
-    robosuite_env._initialize_sim = initialize_sim
-    try:
-        yield
-    finally:
-        del robosuite_env._initialize_sim  # the class's method again
-        kept.clear()  # a reset that failed before building its simulation: freed as robosuite would have
-
-
-def _context(sim):
-    return getattr(sim, "_render_context_offscreen", None) if sim is not None else None
-
-
-def _scene(sim) -> str | None:
-    return getattr(sim, _SCENE, None) if sim is not None else None
+    context.gl_ctx.make_current()
+    sim.forward()
+    sim.add_render_context(context)
+    context.sim, context.model, context.data = sim, sim.model, sim.data
+    context.scn = mujoco.MjvScene(sim.model._model, maxgeom=1000)
