@@ -14,7 +14,8 @@ every validation and test init state (the recorder already fails on a training i
     python benchmarks/bench_layouts.py --suite libero_spatial --task_id 0 --demos 20 --steps '[3000, 6000]' \
       --train 10:30 --validation 0:10 --test 30:50 --ensemble 0.5
 
-``--baselines_only true`` stops after the checks, the recordings and the blind baselines (no model: minutes).
+``--baselines_only true`` stops after the checks, the recordings and the blind baselines (no model: minutes);
+``--resume <run folder>`` continues an interrupted call from its checkpoints and partial results files.
 Success per layout and over both, with 95 % Wilson intervals, printed and written to ``results.json``.
 """
 
@@ -41,6 +42,7 @@ def bench_layouts(
     ensemble: float | None = 0.5,
     max_steps: int | None = None,
     baselines_only: bool = False,
+    resume: str | None = None,
 ) -> dict:
     """Train one policy on one task's demos in its base and ``_swap`` layouts; report it beside the layout-blind
     baselines on both layouts' test init states.
@@ -64,6 +66,9 @@ def bench_layouts(
             The blind replays execute their actions as they are.
         max_steps: the rollouts' step limit (None: the suite's); a smaller one only for a quick check.
         baselines_only: stop after the checks, the recordings and the blind baselines (no training).
+        resume: an interrupted call's run folder (printed as ``run`` and named ``run_<demos>-<date>-<time>``):
+            training is skipped when every ``--steps`` checkpoint is there, and each evaluation resumes its
+            results file (the same arguments as that call: the files' fingerprints are checked).
 
     Returns:
         What ``results.json`` holds: the expert check, the baselines and (unless ``baselines_only``) the
@@ -86,6 +91,8 @@ def bench_layouts(
         raise ValueError(f"--demos {demos} must be 1 .. {len(split['train'])} (the --train range {train!r})")
     if not steps or min(steps) < 1:
         raise ValueError(f"--steps {steps} needs at least one positive step count")
+    if resume is not None and not (Path(resume) / "checkpoints").is_dir():
+        raise FileNotFoundError(f"--resume {resume!r} is not a run folder of this benchmark (no checkpoints/)")
     instruction = _one_instruction(layouts, task_id)
     out = Path(output)
     policy_protocol = RolloutProtocol(camera_size=camera_size, ensemble=ensemble, max_steps=max_steps)
@@ -135,7 +142,7 @@ def bench_layouts(
     read = {e.instruction for e in LiberoHdf5Source(files).episodes()}
     if read != {instruction}:  # the all-demos mean and the training data need one instruction
         raise RuntimeError(f"the demo files {files} read as instructions {sorted(read)}, not {instruction!r}")
-    run = fresh_folder(out, f"run_{demos}")
+    run = fresh_folder(out, f"run_{demos}") if resume is None else Path(resume)
     baselines = {}
     for name, blind_files in (
         ("mean of all demos", files),
@@ -165,7 +172,14 @@ def bench_layouts(
             "--data.source=clap_lightning.data.LiberoHdf5Source",
             f"--data.source.init_args.files={json.dumps(files)}",
         ]
-        train_s, _ = fit(run, steps, data_args)
+        trained = run / "training.json"
+        saved = [run / "checkpoints" / f"step={s}.ckpt" for s in steps]
+        if resume is not None and all(c.is_file() for c in saved):
+            # the interrupted call's training (its seconds, when it got to write them)
+            train_s = json.loads(trained.read_text())["seconds"] if trained.is_file() else None
+        else:
+            train_s, _ = fit(run, steps, data_args)
+            trained.write_text(json.dumps({"seconds": train_s, "steps": steps}))
         rows = []
         for s in sorted(steps):
             checkpoint = run / "checkpoints" / f"step={s}.ckpt"
@@ -192,7 +206,7 @@ def bench_layouts(
             "checkpoints": rows,
             "chosen_steps": chosen["steps"],
             "test": _per_layout(tested, layouts),
-            "train_minutes": round(train_s / 60, 1),
+            "train_minutes": None if train_s is None else round(train_s / 60, 1),
         }
     _print(report, layouts)
     (run / "results.json").write_text(json.dumps(report, indent=2))

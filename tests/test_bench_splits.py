@@ -53,3 +53,5 @@ def test_the_two_layout_benchmark_refuses_bad_arguments_before_any_episode(tmp_p
         bench_layouts(train="10:30", validation="0:11", output=out)
     with pytest.raises(ValueError, match="--steps"):
         bench_layouts(steps=[], output=out)
+    with pytest.raises(FileNotFoundError, match="--resume '.*nowhere' is not a run folder of this benchmark"):
+        bench_layouts(resume=str(tmp_path / "nowhere"), output=out)
