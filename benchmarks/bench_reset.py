@@ -6,7 +6,8 @@ whether the two hard resets give the same scenes (poses, joint state, velocities
     python benchmarks/bench_reset.py --suite libero_spatial --task_id 0 --resets 3
 
 Each mode runs in a fresh process (no scene compiled beforehand): build the env, then ``--resets`` resets of
-episodes 0, 1, ... (each renders the episode's first frames at 64 px); the seconds of each are printed.
+episodes 0, 1, ... (each renders the episode's first frames at 64 px), close it and build a second env of the
+scene in the same process; the seconds of each are printed.
 """
 
 from __future__ import annotations
@@ -36,6 +37,9 @@ for episode in range(resets):
     frames.append(np.concatenate([raw["agentview_image"].ravel(), sim.data.qpos, sim.data.qvel,
                                   sim.model.body_pos.ravel()]).tobytes().hex())
 env.close()
+start = time.perf_counter()  # a second env of the scene in this process (evaluate's next task, a callback's)
+LiberoEnv(suite, task_id, RolloutProtocol(camera_size=64, hard_reset=mode != "fast")).close()
+seconds["second_build"] = time.perf_counter() - start
 print("RESULT " + json.dumps({"seconds": seconds, "scenes": frames}))
 """
 
@@ -71,9 +75,9 @@ def bench_reset(suite: str = "libero_spatial", task_id: int = 0, resets: int = 3
     print(f"{suite} task {task_id}: build, then {resets} resets (seconds)")
     for mode, run in runs.items():
         s = run["seconds"]
+        resets = " ".join(f"{r:6.2f}" for r in s["resets"])
         print(
-            f"  {MODES[mode]:30} build {s['build']:6.2f}   resets "
-            + " ".join(f"{r:6.2f}" for r in s["resets"])
+            f"  {MODES[mode]:30} build {s['build']:6.2f}   resets {resets}   a second build {s['second_build']:6.2f}"
         )
     mean = {mode: sum(run["seconds"]["resets"]) / resets for mode, run in runs.items()}
     same = runs["robosuite"]["scenes"] == runs["kept"]["scenes"]
