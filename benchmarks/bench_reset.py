@@ -75,9 +75,9 @@ def bench_reset(suite: str = "libero_spatial", task_id: int = 0, resets: int = 3
     print(f"{suite} task {task_id}: build, then {resets} resets (seconds)")
     for mode, run in runs.items():
         s = run["seconds"]
-        resets = " ".join(f"{r:6.2f}" for r in s["resets"])
+        times = " ".join(f"{r:6.2f}" for r in s["resets"])
         print(
-            f"  {MODES[mode]:30} build {s['build']:6.2f}   resets {resets}   a second build {s['second_build']:6.2f}"
+            f"  {MODES[mode]:30} build {s['build']:6.2f}   resets {times}   a second build {s['second_build']:6.2f}"
         )
     mean = {mode: sum(run["seconds"]["resets"]) / resets for mode, run in runs.items()}
     same = runs["robosuite"]["scenes"] == runs["kept"]["scenes"]
