@@ -59,22 +59,29 @@ def test_compile_path_pads_to_fixed_widths_and_keeps_tokens(representation, monk
 def test_torch_compile_decodes_the_same_tokens(clap_checkpoint, monkeypatch):
     """Real ``torch.compile`` (inductor on CPU) against the eager fast path on a trained checkpoint's stream.
 
-    One chunk width (so one graph, about a minute or two of compilation on a small CPU): the KV length grows
-    every pass and must not recompile.
+    One graph, as small as the path allows (one draft token, no grammar-forced tokens fed, so every chunk is one
+    pending token and at most one draft, padded to width 2; about two minutes of compilation on a small CPU, where
+    the widest chunk took four): the KV length grows every pass and must not recompile. Forced tokens and wider
+    chunks go through the same padding code, run eagerly in the test above.
     """
+    import functools
+
     from torch._dynamo.utils import counters
 
+    from clap_lightning import policy as policy_module
     from clap_lightning.policy import Policy
     from tests.inference_helpers import stream_observations
 
     checkpoint = clap_checkpoint
     folder = Path(checkpoint).parent
-    monkeypatch.setattr(decoding, "COMPILE_WIDTHS", ())
+    monkeypatch.setattr(decoding, "COMPILE_WIDTHS", (2,))
+    unforced = functools.partial(decoding.ConstrainedDecoder, forced=False)
+    monkeypatch.setattr(policy_module, "ConstrainedDecoder", unforced)
     torch._dynamo.reset()
     counters.clear()
     try:
-        eager = Policy.from_checkpoint(checkpoint, max_draft=4)
-        compiled = Policy.from_checkpoint(checkpoint, max_draft=4, compile=True)
+        eager = Policy.from_checkpoint(checkpoint, max_draft=1)
+        compiled = Policy.from_checkpoint(checkpoint, max_draft=1, compile=True)
         observations = stream_observations(folder / "data", 0, range(4))
         for policy in (eager, compiled):
             policy.reset()
@@ -82,7 +89,8 @@ def test_torch_compile_decodes_the_same_tokens(clap_checkpoint, monkeypatch):
         got = [compiled.act_with_details([o])[2] for o in observations]
         assert got == expected
         assert eager._last_tokens == compiled._last_tokens
-        assert compiled.last_stats.accepted_tokens > 0  # stream drafts were verified in compiled chunks
+        stats = compiled.last_stats
+        assert stats.accepted_tokens > 0 and stats.forced_tokens == 0  # stream drafts verified in compiled chunks
         assert counters["stats"]["unique_graphs"] == 1
     finally:
         torch._dynamo.reset()

@@ -52,6 +52,7 @@ def test_still_policy_step_count_distinct_init_states_and_resume(tmp_path):
         suites=["libero_spatial"],
         task_ids=[0],
         protocol=RolloutProtocol(max_steps=LIMIT, camera_size=128, hard_reset=False),
+        num_workers=0,  # in this process (the workers' runs are tested below)
         progress=False,
     )
     data = evaluate(policy_factory=lambda: policy, episodes_per_task=2, **common)
@@ -87,6 +88,7 @@ def test_pro_suite_uses_env_instruction(tmp_path):
         task_ids=[0],
         episodes_per_task=1,
         protocol=RolloutProtocol(max_steps=8, camera_size=128, hard_reset=False),
+        num_workers=0,
         progress=False,
     )
     record = data["episodes"][0]

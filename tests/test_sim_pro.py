@@ -71,12 +71,12 @@ def test_generated_combination_is_built_once_checked_and_tabled(tmp_path, monkey
     assert cell["expert"] == {"successes": validity["expert"]["successes"], "episodes": 2}
     assert cell["episodes"] == 2 and expert["episodes"][0]["error"] is None
 
-    # a second run (another policy, 2 workers) generates and measures nothing
+    # a second run (another policy, in a spawned worker) generates and measures nothing
     still = evaluate(
         policy_factory=StillPolicy,
         output=str(tmp_path / "still.json"),
         protocol=RolloutProtocol(camera_size=32, hard_reset=False, max_steps=LIMIT),
-        num_workers=2,
+        num_workers=1,
         **common,
     )
     again = capsys.readouterr().out

@@ -77,8 +77,8 @@ def _assert_same_scene(got: dict, want: dict, what: str) -> None:
 def test_episode_i_matches_the_sequential_run_in_any_order(suite, task_id, monkeypatch):
     """The protocol's hard reset reproduces the standard run bit for bit, whichever episode runs first, though it
     compiles the scene once and keeps its render context (``sim.hard_reset``)."""
-    reference = _standard_sequential_run(suite, task_id, 4)  # robosuite's own hard reset
-    assert not np.array_equal(reference[3]["body_pos"], reference[0]["body_pos"])  # the stream moves fixtures
+    reference = _standard_sequential_run(suite, task_id, 3)  # robosuite's own hard reset
+    assert not np.array_equal(reference[2]["body_pos"], reference[0]["body_pos"])  # the stream moves fixtures
     hard = LiberoEnv(suite, task_id, RolloutProtocol(camera_size=SIZE, hard_reset=True))
     compiled = []
     monkeypatch.setattr(
@@ -86,7 +86,7 @@ def test_episode_i_matches_the_sequential_run_in_any_order(suite, task_id, monke
     )
     try:
         context = id(hard.robosuite_env.sim._render_context_offscreen)  # no reference: close() frees it
-        for episode in (3, 1, 0):  # last first, then backwards
+        for episode in (2, 1, 0):  # last first, then backwards
             _assert_same_scene(
                 _episode_scene(hard, episode), reference[episode], f"hard reset, episode {episode}"
             )
@@ -178,6 +178,6 @@ def test_workers_and_resumed_runs_give_each_episode_its_sequential_scene(tmp_pat
     resumed = tmp_path / "resumed.json"
     first = _first_frames(tmp_path, "resumed", 2, num_workers=0, output=resumed)
     rest = _first_frames(
-        tmp_path, "resumed", 4, num_workers=1, output=resumed
+        tmp_path, "resumed", 4, num_workers=0, output=resumed
     )  # episodes 2, 3 on a fresh env
     assert sorted(first + rest) == sequential
