@@ -2,11 +2,12 @@
 
 Stages, timed in one process with one torch thread (what each DataLoader worker does): reading a step's two
 camera frames from the file (gzip chunks), the image preprocessing of training (random crop, colour jitter,
-tiling), with each image backend side by side (``kornia``, the default, and ``torch``), and the collation of a
-batch (the representation's text, tokenization, the image processor's patches). Prints samples/s of each stage
+tiling), with each image backend side by side (``torch``, the default, and ``kornia``, that of checkpoints
+trained before it), and the collation of a batch (the representation's text, tokenization, the image patches),
+through transformers' processor and through the fast Qwen-VL inputs side by side (``qwen_vl_inputs``). Prints samples/s of each stage
 and of the whole path, against the target of 200 samples/s per core::
 
-    python benchmarks/bench_data.py --files '[data/simulator_demos]' [--samples 256] [--batch_size 4]
+    python benchmarks/bench_data.py --files '[data/simulator_demos]' [--samples 256] [--batch_size 4] [--repeats 3]
 """
 
 from __future__ import annotations
@@ -23,7 +24,8 @@ def bench_data(
     batch_size: int = 4,
     image_size: int = 128,
     state: bool = True,
-    backends: list[str] = ["kornia", "torch"],  # noqa: B006
+    backends: list[str] = ["torch", "kornia"],  # noqa: B006
+    repeats: int = 3,
 ) -> dict:
     """Time each stage of the data path over ``samples`` training samples; print and return samples/s.
 
@@ -34,6 +36,7 @@ def bench_data(
         image_size: the preprocessing's output side (the quickstart's 128).
         state: put the robot state in the prompt (the quickstart's setting).
         backends: the image preprocessing backends to time (``ImagePreprocessing.backend``).
+        repeats: runs of each stage; the fastest is reported.
     """
     import numpy as np
     import torch
@@ -72,34 +75,44 @@ def bench_data(
     collate = module.collator(train=True)
     picks = [int(i) for i in np.linspace(0, len(dataset) - 1, samples).round()]
 
-    start = time.perf_counter()
+    def best(work) -> float:
+        """Seconds of ``work()``, the fastest of ``repeats`` runs (a shared machine only ever slows a run down)."""
+        times = []
+        for _ in range(repeats):
+            begin = time.perf_counter()
+            work()
+            times.append(time.perf_counter() - begin)
+        return min(times)
+
     frames = [source.frames(*dataset.index[i]) for i in picks]
-    read_s = time.perf_counter() - start
-    rates = {"read frames": samples / read_s}
-    items = None
-    item_s = {}
+    rates = {"read frames": samples / best(lambda: [source.frames(*dataset.index[i]) for i in picks])}
     for backend in backends:
         prep = preprocessing(backend)
-        start = time.perf_counter()
-        for a, w in frames:
-            prep(a, w, train=True)
-        rates[f"preprocess (crop, jitter), {backend}"] = samples / (time.perf_counter() - start)
+        seconds = best(lambda prep=prep: [prep(a, w, train=True) for a, w in frames])
+        rates[f"preprocess (crop, jitter), {backend}"] = samples / seconds
         dataset.image = prep
-        items = [dataset[i] for i in picks[:8]]  # warm-up
-        start = time.perf_counter()
-        items = [dataset[i] for i in picks]
-        item_s[backend] = time.perf_counter() - start
-        rates[f"dataset item (read + preprocess), {backend}"] = samples / item_s[backend]
-    start = time.perf_counter()
-    for b in range(0, len(items), batch_size):
-        collate(items[b : b + batch_size])
-    collate_s = time.perf_counter() - start
-    rates[f"collate (batches of {batch_size})"] = samples / collate_s
-    for backend in backends:
-        rates[f"whole path (item + collate), {backend}"] = samples / (item_s[backend] + collate_s)
+        rates[f"dataset item (read + preprocess), {backend}"] = samples / best(
+            lambda: [dataset[i] for i in picks]
+        )
+    items = [dataset[i] for i in picks]
+    batches = [items[b : b + batch_size] for b in range(0, len(items), batch_size)]
+    processor_only = module.collator(train=True)
+    processor_only.prompts._fast = None  # transformers' processor for every batch
+    collate(batches[0])  # the first batch of a size is checked against the processor
+    for name, collator in (("processor", processor_only), ("fast Qwen-VL inputs", collate)):
+        seconds = best(lambda collator=collator: [collator(batch) for batch in batches])
+        rates[f"collate, {name} (batches of {batch_size})"] = samples / seconds
+    assert collate.prompts._fast is not None and collate.prompts._fast.enabled, (
+        "the fast inputs were turned off"
+    )
+    spans = [picks[b : b + batch_size] for b in range(0, len(picks), batch_size)]
+    for backend in backends:  # what a DataLoader worker does: items, then their batch
+        dataset.image = preprocessing(backend)
+        seconds = best(lambda: [collate([dataset[i] for i in span]) for span in spans])
+        rates[f"whole path (item + collate), {backend}"] = samples / seconds
     print(f"data path on one core, {samples} samples of {image_size} px frames ({files}):")
     for name, rate in rates.items():
-        print(f"  {name:36s} {rate:8.1f} samples/s")
+        print(f"  {name:46s} {rate:8.1f} samples/s")
     for backend in backends:
         whole = rates[f"whole path (item + collate), {backend}"]
         verdict = "met" if whole >= TARGET else "not met"

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -81,6 +82,13 @@ class Discretizer:
         span = np.asarray(self.stats.max, dtype=np.float64) - lo
         return lo, span
 
+    @functools.cached_property
+    def _grid(self) -> tuple[np.ndarray, ...]:
+        """The per-dimension constants of ``encode`` (computed once: it runs twice per training sample)."""
+        lo, span = self._range()
+        slack = np.maximum(span, 1e-12) * self.tolerance
+        return lo, span, lo - slack, lo + span + slack, np.where(span > 0, span, 1.0), span > 0
+
     def encode(self, actions: np.ndarray, where: str = "actions", clip: bool = False) -> np.ndarray:
         """Continuous actions (..., D) → integer bins (..., D) in 0..num_bins.
 
@@ -94,19 +102,17 @@ class Discretizer:
             )
         if not np.isfinite(actions).all():
             raise ValueError(f"{where}: actions contain NaN or inf")
-        lo, span = self._range()
-        slack = np.maximum(span, 1e-12) * self.tolerance
-        below, above = actions < lo - slack, actions > lo + span + slack
-        if (below.any() or above.any()) and not clip:
+        lo, span, low, high, safe_span, varies = self._grid
+        below, above = actions < low, actions > high
+        if not clip and (below.any() or above.any()):
             bad = np.argwhere(below | above)[0]
             dim = int(bad[-1])
             raise ActionOutOfRangeError(
                 f"{where}: action {float(actions[tuple(bad)]):.6g} in dim {dim} is outside the statistics' range "
                 f"[{lo[dim]:.6g}, {lo[dim] + span[dim]:.6g}]; recompute the statistics over this data"
             )
-        safe_span = np.where(span > 0, span, 1.0)
         bins = np.round((actions - lo) / safe_span * self.num_bins)
-        bins = np.where(span > 0, bins, 0)
+        bins = np.where(varies, bins, 0)
         return np.clip(bins, 0, self.num_bins).astype(np.int64)
 
     def decode(self, bins: np.ndarray) -> np.ndarray:

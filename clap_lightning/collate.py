@@ -7,6 +7,7 @@ import torch
 
 from backbones.base import vision_input_names
 from clap_lightning.actions import ActionStats, Discretizer
+from clap_lightning.qwen_vl_inputs import QwenVLInputs
 from clap_lightning.representations.base import IGNORE_INDEX, Representation, TokenIds
 from clap_lightning.template import ActionUnits
 
@@ -33,6 +34,7 @@ class PromptBuilder:
         bins = representation.num_bins if state_bins is None else state_bins
         self.state_grid = None if state_stats is None else Discretizer(state_stats, bins)
         self._frame = self._template_frame()
+        self._fast = QwenVLInputs(processor) if QwenVLInputs.supports(processor) else None
         if representation.enable_thinking and not self.prompt_text("x").endswith("<think>\n"):
             raise ValueError(
                 f"{type(representation).__name__} writes a <think> span, but this backbone's chat template does not "
@@ -99,10 +101,25 @@ class PromptBuilder:
     ) -> tuple[list[dict], dict]:
         """Per-row unpadded token fields, and the per-image tensors (pixel values, grid sizes)."""
         states = states if states is not None else [None] * len(instructions)
-        texts = [
-            self.prompt_text(self.user_text(i, s, where=f"observation {r}"))
+        users = [
+            self.user_text(i, s, where=f"observation {r}")
             for r, (i, s) in enumerate(zip(instructions, states, strict=True))
         ]
+        # the processor's outputs computed directly (Qwen-VL frames at size): checked against it on first use
+        frame = self._frame if all(u == u.strip() for u in users) else None
+        fast = self._fast.encode(images, frame, users) if self._fast is not None else None
+        if fast is not None:
+            key = (tuple(images[0].shape), frame)
+            if self._fast.checked(key):
+                return fast["rows"], fast["vision"]
+        rows, vision = self._processor_encode(images, users)
+        if fast is not None and self._fast.check(key, fast, rows, vision):
+            return fast["rows"], fast["vision"]
+        return rows, vision
+
+    def _processor_encode(self, images: list[torch.Tensor], users: list[str]) -> tuple[list[dict], dict]:
+        """The HF processor's path: render each prompt, expand the image tokens, tokenize, patch the images."""
+        texts = [self.prompt_text(u) for u in users]
         out = self.processor(text=texts, images=[[img] for img in images], padding=True, return_tensors="pt")
         vision_names = vision_input_names(self.processor)  # per image; everything else is per token
         per_token = [k for k in out if k not in vision_names]
@@ -112,6 +129,11 @@ class PromptBuilder:
             rows.append({k: out[k][r][keep] for k in per_token if k != "attention_mask"})
         vision = {k: v for k, v in out.items() if k not in per_token}
         return rows, vision
+
+
+def long_tensor(values: list[int]) -> torch.Tensor:
+    """A list of token ids as an int64 tensor (through numpy: ≈ 5× faster than ``torch.tensor`` on a list)."""
+    return torch.from_numpy(np.array(values, dtype=np.int64))
 
 
 def pad_rows(
@@ -204,12 +226,15 @@ class Collator:
             )
             prompt_len = len(row["input_ids"])
             full = {
-                "input_ids": torch.cat([row["input_ids"], torch.tensor(completion.input_ids)]),
+                "input_ids": torch.cat([row["input_ids"], long_tensor(completion.input_ids)]),
                 "labels": torch.cat(
-                    [torch.full((prompt_len,), IGNORE_INDEX), torch.tensor(completion.labels)]
+                    [torch.full((prompt_len,), IGNORE_INDEX), long_tensor(completion.labels)]
                 ),
                 "action_mask": torch.cat(
-                    [torch.zeros(prompt_len, dtype=torch.bool), torch.tensor(completion.action_mask)]
+                    [
+                        torch.zeros(prompt_len, dtype=torch.bool),
+                        torch.from_numpy(np.array(completion.action_mask, dtype=bool)),
+                    ]
                 ),
             }
             for key in row:

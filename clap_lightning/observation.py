@@ -25,14 +25,16 @@ class Observation:
 TILINGS = ("squashed_halves", "side_by_side")
 """How the two cameras share the model's image."""
 
-BACKENDS = ("kornia", "torch")
+BACKENDS = ("torch", "kornia")
 """What crops, resizes and jitters the frames (`ImagePreprocessing.backend`)."""
 
 
 def upright(frame: np.ndarray) -> np.ndarray:
     """A frame (or B frames) rotated by 180°: LIBERO's raw OpenGL frames are upside down."""
     frame = np.asarray(frame)
-    return np.ascontiguousarray(frame[..., ::-1, ::-1, :])
+    if frame.ndim < 3 or not frame.flags.writeable:  # torch reads writable arrays only
+        return np.ascontiguousarray(frame[..., ::-1, ::-1, :])
+    return torch.from_numpy(frame).flip(-3, -2).numpy()  # 10× faster than numpy's copy of a reversed view
 
 
 @dataclass
@@ -53,11 +55,13 @@ class ImagePreprocessing:
         hue: colour-jitter hue factor in training.
         noise: std, in pixel levels (0–255), of Gaussian noise added to every pixel in training (renderers and
             cameras differ by a level here and there between two frames of the same scene).
-        backend: ``kornia`` (every checkpoint trained before the option existed: kornia's crops, antialiased
-            resize and colour jitter) or ``torch`` (plain tensor ops: slicing crops, ``interpolate`` with
-            antialias, jitter as per-image affine colour maps, hue a rotation about the grey axis; 5.4× faster per
-            frame on a CPU, ``benchmarks/bench_data.py``). The two resize to slightly different pixels (a mean difference of 0.03 on a 0–1
-            scale), so a checkpoint keeps the backend it was trained with: it is stored with its preprocessing.
+        backend: ``torch`` (plain tensor ops: slicing crops, ``interpolate`` with antialias, jitter as per-image
+            affine colour maps, hue a rotation about the grey axis; the default of new checkpoints, ≈ 8× faster per
+            frame than kornia's on a CPU, ``benchmarks/bench_data.py``) or ``kornia`` (kornia's crops,
+            antialiased resize and colour jitter: every checkpoint trained before ``torch`` became the default,
+            and those written before the option existed read as it). The two resize to slightly different pixels
+            (a mean difference of 0.03 on a 0–1 scale), so a checkpoint keeps the backend it was trained with: it
+            is stored with its preprocessing.
     """
 
     image_size: int = 224
@@ -68,7 +72,7 @@ class ImagePreprocessing:
     saturation: float = 0.2
     hue: float = 0.05
     noise: float = 0.0
-    backend: str = "kornia"
+    backend: str = "torch"
     _jitter: object = field(default=None, init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
@@ -116,7 +120,7 @@ class ImagePreprocessing:
     def _camera_torch(self, frames: np.ndarray, train: bool) -> torch.Tensor:
         import torch.nn.functional as F
 
-        x = _as_float_frames(frames)
+        x = _as_uint8_frames(frames)  # cropped before the float conversion: the same values, fewer pixels
         h, w = x.shape[-2:]
         ch, cw = max(1, round(h * self.crop_scale)), max(1, round(w * self.crop_scale))
         if (ch, cw) != (h, w):
@@ -130,33 +134,37 @@ class ImagePreprocessing:
                 top, left = (h - ch) // 2, (w - cw) // 2
                 x = x[..., top : top + ch, left : left + cw]
         width = self.image_size // 2 if self.tiling == "squashed_halves" else self.image_size
+        # NCHW: the same pixels as from channels-last memory, through a kernel ≈ 1.4× faster here
+        x = x.contiguous().float() / 255.0
         return F.interpolate(
             x, size=(self.image_size, width), mode="bilinear", antialias=True, align_corners=False
         )
 
     def _jitter_torch(self, image: torch.Tensor) -> torch.Tensor:
-        """Per-image random brightness, contrast, saturation and hue (B×3×H×W in 0–1), in that order."""
+        """Per-image random brightness, contrast, saturation and hue (B×3×H×W in 0–1), in that order (in place:
+        ``image`` is the batch's own tensor)."""
         b = len(image)
 
         def factors(amount: float) -> torch.Tensor:
-            return (1 + (torch.rand(b) * 2 - 1) * amount).clamp(min=0).view(b, 1, 1, 1)
+            return (1 + (torch.rand(b) * 2 - 1) * amount).clamp_(min=0).view(b, 1, 1, 1)
 
-        weights = torch.tensor([0.299, 0.587, 0.114]).view(1, 3, 1, 1)
+        def grey(x: torch.Tensor) -> torch.Tensor:
+            return torch.nn.functional.conv2d(x, _GREY_WEIGHTS)
+
         if self.brightness:
-            image = (image * factors(self.brightness)).clamp(0, 1)
+            image = image.mul_(factors(self.brightness)).clamp_(0, 1)
         if self.contrast:
-            mean = (image * weights).sum(1, keepdim=True).mean((2, 3), keepdim=True)
-            image = ((image - mean) * factors(self.contrast) + mean).clamp(0, 1)
+            mean = grey(image).mean((2, 3), keepdim=True)
+            image = image.sub_(mean).mul_(factors(self.contrast)).add_(mean).clamp_(0, 1)
         if self.saturation:
-            grey = (image * weights).sum(1, keepdim=True)
-            image = ((image - grey) * factors(self.saturation) + grey).clamp(0, 1)
+            level = grey(image)
+            image = image.sub_(level).mul_(factors(self.saturation)).add_(level).clamp_(0, 1)
         if self.hue:
             # rotation by ±hue turns about the grey axis (Rodrigues' formula on the unit vector (1, 1, 1)/√3)
             angle = (torch.rand(b) * 2 - 1) * self.hue * 2 * torch.pi
             cos, sin = torch.cos(angle).view(b, 1, 1), torch.sin(angle).view(b, 1, 1)
-            k = torch.tensor([[0.0, -1.0, 1.0], [1.0, 0.0, -1.0], [-1.0, 1.0, 0.0]]) / 3**0.5
-            rotation = torch.eye(3) * cos + (1 - cos) / 3 + k * sin
-            image = torch.einsum("bij,bjhw->bihw", rotation, image).clamp(0, 1)
+            rotation = _EYE * cos + (1 - cos) / 3 + _CROSS * sin
+            image = torch.bmm(rotation, image.flatten(2)).view_as(image).clamp_(0, 1)
         return image
 
     def _color_jitter(self):
@@ -167,11 +175,21 @@ class ImagePreprocessing:
         return self._jitter
 
 
+_GREY_WEIGHTS = torch.tensor([0.299, 0.587, 0.114]).view(1, 3, 1, 1)  # luma, as a 1×1 convolution
+_EYE = torch.eye(3)
+_CROSS = torch.tensor([[0.0, -1.0, 1.0], [1.0, 0.0, -1.0], [-1.0, 1.0, 0.0]]) / 3**0.5  # (1, 1, 1)/√3 ×
+
+
 def _as_float_frames(frames: np.ndarray) -> torch.Tensor:
     """B×H×W×3 uint8 frames as a B×3×H×W float tensor in 0–1."""
+    return _as_uint8_frames(frames).float() / 255.0
+
+
+def _as_uint8_frames(frames: np.ndarray) -> torch.Tensor:
+    """B×H×W×3 uint8 frames as a B×3×H×W uint8 view of them."""
     frames = np.asarray(frames)
     if frames.ndim != 4 or frames.shape[-1] != 3 or frames.dtype != np.uint8:
         raise ValueError(
             f"camera frames must be B×H×W×3 uint8, got shape {frames.shape} dtype {frames.dtype}"
         )
-    return torch.from_numpy(np.ascontiguousarray(frames)).permute(0, 3, 1, 2).float() / 255.0
+    return torch.from_numpy(np.ascontiguousarray(frames)).permute(0, 3, 1, 2)

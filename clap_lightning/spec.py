@@ -58,6 +58,8 @@ class DataMetadata:
         # Checkpoints from before orientation moved into the sources: whatever the flag said, the model was
         # trained on upright frames (the flag turned LIBERO's upside-down ones upright), which sources give now.
         image.pop("rotate_180", None)
+        # Written before the backend option existed: trained with kornia's ops (``torch`` is the default now).
+        image.setdefault("backend", "kornia")
         return cls(
             ActionStats.from_dict(data["stats"]),
             ActionUnits(**data["units"]),

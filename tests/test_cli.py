@@ -11,8 +11,8 @@ import pytest
 from clap_lightning.cli import main
 from tests.conftest import random_episode, write_libero_hdf5
 
-# Seeded run on CPU (torch 2.13, one thread): the first three training losses.
-EXPECTED_LOSSES = [7.152888298034668, 6.377224922180176, 5.9782915115356445]
+# Seeded run on CPU (torch 2.13, one thread, the default ``torch`` image backend): the first three training losses.
+EXPECTED_LOSSES = [7.15297985, 6.3821106, 5.98218107]
 
 
 def write_config(tmp_path: Path, files: str, representation: str = "ClapRepresentation") -> Path:

@@ -222,12 +222,15 @@ def test_side_by_side_tiling_keeps_two_square_crops():
     """VLA-0's tiling: each camera's crop at image_size × image_size, next to each other."""
     frames = np.random.default_rng(0).integers(0, 255, (1, 64, 64, 3), dtype=np.uint8)
     wrist = np.zeros_like(frames)
-    side = ImagePreprocessing(image_size=32, tiling="side_by_side").batch(frames, wrist)[0]
-    squashed = ImagePreprocessing(image_size=32).batch(frames, wrist)[0]
-    assert side.shape == (3, 32, 64) and squashed.shape == (3, 32, 32)
-    single = ImagePreprocessing(image_size=32, tiling="side_by_side")._camera(frames, train=False)
-    assert torch.equal(side[:, :, :32], (single[0].clamp(0, 1) * 255).round().to(torch.uint8))
-    assert (side[:, :, 32:] == 0).all()
+    for backend in ("torch", "kornia"):
+        prep = ImagePreprocessing(image_size=32, tiling="side_by_side", backend=backend)
+        side = prep.batch(frames, wrist)[0]
+        squashed = ImagePreprocessing(image_size=32, backend=backend).batch(frames, wrist)[0]
+        assert side.shape == (3, 32, 64) and squashed.shape == (3, 32, 32)
+        camera = prep._camera_torch if backend == "torch" else prep._camera
+        single = camera(frames, train=False)
+        assert torch.equal(side[:, :, :32], (single[0].clamp(0, 1) * 255).round().to(torch.uint8))
+        assert (side[:, :, 32:] == 0).all()
     with pytest.raises(ValueError, match="tiling='stacked' is not one of squashed_halves, side_by_side"):
         ImagePreprocessing(tiling="stacked")
 
@@ -235,7 +238,8 @@ def test_side_by_side_tiling_keeps_two_square_crops():
 def test_torch_backend_crops_resizes_and_jitters_like_kornia_but_is_its_own_option(monkeypatch):
     frames = np.random.default_rng(0).integers(0, 255, (3, 64, 64, 3), dtype=np.uint8)
     wrist = np.random.default_rng(1).integers(0, 255, (3, 64, 64, 3), dtype=np.uint8)
-    fast, kornia = ImagePreprocessing(image_size=32, backend="torch"), ImagePreprocessing(image_size=32)
+    fast, kornia = ImagePreprocessing(image_size=32), ImagePreprocessing(image_size=32, backend="kornia")
+    assert fast.backend == "torch"  # the default of new checkpoints
     # evaluation: the centred crop is the centre slice, then an antialiased bilinear resize
     out = fast.batch(frames, wrist)
     assert out.shape == (3, 3, 32, 32) and torch.equal(out, fast.batch(frames, wrist))
@@ -273,7 +277,7 @@ def test_torch_backend_crops_resizes_and_jitters_like_kornia_but_is_its_own_opti
     result = turned._jitter_torch(red)
     monkeypatch.undo()
     assert torch.allclose(result.flatten(), torch.tensor([0.0, 1.0, 0.0]), atol=1e-5)
-    with pytest.raises(ValueError, match="backend='pil' is not one of kornia, torch"):
+    with pytest.raises(ValueError, match="backend='pil' is not one of torch, kornia"):
         ImagePreprocessing(backend="pil")
 
 

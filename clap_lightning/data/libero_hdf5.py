@@ -65,6 +65,7 @@ class LiberoHdf5Source(EpisodeSource):
         self._episodes: list[EpisodeInfo] | None = None
         self._actions: list[np.ndarray] = []
         self._handles: dict[str, object] = {}
+        self._cameras: dict[int, tuple] = {}  # each episode's two frame datasets, in the open files
         self._states: dict[int, np.ndarray] = {}
         self._flip: dict[str, bool] = {}
 
@@ -206,16 +207,21 @@ class LiberoHdf5Source(EpisodeSource):
 
         self.episodes()
         path, demo = self._index[episode]
-        handle = self._handles.get(path)
-        if handle is None:  # opened lazily in each DataLoader worker
-            handle = self._handles[path] = h5py.File(path, "r")
-        obs = handle["data"][demo]["obs"]
-        agentview, wrist = np.asarray(obs[self.agentview_key][step]), np.asarray(obs[self.wrist_key][step])
+        cameras = self._cameras.get(episode)
+        if (
+            cameras is None
+        ):  # opened lazily in each DataLoader worker; h5py's path lookups cost ≈ 1 ms a sample
+            handle = self._handles.get(path)
+            if handle is None:
+                handle = self._handles[path] = h5py.File(path, "r")
+            obs = handle["data"][demo]["obs"]
+            cameras = self._cameras[episode] = (obs[self.agentview_key], obs[self.wrist_key])
+        agentview, wrist = cameras[0][step], cameras[1][step]
         if self._flip[path]:
             return upright(agentview), upright(wrist)
         return agentview, wrist
 
     def __getstate__(self) -> dict:
         state = dict(self.__dict__)
-        state["_handles"] = {}
+        state["_handles"], state["_cameras"] = {}, {}
         return state

@@ -337,14 +337,16 @@ class Integers(Segment):
             masked = set(rng.choice(len(integers), size=n, replace=False).tolist()) if n else set()
         inputs: list[int] = []
         labels: list[int] = []
-        for index, value in enumerate(integers):
+        texts = [self.format(value) for value in integers]
+        digit_ids, space, question = ids.digits, ids.space, ids.question
+        for index, text in enumerate(texts):
             if index:
-                inputs.append(ids.space)
-                labels.append(ids.space)
-            digits = [ids.digits[int(c)] for c in self.format(value)]
+                inputs.append(space)
+                labels.append(space)
+            digits = [digit_ids[ord(c) - 48] for c in text]  # "0" is 48
             labels.extend(digits)
-            inputs.extend([ids.question] * len(digits) if index in masked else digits)
-        return Rendered(inputs, labels, " ".join(self.format(v) for v in integers), actions=True)
+            inputs.extend([question] * len(digits) if index in masked else digits)
+        return Rendered(inputs, labels, " ".join(texts), actions=True)
 
     def take(self, text: str, pos: int, anchor: str | None) -> tuple[str | None, int]:
         end = text.find(anchor, pos) if anchor else -1
