@@ -15,13 +15,13 @@ per sample, the largest stage of the training data path (``benchmarks/bench_data
 
 Every new input signature (image size, prompt frame) is computed both ways on its first batch and compared (ids
 and token types equal, pixel values within float rounding); a difference turns the fast path off for good with
-a warning naming what differed, so the outputs are always the processor's. Processors of other families, or
-frames the processor would resize, take the processor's own path.
+a warning naming what differed, so the outputs are always the processor's. Processors of other families, and
+frames a torchvision-backend processor would resize, take the processor's own path.
 """
 
 from __future__ import annotations
 
-import math
+import sys
 import warnings
 
 import numpy as np
@@ -51,9 +51,12 @@ class QwenVLInputs:
         get = size.get if isinstance(size, dict) else lambda key: getattr(size, key, None)
         self.min_pixels, self.max_pixels = get("shortest_edge"), get("longest_edge")
         self.resize = getattr(image, "do_resize", True) is not False
+        # the size rule of this image processor's own module (None: unknown, its frames take the processor)
+        self.smart_resize = getattr(sys.modules.get(type(image).__module__), "smart_resize", None)
         # the PIL backend resizes uint8 frames with PIL (``np_resize``): reproduced exactly by calling PIL
         self.pil_resample = getattr(image, "resample", None) if type(image).__name__.endswith("Pil") else None
         self.image_token = processor.image_token
+        self.image_id = self.tokenizer.convert_tokens_to_ids(self.image_token)
         self.mm_token_types = bool(getattr(processor, "return_mm_token_type_ids", False))
         self.enabled = True
         self._checked: set = set()
@@ -76,9 +79,13 @@ class QwenVLInputs:
         factor = self.patch * self.merge
         if not self.resize:
             return (height, width) if height % factor == 0 and width % factor == 0 else None
-        if self.min_pixels is None or self.max_pixels is None:
+        if self.min_pixels is None or self.max_pixels is None or self.smart_resize is None:
             return None
-        return _smart_resize(height, width, factor, self.min_pixels, self.max_pixels)
+        return tuple(
+            self.smart_resize(
+                height, width, factor=factor, min_pixels=self.min_pixels, max_pixels=self.max_pixels
+            )
+        )
 
     def encode(
         self, images: list[torch.Tensor], frame: tuple[str, str] | None, user_texts: list[str]
@@ -97,6 +104,9 @@ class QwenVLInputs:
         shape = tuple(images[0].shape)
         if len(shape) != 3 or any(tuple(i.shape) != shape for i in images) or images[0].dtype != torch.uint8:
             return None
+        head, tail = frame
+        if head.count(self.image_token) != 1:
+            return None
         target = self.target_size(shape[1], shape[2])
         if target is None:
             return None
@@ -104,9 +114,6 @@ class QwenVLInputs:
             if self.pil_resample is None:
                 return None
             images = [self._pil_resize(image, target) for image in images]
-        head, tail = frame
-        if head.count(self.image_token) != 1:
-            return None
         pixels, grid = self._pixels(torch.stack(images))
         tokens = int(grid[0].prod()) // self.merge**2
         head_ids = self._head.get((head, tokens))
@@ -120,12 +127,11 @@ class QwenVLInputs:
             tail_ids = self._tail[tail] = self.tokenizer(tail, add_special_tokens=False)["input_ids"]
         middles = self.tokenizer(list(user_texts), add_special_tokens=False)["input_ids"]
         rows = []
-        image_id = self.tokenizer.convert_tokens_to_ids(self.image_token)
         for middle in middles:
             ids = torch.from_numpy(np.array(head_ids + middle + tail_ids, dtype=np.int64))
             row = {"input_ids": ids}
             if self.mm_token_types:
-                row["mm_token_type_ids"] = (ids == image_id).long()
+                row["mm_token_type_ids"] = (ids == self.image_id).long()
             rows.append(row)
         return {"rows": rows, "vision": {"pixel_values": pixels, "image_grid_thw": grid}}
 
@@ -173,20 +179,6 @@ class QwenVLInputs:
         pixels = x.reshape(b * gh * gw, c * t * p * p)
         grid = torch.tensor([[1, gh, gw]] * b, dtype=torch.long)
         return pixels, grid
-
-
-def _smart_resize(height: int, width: int, factor: int, min_pixels: int, max_pixels: int) -> tuple[int, int]:
-    """The size the Qwen2-VL image processor resizes to (its ``smart_resize``; restated so that a change there
-    shows up in the first-batch check, not as a silent resize)."""
-    h_bar, w_bar = round(height / factor) * factor, round(width / factor) * factor
-    if h_bar * w_bar > max_pixels:
-        beta = math.sqrt((height * width) / max_pixels)
-        h_bar = max(factor, math.floor(height / beta / factor) * factor)
-        w_bar = max(factor, math.floor(width / beta / factor) * factor)
-    elif h_bar * w_bar < min_pixels:
-        beta = math.sqrt(min_pixels / (height * width))
-        h_bar, w_bar = math.ceil(height * beta / factor) * factor, math.ceil(width * beta / factor) * factor
-    return h_bar, w_bar
 
 
 def _difference(fast: dict, rows: list[dict], vision: dict) -> str | None:

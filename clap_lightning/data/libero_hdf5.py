@@ -207,10 +207,9 @@ class LiberoHdf5Source(EpisodeSource):
 
         self.episodes()
         path, demo = self._index[episode]
+        # opened lazily in each DataLoader worker and kept: h5py's path lookups cost ≈ 1 ms a sample
         cameras = self._cameras.get(episode)
-        if (
-            cameras is None
-        ):  # opened lazily in each DataLoader worker; h5py's path lookups cost ≈ 1 ms a sample
+        if cameras is None:
             handle = self._handles.get(path)
             if handle is None:
                 handle = self._handles[path] = h5py.File(path, "r")
