@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import torch
 
@@ -195,6 +197,29 @@ class Collator:
         self.pad_id = self.tokenizer.pad_token_id if self.tokenizer.pad_token_id is not None else self.ids.eos
         self.train, self.seed = train, seed
         self._rng: np.random.Generator | None = None
+        self._clipped: str | None = None  # the first validation sample whose targets were clipped
+
+    def _validation_target(self, chunk: np.ndarray, name: str) -> tuple[np.ndarray, np.ndarray]:
+        """A validation chunk and its bins, clipped to the action statistics when it leaves them.
+
+        ``fit`` takes its statistics over the validation data too, so this happens only when a trained
+        checkpoint is validated on other demos (``validate --ckpt_path`` with another ``data.val_source``): the
+        model can write only the range it was trained on, so the targets it is scored against are clipped to
+        it, with one warning naming the first such sample (a whole set far outside says other units)."""
+        stats = self.discretizer.stats
+        clipped = np.clip(
+            chunk, np.asarray(stats.min, dtype=chunk.dtype), np.asarray(stats.max, dtype=chunk.dtype)
+        )
+        if self._clipped is None and not np.array_equal(clipped, chunk):
+            self._clipped = name
+            worst = float(np.abs(clipped - chunk).max())
+            warnings.warn(
+                f"validation targets of {name} lie outside the checkpoint's action statistics (by up to "
+                f"{worst:.4g}); they are clipped to them (the range the model writes). Later samples may be "
+                "too; this warns once",
+                stacklevel=3,
+            )
+        return clipped, self.discretizer.encode(clipped, where=name)
 
     def reseed(self, *keys: int) -> None:
         """Make the next batches' masking randomness a function of ``(seed, *keys)`` (e.g. the batch index)."""
@@ -220,7 +245,10 @@ class Collator:
         full_rows = []
         for sample, row in zip(samples, rows, strict=True):
             chunk = sample["actions"].numpy()
-            bins = self.discretizer.encode(chunk, where=sample["name"])
+            if self.train:
+                bins = self.discretizer.encode(chunk, where=sample["name"])
+            else:
+                chunk, bins = self._validation_target(chunk, sample["name"])
             completion = self.representation.completion(
                 self.tokenizer, self.ids, bins, chunk, self.units, rng
             )

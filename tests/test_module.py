@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import warnings
 
 import numpy as np
@@ -256,3 +257,32 @@ def test_lora_gradient_checkpointing_and_frozen_vision_train():
     assert losses[-1] < losses[0]
     changed = {n for n, p in backbone.named_parameters() if not torch.equal(p, before[n])}
     assert changed and changed <= trainable
+
+
+def test_validation_targets_outside_the_checkpoint_statistics_are_clipped_with_a_warning_training_refuses():
+    """A checkpoint validated on other demos than its own: the model writes only its statistics' range, so the
+    targets are clipped to it (one warning naming the sample); a training batch out of range stays an error."""
+    from clap_lightning.actions import ActionOutOfRangeError
+
+    module, _, samples = build(ClapRepresentation())
+    module.metadata = dataclasses.replace(module.metadata, stats=ActionStats((-0.5,) * 7, (0.5,) * 7))
+    inside = [dict(s, actions=s["actions"].clamp(-0.5, 0.5)) for s in samples]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        reference = module.collator(train=False)(inside)  # in range: no warning
+    wide = [dict(s, actions=s["actions"] * 0 + 0.9) for s in samples]
+    clipped = [dict(s, actions=s["actions"] * 0 + 0.5) for s in samples]
+    with pytest.warns(
+        UserWarning, match=rf"{samples[0]['name']}.*outside the checkpoint's action statistics"
+    ):
+        batch = module.collator(train=False)(wide)
+    expected = module.collator(train=False)(clipped)
+    assert torch.equal(
+        batch["input_ids"], expected["input_ids"]
+    )  # integers and think text of the clipped chunk
+    assert torch.equal(
+        batch["actions"], wide[0]["actions"][None].expand_as(batch["actions"])
+    )  # L1: the truth
+    assert not torch.equal(reference["input_ids"], batch["input_ids"])
+    with pytest.raises(ActionOutOfRangeError, match=samples[0]["name"]):
+        module.collator(train=True)(wide)
