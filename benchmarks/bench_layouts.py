@@ -92,7 +92,9 @@ def bench_layouts(
     if not steps or min(steps) < 1:
         raise ValueError(f"--steps {steps} needs at least one positive step count")
     if resume is not None and not (Path(resume) / "checkpoints").is_dir():
-        raise FileNotFoundError(f"--resume {resume!r} is not a run folder of this benchmark (no checkpoints/)")
+        raise FileNotFoundError(
+            f"--resume {resume!r} is not a run folder of this benchmark (no checkpoints/)"
+        )
     instruction = _one_instruction(layouts, task_id)
     out = Path(output)
     policy_protocol = RolloutProtocol(camera_size=camera_size, ensemble=ensemble, max_steps=max_steps)
@@ -178,8 +180,12 @@ def bench_layouts(
             # the interrupted call's training (its seconds, when it got to write them)
             train_s = json.loads(trained.read_text())["seconds"] if trained.is_file() else None
         else:
+            last = run / "checkpoints" / "last.ckpt"
+            start = _global_step(last) if last.is_file() else 0  # a resumed training's first step
             train_s, _ = fit(run, steps, data_args)
-            trained.write_text(json.dumps({"seconds": train_s, "steps": steps}))
+            if start:  # this call trained steps start..max(steps) only: the whole run's time at its rate
+                train_s *= max(steps) / (max(steps) - start)
+            trained.write_text(json.dumps({"seconds": train_s, "steps": steps, "resumed_from_step": start}))
         rows = []
         for s in sorted(steps):
             checkpoint = run / "checkpoints" / f"step={s}.ckpt"
@@ -202,16 +208,66 @@ def bench_layouts(
             output=str(run / "test.json"),
             **episodes(split["test"], policy_protocol),
         )
+        # the expert's demos from the test init states of both layouts (its own actions: the gap compares
+        # losses on the same targets), read by the chosen checkpoint through `validate`
+        test_files = []
+        for layout in layouts:
+            root = out / "test_demos" / layout
+            record_demos(str(root), DemoRecording(
+                layout, [task_id], split["test"], camera_size=camera_size, num_workers=num_workers,
+            ), progress=False)  # fmt: skip
+            test_files.append(str(root / layout))
         report |= {
             "checkpoints": rows,
             "chosen_steps": chosen["steps"],
             "test": _per_layout(tested, layouts),
+            "test_demos_validation": vision_gap(chosen["checkpoint"], files, test_files, run),
             "train_minutes": None if train_s is None else round(train_s / 60, 1),
         }
     _print(report, layouts)
     (run / "results.json").write_text(json.dumps(report, indent=2))
     (out / "results.json").write_text(json.dumps(report, indent=2))
     return report
+
+
+def vision_gap(checkpoint: str, train_files: list[str], demo_files: list[str], run: Path) -> dict:
+    """``validate`` of ``checkpoint`` on the demos in ``demo_files`` (batches that mix their episodes and
+    layouts): teacher-forced loss and action-token accuracy, ``val/vision_gap`` (the loss with each row given
+    another row's different picture, minus the true loss: ≈ 0 for a model that ignores its images) and the
+    decoded chunks' L1 on the first batch. Targets outside the checkpoint's action range are clipped to it."""
+    from bench_learning import CONFIGS
+
+    from clap_lightning.lightning_cli import build_cli
+
+    args = ["validate", *(a for c in CONFIGS for a in ("--config", str(c)))]
+    args += [
+        "--data.source=clap_lightning.data.LiberoHdf5Source",
+        f"--data.source.init_args.files={json.dumps(train_files)}",
+        "--data.val_source=clap_lightning.data.LiberoHdf5Source",
+        f"--data.val_source.init_args.files={json.dumps(demo_files)}",
+        "--data.val_max_samples=256",
+        "--trainer.limit_val_batches=1.0",
+        "--trainer.enable_progress_bar=false",
+        "--trainer.logger=false",
+        "--trainer.callbacks=[]",
+        f"--trainer.default_root_dir={run / 'test_demos_validation'}",
+        f"--ckpt_path={checkpoint}",
+    ]
+    import sys
+
+    argv, sys.argv = sys.argv, sys.argv[:1]  # the script's own options are parsed: LightningCLI gets `args`
+    try:
+        cli = build_cli(args)
+    finally:
+        sys.argv = argv
+    metrics = {k.removeprefix("val/"): round(float(v), 4) for k, v in cli.trainer.callback_metrics.items()}
+    return {"files": demo_files, **metrics}
+
+
+def _global_step(checkpoint: Path) -> int:
+    import torch
+
+    return int(torch.load(checkpoint, map_location="cpu", weights_only=False)["global_step"])
 
 
 def _one_instruction(layouts: list[str], task_id: int) -> str:
@@ -249,6 +305,13 @@ def _print(report: dict, layouts: list[str]) -> None:
         line(f"validation, step {row['steps']}{mark}", row["per_layout"])
     if "test" in report:
         line(f"test, step {report['chosen_steps']}", report["test"])
+    gap = report.get("test_demos_validation")
+    if gap is not None:
+        print(
+            f"the chosen checkpoint on the expert's demos from the test init states (both layouts): "
+            f"loss {gap.get('loss')}, action-token accuracy {gap.get('action_token_acc')}, "
+            f"vision gap {gap.get('vision_gap')}"
+        )
     print(flush=True)
 
 

@@ -237,9 +237,15 @@ def fresh_folder(parent: Path, name: str) -> Path:
     raise FileExistsError(f"no fresh run folder {name}-{stamp}-* under {parent}")
 
 
-def fit(run: Path, steps: list[int], data_args: list[str]) -> tuple[float, float | None]:
-    """Train the benchmark's recipe (``CONFIGS``, with ``data_args``) into ``run`` for ``max(steps)`` steps,
-    saving ``checkpoints/step=<s>.ckpt`` at every ``s`` of ``steps``; returns the seconds and ``val/vision_gap``."""
+def fit(
+    run: Path, steps: list[int], data_args: list[str], extra_args: list[str] = (), last_every: int = 500
+) -> tuple[float, float | None]:
+    """Train the benchmark's recipe (``CONFIGS``, with ``data_args`` and ``extra_args``) into ``run`` for
+    ``max(steps)`` steps, saving ``checkpoints/step=<s>.ckpt`` at every ``s`` of ``steps``; returns the seconds
+    and ``val/vision_gap``.
+
+    ``checkpoints/last.ckpt`` is written every ``last_every`` steps, and an interrupted run's is resumed
+    (weights, optimizer, schedule and data order): a call cut off after hours loses at most those steps."""
     from clap_lightning.lightning_cli import build_cli
 
     every = 0
@@ -254,7 +260,19 @@ def fit(run: Path, steps: list[int], data_args: list[str]) -> tuple[float, float
         "--trainer.enable_progress_bar=false",
         f"--trainer.callbacks.dirpath={run / 'checkpoints'}",
         f"--trainer.callbacks.every_n_train_steps={every}",
+        # the step files above; last.ckpt (what a resumed call starts from) by a second callback, more often
+        "--trainer.callbacks.save_last=false",
+        "--trainer.callbacks+=lightning.pytorch.callbacks.ModelCheckpoint",
+        f"--trainer.callbacks.dirpath={run / 'checkpoints'}",
+        "--trainer.callbacks.save_top_k=0",
+        "--trainer.callbacks.save_last=true",
+        f"--trainer.callbacks.every_n_train_steps={min(last_every, every)}",
+        *extra_args,
     ]
+    last = run / "checkpoints" / "last.ckpt"
+    if last.is_file():
+        print(f"[bench] resuming the interrupted training from {last}", flush=True)
+        args.append(f"--ckpt_path={last}")
     start = time.perf_counter()
     argv, sys.argv = (
         sys.argv,

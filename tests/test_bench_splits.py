@@ -55,3 +55,40 @@ def test_the_two_layout_benchmark_refuses_bad_arguments_before_any_episode(tmp_p
         bench_layouts(steps=[], output=out)
     with pytest.raises(FileNotFoundError, match="--resume '.*nowhere' is not a run folder of this benchmark"):
         bench_layouts(resume=str(tmp_path / "nowhere"), output=out)
+
+
+def test_an_interrupted_benchmark_training_resumes_from_last_ckpt_to_the_same_weights(tmp_path):
+    """The benchmarks' training writes ``last.ckpt`` every ``last_every`` steps; a call cut off after it continues
+    from there (not from step 0) and ends with the weights an uninterrupted run ends with."""
+    import json
+
+    import torch
+    from bench_learning import fit
+
+    from tests.conftest import random_episode, write_libero_hdf5
+
+    demo = tmp_path / "KITCHEN_SCENE1_put_the_black_bowl_on_the_plate_demo.hdf5"
+    write_libero_hdf5(demo, [random_episode(12, s) for s in range(2)])
+    data_args = [
+        "--data.source=clap_lightning.data.LiberoHdf5Source",
+        f"--data.source.init_args.files={json.dumps([str(demo)])}",
+        "--model.backbone.init_args.size=micro",
+        "--data.image.image_size=32",
+    ]
+
+    def checkpoint(run, name):
+        return torch.load(run / "checkpoints" / name, map_location="cpu", weights_only=False)
+
+    cut = tmp_path / "cut"
+    with pytest.raises(RuntimeError, match=r"saved no checkpoint at steps \[8\]"):  # stopped at step 5
+        fit(cut, [4, 8], data_args, extra_args=["--trainer.max_steps=5"], last_every=2)
+    assert checkpoint(cut, "last.ckpt")["global_step"] == 4
+    first = (cut / "checkpoints" / "step=4.ckpt").stat().st_mtime_ns
+    fit(cut, [4, 8], data_args, last_every=2)
+    assert (cut / "checkpoints" / "step=4.ckpt").stat().st_mtime_ns == first  # not trained again from 0
+    whole = tmp_path / "whole"
+    fit(whole, [4, 8], data_args, last_every=2)
+    resumed, straight = checkpoint(cut, "step=8.ckpt"), checkpoint(whole, "step=8.ckpt")
+    assert resumed["global_step"] == straight["global_step"] == 8
+    for key, value in straight["state_dict"].items():
+        torch.testing.assert_close(resumed["state_dict"][key], value, msg=key)
