@@ -40,6 +40,7 @@ from dataclasses import dataclass
 
 import torch
 
+from clap_lightning.pass_costs import PassCosts, worth_drafting
 from clap_lightning.representations.drafts import RowHistory
 from clap_lightning.representations.grammar import ActionGrammar
 from clap_lightning.representations.segments import Free
@@ -97,6 +98,11 @@ class ConstrainedDecoder:
         forced: append grammar-forced tokens without a forward pass of their own.
         compile: run the verification forward passes through ``torch.compile`` (see the module docstring): the same
             tokens, a compile per new chunk width and batch size (tens of seconds each on CPU), then faster calls.
+        cost_aware: feed only as much of each draft as pays for itself (``pass_costs.worth_drafting``): the
+            seconds of a pass by fed width and the drafts' acceptance, both measured on this model's own passes
+            and kept for its lifetime. Where a fed token costs nearly a pass (a CPU at real size) and drafts are
+            mostly wrong, that is none: one pass per chosen token, as ``generate``, with the forced tokens fed
+            along. False feeds every draft the adaptive length allows.
     """
 
     def __init__(
@@ -110,8 +116,10 @@ class ConstrainedDecoder:
         min_draft: int = 2,
         forced: bool = True,
         compile: bool = False,
+        cost_aware: bool = True,
     ) -> None:
         self.backbone, self.model = backbone, backbone.model
+        self.cost_aware = cost_aware
         self.grammar, self.eos, self.pad = grammar, eos, pad
         self.compile = compile
         self._forward = compiled_forward(self.model) if compile else self.model
@@ -171,8 +179,14 @@ class ConstrainedDecoder:
         ]
         for b in range(batch):
             pending.append(self._commit(b, rows[b], choices[b][0], done))
+        costs = PassCosts.of(model, batch) if self.cost_aware else None
         while not all(done):
             drafts = [[] if done[b] else self._draft(b, rows[b]) for b in range(batch)]
+            if costs is not None:
+                drafts = [
+                    d[: worth_drafting(costs, len(pending[b]), len(d), costs.acceptance)]
+                    for b, d in enumerate(drafts)
+                ]
             feeds = [pending[b] + drafts[b] for b in range(batch)]
             length = min(max(len(f) for f in feeds), keep)
             feeds = [f[:length] for f in feeds]
@@ -186,6 +200,7 @@ class ConstrainedDecoder:
                 fresh[b, : len(feed)] = 1
             attention = torch.cat([attention, fresh.to(device)], dim=1)
             step = torch.arange(length, device=device)
+            tick = time.perf_counter()
             out = self._forward(
                 input_ids=ids.to(device),
                 attention_mask=attention,
@@ -207,6 +222,8 @@ class ConstrainedDecoder:
                 out.logits,
                 [[(r, s) for r, s in zip(reads[b], states[b], strict=False)] for b in range(batch)],
             )
+            if costs is not None:  # the choices read the logits on the host: the pass has finished
+                costs.record(length, time.perf_counter() - tick)
             for b in range(batch):
                 if not feeds[b]:
                     continue
@@ -224,6 +241,8 @@ class ConstrainedDecoder:
                         pending_next[b] = self._commit(b, rows[b], choice, done)
                     break
                 if drafts[b]:
+                    if costs is not None:
+                        costs.observe(accepted, len(drafts[b]))
                     full = accepted == len(drafts[b])
                     grown = self._draft_length[b] + 2 if full else accepted + 1
                     self._draft_length[b] = min(self.max_draft, max(self.min_draft, grown))

@@ -38,6 +38,8 @@ class Policy:
         stream_drafts: use each stream's previous output as a draft (fast decoding).
         compile: run fast decoding's verification forwards through ``torch.compile`` (compiled once per model, on
             first use; token-identical; see ``clap_lightning.decoding``). Ignored by ``generate``.
+        cost_aware_drafts: feed only the part of each draft that pays for itself, judged from this model's
+            measured pass costs and draft acceptance (``clap_lightning.pass_costs``); False feeds whole drafts.
     """
 
     def __init__(
@@ -49,10 +51,11 @@ class Policy:
         max_draft: int = 12,
         stream_drafts: bool = True,
         compile: bool = False,
+        cost_aware_drafts: bool = True,
     ) -> None:
         self.backbone, self.representation, self.metadata = backbone, representation, metadata
         self.fast_decoding, self.max_draft, self.stream_drafts = fast_decoding, max_draft, stream_drafts
-        self.compile = compile
+        self.compile, self.cost_aware_drafts = compile, cost_aware_drafts
         self.last_stats = None  # DecodeStats of the latest generate_chunks call
         self._previous: dict[Hashable, list[int]] = {}
         self._last_tokens: list[list[int]] = []
@@ -202,6 +205,7 @@ class Policy:
                 self.max_new_tokens,
                 max_draft=self.max_draft,
                 compile=self.compile,
+                cost_aware=self.cost_aware_drafts,
             )
             generated = decoder.decode(inputs, references)
             self.last_stats = decoder.stats
