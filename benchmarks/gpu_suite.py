@@ -44,6 +44,7 @@ def gpu_suite(
     eval_workers: int = 4,
     eval_episodes: int = 8,
     eval_max_steps: int = 64,
+    sections: list[str] = ["decode", "train", "evaluate"],  # noqa: B006 - shown by --help; never mutated
     output: str = "runs/gpu_suite.json",
 ) -> list[dict]:
     """Run the decode, train and evaluate sections; print one table; write the rows as JSON.
@@ -61,6 +62,7 @@ def gpu_suite(
         eval_workers: simulator workers of the second evaluate row (the first has 1).
         eval_episodes: evaluate episodes per row (libero_spatial task 0).
         eval_max_steps: the episodes' step limit (a random policy runs every episode to it).
+        sections: the sections to run (``decode``, ``train``, ``evaluate``; the CPU subset has no evaluate).
         output: JSON file of the rows.
 
     Returns:
@@ -70,6 +72,9 @@ def gpu_suite(
 
     if not cpu and not torch.cuda.is_available():
         raise SystemExit("gpu_suite: no CUDA device; run with --cpu true for the CPU subset")
+    unknown = sorted(set(sections) - {"decode", "train", "evaluate"})
+    if unknown:
+        raise ValueError(f"--sections {unknown}: unknown; choose among decode, train, evaluate")
     sizes = sizes or (["0.8B"] if cpu else ["0.8B", "2B"])
     batch_sizes = batch_sizes or ([1] if cpu else [1, 8])
     compile = compile if compile is not None else ([False] if cpu else [False, True])
@@ -81,11 +86,13 @@ def gpu_suite(
     rows: list[dict] = []
     started = time.perf_counter()
     for size in sizes:
-        rows += _decode(size, device, dtype, batch_sizes, compile, queries)
-        _flush(rows, output)
-        rows += _train(size, dtype, train_batch, train_steps)
-        _flush(rows, output)
-    if not cpu:
+        if "decode" in sections:
+            rows += _decode(size, device, dtype, batch_sizes, compile, queries)
+            _flush(rows, output)
+        if "train" in sections:
+            rows += _train(size, dtype, train_batch, train_steps)
+            _flush(rows, output)
+    if not cpu and "evaluate" in sections:
         rows += _evaluate(sizes[0], device, dtype, eval_workers, eval_episodes, eval_max_steps)
         _flush(rows, output)
     _print(rows, name, time.perf_counter() - started)
