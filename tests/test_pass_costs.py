@@ -25,14 +25,16 @@ def test_costs_are_each_widths_mean_and_a_line_through_them_elsewhere():
     assert costs.estimate(4) == pytest.approx(1.7)
     assert costs.estimate(7) == pytest.approx(0.9 + (1.7 - 0.9) / 3 * 6)  # extrapolated along the line
     assert costs_of({2: 1.0}).estimate(9) == 1.0  # one width: flat
-    assert costs_of({1: 1.0, 3: 0.8}).estimate(6) == pytest.approx(0.9)  # never a falling line: flat at the mean
+    # never a falling line: flat at the mean
+    assert costs_of({1: 1.0, 3: 0.8}).estimate(6) == pytest.approx(0.9)
     assert PassCosts().estimate(3) is None
 
 
 def test_a_draft_is_fed_as_far_as_it_pays():
     flat = costs_of({1: 0.02})  # a GPU, or overhead-bound: a longer pass costs the same
     assert worth_drafting(flat, 1, 12, 0.3) == 12
-    steep = costs_of({1: 0.8, 2: 0.92, 4: 1.73, 8: 2.87, 13: 4.66})  # Qwen3.5 0.8B on one CPU thread (measured)
+    # Qwen3.5 0.8B on one CPU thread (measured)
+    steep = costs_of({1: 0.8, 2: 0.92, 4: 1.73, 8: 2.87, 13: 4.66})
     assert worth_drafting(steep, 1, 12, 0.1) == 0  # mostly wrong drafts: one pass per token, as generate
     often = worth_drafting(steep, 1, 12, 0.9)
     assert 0 < often < 12
@@ -55,7 +57,8 @@ def test_acceptance_counts_kept_prefixes_and_fades():
     costs.observe(accepted=0, drafted=0)  # nothing drafted: nothing learnt
     model, other = torch.nn.Linear(1, 1), torch.nn.Linear(1, 1)
     assert PassCosts.of(model, 1) is PassCosts.of(model, 1)
-    assert PassCosts.of(model, 2) is not PassCosts.of(model, 1) and PassCosts.of(other, 1) is not PassCosts.of(model, 1)
+    assert PassCosts.of(model, 2) is not PassCosts.of(model, 1)
+    assert PassCosts.of(other, 1) is not PassCosts.of(model, 1)
 
 
 def test_a_decoder_where_drafts_cost_more_than_they_gain_feeds_none_and_writes_the_same_tokens(monkeypatch):
@@ -67,7 +70,8 @@ def test_a_decoder_where_drafts_cost_more_than_they_gain_feeds_none_and_writes_t
     costs = PassCosts.of(fast.backbone.model, 1)
     for width in range(1, 40):  # each fed token costs a whole pass
         costs.record(width, float(width))
-    monkeypatch.setattr(PassCosts, "record", lambda self, width, seconds: None)  # this tiny model's own are flat
+    # this tiny model's own timings are flat: they are not recorded here
+    monkeypatch.setattr(PassCosts, "record", lambda self, width, seconds: None)
     costs.hits, costs.misses = 0.01, 100.0  # drafts are wrong
     fast.reset()
     np.testing.assert_array_equal(fast.act(observations), slow.act(observations))
