@@ -167,6 +167,10 @@ def test_vision_gap_swaps_only_between_different_pictures_and_batches_mix_episod
     assert derangement_between_different([a, a]) is None
     keys = [(0, 0), (0, 8), (0, 16), (1, 0), (1, 8), (2, 0)]
     assert interleave_episodes(keys, [10, 11, 12, 13, 14, 15]) == [10, 13, 15, 11, 14, 12]
+    # two files (e.g. two layouts), episodes 0-1 in the first and 2-3 in the second: each round takes them in turn
+    keys = [(0, 0), (0, 8), (1, 0), (1, 8), (2, 0), (2, 8), (3, 0), (3, 8)]
+    files = {0: "base.hdf5", 1: "base.hdf5", 2: "swap.hdf5", 3: "swap.hdf5"}
+    assert interleave_episodes(keys, list(range(8)), files) == [0, 4, 2, 6, 1, 5, 3, 7]
 
 
 def test_loss_uses_only_supervised_positions_and_matches_full_logits():

@@ -271,9 +271,11 @@ class ActionChunkDataModule(L.LightningDataModule):
         if self.val_max_samples is not None and len(dataset) > self.val_max_samples:
             spread = np.linspace(0, len(dataset) - 1, self.val_max_samples).round().astype(int)
             picks = sorted(set(spread.tolist()))
-        # Episodes in turn, so that each batch mixes episodes (``val/vision_gap`` swaps images between its rows)
+        # Episodes in turn, and files in turn among them, so that each batch mixes episodes and, with several
+        # files (tasks, layouts), files (``val/vision_gap`` swaps images between its rows)
+        files = {e: name.rsplit(":", 1)[0] for e, name in dataset.names.items()}
         return DataLoader(
-            Subset(dataset, interleave_episodes([dataset.index[i] for i in picks], picks)),
+            Subset(dataset, interleave_episodes([dataset.index[i] for i in picks], picks, files)),
             batch_size=self.batch_size,
             shuffle=False,
             num_workers=self.num_workers,
@@ -281,12 +283,25 @@ class ActionChunkDataModule(L.LightningDataModule):
         )
 
 
-def interleave_episodes(keys: list[tuple[int, int]], items: list[int]) -> list[int]:
+def interleave_episodes(
+    keys: list[tuple[int, int]], items: list[int], files: dict[int, str] | None = None
+) -> list[int]:
     """``items`` (whose ``(episode, step)`` are ``keys``) reordered to take each episode in turn: the first step of
-    every episode, then the second of every episode, and so on; deterministic."""
+    every episode, then the second of every episode, and so on; deterministic. With ``files`` (episode → the file
+    or dataset it comes from) the episodes of each round take the files in turn too: the first episode of every
+    file, then the second of every file, and so on."""
+    order: dict[int, tuple] = {}
+    if files is not None:
+        seen: dict[str, int] = {}
+        groups: dict[str, int] = {}
+        for episode in sorted({e for e, _ in keys}):
+            group = files[episode]
+            groups.setdefault(group, len(groups))
+            order[episode] = (seen.get(group, 0), groups[group], episode)
+            seen[group] = seen.get(group, 0) + 1
     rank: dict[int, int] = {}
     places = []
     for (episode, _), item in zip(keys, items, strict=True):
-        places.append((rank.get(episode, 0), episode, item))
+        places.append((rank.get(episode, 0), order.get(episode, (episode,)), item))
         rank[episode] = rank.get(episode, 0) + 1
     return [item for _, _, item in sorted(places)]
