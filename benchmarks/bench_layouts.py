@@ -235,9 +235,7 @@ def vision_gap(checkpoint: str, train_files: list[str], demo_files: list[str], r
     layouts): teacher-forced loss and action-token accuracy, ``val/vision_gap`` (the loss with each row given
     another row's different picture, minus the true loss: ≈ 0 for a model that ignores its images) and the
     decoded chunks' L1 on the first batch. Targets outside the checkpoint's action range are clipped to it."""
-    from bench_learning import CONFIGS
-
-    from clap_lightning.lightning_cli import build_cli
+    from bench_learning import CONFIGS, project_cli
 
     args = ["validate", *(a for c in CONFIGS for a in ("--config", str(c)))]
     args += [
@@ -253,13 +251,7 @@ def vision_gap(checkpoint: str, train_files: list[str], demo_files: list[str], r
         f"--trainer.default_root_dir={run / 'test_demos_validation'}",
         f"--ckpt_path={checkpoint}",
     ]
-    import sys
-
-    argv, sys.argv = sys.argv, sys.argv[:1]  # the script's own options are parsed: LightningCLI gets `args`
-    try:
-        cli = build_cli(args)
-    finally:
-        sys.argv = argv
+    cli = project_cli(args)
     metrics = {k.removeprefix("val/"): round(float(v), 4) for k, v in cli.trainer.callback_metrics.items()}
     return {"files": demo_files, **metrics}
 

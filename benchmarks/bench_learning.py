@@ -246,8 +246,6 @@ def fit(
 
     ``checkpoints/last.ckpt`` is written every ``last_every`` steps, and an interrupted run's is resumed
     (weights, optimizer, schedule and data order): a call cut off after hours loses at most those steps."""
-    from clap_lightning.lightning_cli import build_cli
-
     every = 0
     for s in steps:
         every = gcd(every, s)
@@ -274,19 +272,24 @@ def fit(
         print(f"[bench] resuming the interrupted training from {last}", flush=True)
         args.append(f"--ckpt_path={last}")
     start = time.perf_counter()
-    argv, sys.argv = (
-        sys.argv,
-        sys.argv[:1],
-    )  # the script's own options are parsed: LightningCLI gets `args` only
-    try:
-        cli = build_cli(args)
-    finally:
-        sys.argv = argv
+    cli = project_cli(args)
     missing = [s for s in steps if not (run / "checkpoints" / f"step={s}.ckpt").is_file()]
     if missing:
         raise RuntimeError(f"training in {run} saved no checkpoint at steps {missing}")
     gap = cli.trainer.callback_metrics.get("val/vision_gap")
     return time.perf_counter() - start, None if gap is None else float(gap)
+
+
+def project_cli(args: list[str], run: bool = True):
+    """The project's LightningCLI on ``args`` alone, called from a benchmark script: the script's own command line
+    (already parsed) is hidden from it while it parses."""
+    from clap_lightning.lightning_cli import build_cli
+
+    argv, sys.argv = sys.argv, sys.argv[:1]
+    try:
+        return build_cli(args, run=run)
+    finally:
+        sys.argv = argv
 
 
 def rate(results: dict, suite: str | None = None) -> dict:

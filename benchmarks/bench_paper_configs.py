@@ -57,8 +57,7 @@ def bench_paper_configs(
     Returns:
         The measurements (also written to ``<output>/results.json``).
     """
-
-    from clap_lightning.lightning_cli import build_cli
+    from bench_learning import project_cli
 
     path = ROOT / config if not Path(config).is_absolute() and not Path(config).is_file() else Path(config)
     if not path.is_file():
@@ -129,13 +128,7 @@ def bench_paper_configs(
 
     marks: dict[str, float] = {}
     start = time.perf_counter()
-    import sys
-
-    argv, sys.argv = sys.argv, sys.argv[:1]  # the script's own options are parsed: LightningCLI gets `args`
-    try:
-        cli = build_cli(args, run=False)
-    finally:
-        sys.argv = argv
+    cli = project_cli(args, run=False)
     marks["build_s"] = time.perf_counter() - start
     marks["build_peak_gb"] = _peak_gb()
     timer = _PhaseTimer()

@@ -4,8 +4,9 @@ draft length that pays for itself.
 A draft of ``d`` tokens is worth feeding when the tokens it is expected to confirm per second beat those of a
 shorter one. On a GPU a pass costs about the same whatever a few more tokens it feeds (memory-bound), so long
 drafts pay even at modest acceptance. On a CPU at real size each fed token costs a sizeable part of a pass
-(measured at Qwen3.5 0.8B, fp32, one thread: a one-token pass 0.8 s, eight tokens 2.9 s: the BLAS kernels for a
-few rows cost several times their one-row kernel), so drafts pay only when they are mostly right.
+(Qwen3.5 0.8B, fp32, one thread, ``benchmarks/bench_pass_cost.py --size 0.8B``: a one-token pass 0.56 s, eight
+tokens 1.75 s: the BLAS kernels for a few rows cost several times their one-row kernel), so long drafts pay only
+when they are mostly right.
 
 The costs are kept per model and batch size for the model's lifetime (measured once, then used by every decoder
 of that model): the median of each width's recent passes (a pass slowed by another process, or a compiled
@@ -18,6 +19,7 @@ from __future__ import annotations
 
 import weakref
 from collections import deque
+from statistics import median
 
 _RECENT = 9  # passes per width that make its median (the newest ones: the KV length grows within a query)
 
@@ -59,10 +61,10 @@ class PassCosts:
     def estimate(self, width: int) -> float | None:
         """The expected seconds of a pass feeding ``width`` tokens; None before any pass was measured."""
         if width in self.seconds:
-            return _median(self.seconds[width])
+            return median(self.seconds[width])
         if not self.seconds:
             return None
-        points = [(w, _median(s)) for w, s in self.seconds.items()]
+        points = [(w, median(s)) for w, s in self.seconds.items()]
         if len(points) == 1:
             return points[0][1]
         n = len(points)
@@ -92,9 +94,3 @@ def worth_drafting(costs: PassCosts, pending: int, available: int, acceptance: f
         if rate > best_rate:
             best, best_rate = d, rate
     return best
-
-
-def _median(values) -> float:
-    ordered = sorted(values)
-    middle = len(ordered) // 2
-    return ordered[middle] if len(ordered) % 2 else (ordered[middle - 1] + ordered[middle]) / 2

@@ -33,7 +33,7 @@ def test_costs_are_each_widths_mean_and_a_line_through_them_elsewhere():
 def test_a_draft_is_fed_as_far_as_it_pays():
     flat = costs_of({1: 0.02})  # a GPU, or overhead-bound: a longer pass costs the same
     assert worth_drafting(flat, 1, 12, 0.3) == 12
-    # Qwen3.5 0.8B on one CPU thread (measured)
+    # steep: each fed token costs a large part of a pass (the shape of Qwen3.5 0.8B's on one CPU thread)
     steep = costs_of({1: 0.8, 2: 0.92, 4: 1.73, 8: 2.87, 13: 4.66})
     assert worth_drafting(steep, 1, 12, 0.1) == 0  # mostly wrong drafts: one pass per token, as generate
     often = worth_drafting(steep, 1, 12, 0.9)
