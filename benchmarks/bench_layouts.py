@@ -52,7 +52,8 @@ def bench_layouts(
             ``<suite>_swap``.
         task_id: the task, the same in both suites (their instructions must be equal).
         demos: demos per layout (the first N init states of ``train``).
-        steps: training steps at which a checkpoint is saved and validated (the run trains to the largest).
+        steps: training steps at which a checkpoint is saved and validated (the run trains to the largest);
+            with one, validation chooses nothing: the test runs first and validation last.
         train: the training init states of each layout, a range ``start:stop`` or a list.
         validation: the init states (of each layout) that choose the checkpoint.
         test: the init states (of each layout) the chosen checkpoint and the blind baselines are reported on.
@@ -186,28 +187,36 @@ def bench_layouts(
             if start:  # this call trained steps start..max(steps) only: the whole run's time at its rate
                 train_s *= max(steps) / (max(steps) - start)
             trained.write_text(json.dumps({"seconds": train_s, "steps": steps, "resumed_from_step": start}))
-        rows = []
-        for s in sorted(steps):
+        report["train_minutes"] = None if train_s is None else round(train_s / 60, 1)
+
+        def validated(s: int) -> dict:
             checkpoint = run / "checkpoints" / f"step={s}.ckpt"
             data = evaluate(
                 checkpoint=str(checkpoint), output=str(run / f"validation_step{s}.json"),
                 **episodes(split["validation"], policy_protocol),
             )  # fmt: skip
             per_layout = _per_layout(data, layouts)
-            rows.append(
-                {
-                    "steps": s,
-                    "checkpoint": str(checkpoint),
-                    "validation": per_layout["both"],
-                    "per_layout": per_layout,
-                }
-            )
-        chosen = choose(rows)
+            return {
+                "steps": s,
+                "checkpoint": str(checkpoint),
+                "validation": per_layout["both"],
+                "per_layout": per_layout,
+            }
+
+        if len(steps) > 1:
+            rows = [validated(s) for s in sorted(steps)]
+            chosen = choose(rows)["steps"]
+        else:  # one checkpoint: validation chooses nothing, so the test runs first and validation last
+            rows, chosen = [], steps[0]
+        report |= {"checkpoints": rows, "chosen_steps": chosen}
+        chosen_checkpoint = str(run / "checkpoints" / f"step={chosen}.ckpt")
         tested = evaluate(
-            checkpoint=chosen["checkpoint"],
+            checkpoint=chosen_checkpoint,
             output=str(run / "test.json"),
             **episodes(split["test"], policy_protocol),
         )
+        report["test"] = _per_layout(tested, layouts)
+        _save(report, run, out)
         # the expert's demos from the test init states of both layouts (its own actions: the gap compares
         # losses on the same targets), read by the chosen checkpoint through `validate`
         test_files = []
@@ -217,17 +226,19 @@ def bench_layouts(
                 layout, [task_id], split["test"], camera_size=camera_size, num_workers=num_workers,
             ), progress=False)  # fmt: skip
             test_files.append(str(root / layout))
-        report |= {
-            "checkpoints": rows,
-            "chosen_steps": chosen["steps"],
-            "test": _per_layout(tested, layouts),
-            "test_demos_validation": vision_gap(chosen["checkpoint"], files, test_files, run),
-            "train_minutes": None if train_s is None else round(train_s / 60, 1),
-        }
+        report["test_demos_validation"] = vision_gap(chosen_checkpoint, files, test_files, run)
+        if not rows:
+            _save(report, run, out)
+            report["checkpoints"] = [validated(chosen)]
     _print(report, layouts)
-    (run / "results.json").write_text(json.dumps(report, indent=2))
-    (out / "results.json").write_text(json.dumps(report, indent=2))
+    _save(report, run, out)
     return report
+
+
+def _save(report: dict, run: Path, out: Path) -> None:
+    """``results.json`` in the run folder and beside it (written after each evaluation that ends a phase)."""
+    for folder in (run, out):
+        (folder / "results.json").write_text(json.dumps(report, indent=2))
 
 
 def vision_gap(checkpoint: str, train_files: list[str], demo_files: list[str], run: Path) -> dict:
@@ -293,7 +304,8 @@ def _print(report: dict, layouts: list[str]) -> None:
     for name, per_layout in report["blind_replays_test"].items():
         line(f"test, blind: {name}", per_layout)
     for row in report.get("checkpoints", []):
-        mark = " <- chosen" if row["steps"] == report["chosen_steps"] else ""
+        rows = report["checkpoints"]
+        mark = " <- chosen" if len(rows) > 1 and row["steps"] == report["chosen_steps"] else ""
         line(f"validation, step {row['steps']}{mark}", row["per_layout"])
     if "test" in report:
         line(f"test, step {report['chosen_steps']}", report["test"])
