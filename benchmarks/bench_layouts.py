@@ -42,6 +42,7 @@ def bench_layouts(
     ensemble: float | None = 0.5,
     max_steps: int | None = None,
     baselines_only: bool = False,
+    videos: bool = True,
     resume: str | None = None,
 ) -> dict:
     """Train one policy on one task's demos in its base and ``_swap`` layouts; report it beside the layout-blind
@@ -67,6 +68,8 @@ def bench_layouts(
             The blind replays execute their actions as they are.
         max_steps: the rollouts' step limit (None: the suite's); a smaller one only for a quick check.
         baselines_only: stop after the checks, the recordings and the blind baselines (no training).
+        videos: write one captioned mp4 per test episode of the chosen checkpoint (``<run>/test_videos/``).
+            Ensembled, every step is rendered anyway; executing whole chunks, it renders the steps between.
         resume: an interrupted call's run folder (printed as ``run`` and named ``run_<demos>-<date>-<time>``):
             training is skipped when every ``--steps`` checkpoint is there, and each evaluation resumes its
             results file (the same arguments as that call: the files' fingerprints are checked).
@@ -213,6 +216,7 @@ def bench_layouts(
         tested = evaluate(
             checkpoint=chosen_checkpoint,
             output=str(run / "test.json"),
+            record_video=videos,
             **episodes(split["test"], policy_protocol),
         )
         report["test"] = _per_layout(tested, layouts)
