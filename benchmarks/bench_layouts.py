@@ -307,8 +307,8 @@ def _print(report: dict, layouts: list[str]) -> None:
     line("scripted expert (validation + test)", report["expert"])
     for name, per_layout in report["blind_replays_test"].items():
         line(f"test, blind: {name}", per_layout)
-    for row in report.get("checkpoints", []):
-        rows = report["checkpoints"]
+    rows = report.get("checkpoints", [])
+    for row in rows:
         mark = " <- chosen" if len(rows) > 1 and row["steps"] == report["chosen_steps"] else ""
         line(f"validation, step {row['steps']}{mark}", row["per_layout"])
     if "test" in report:

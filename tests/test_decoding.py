@@ -91,7 +91,10 @@ def test_never_malformed(policy):
             assert all(len(n) == 4 for n in numbers), text
 
 
-def test_stream_drafts_cut_forward_passes(policy):
+def test_stream_drafts_cut_forward_passes(policy, monkeypatch):
+    # the drafts' own acceptance, not this machine's pass timings, which decide how much of a draft the
+    # cost-aware default feeds (tests/test_pass_costs.py) and vary with the load on the machine
+    monkeypatch.setattr(policy, "cost_aware_drafts", False)
     observation = _observations(1, seed=2)[0]
     policy.reset()
     first = policy.act(observation)
