@@ -1,7 +1,10 @@
-"""Rollout throughput in the real simulator: 1 vs 2 workers × render-at-query vs render-every-step.
+"""Rollout throughput in the real simulator: 1 vs 2 workers, start included and excluded.
 
-``python benchmarks/bench_rollout.py --episodes 2 --max_steps 16`` prints one table (short episodes of a
-never-moving policy on libero_spatial task 0, so every episode runs the full ``max_steps + 10`` steps).
+``python benchmarks/bench_rollout.py`` prints one table: 8 episodes of a never-moving policy on libero_spatial
+task 0 (every episode runs the full ``max_steps + 10`` steps, 230 by default) per worker count, run twice on one
+kept `WorkerPool`: cold (the processes' start and env builds timed) and warm (start excluded), and whether two
+workers reach the 1.6× wall target with the start included. ``--renders '["at query", "every step"]'`` adds the
+video case.
 """
 
 from __future__ import annotations
@@ -20,77 +23,111 @@ class _StillPolicy:
 
 
 def bench_rollout(
-    episodes: int = 2,
-    max_steps: int = 16,
+    episodes: int = 8,
+    max_steps: int = 220,
     camera_size: int = 256,
     workers: list[int] = [1, 2],  # noqa: B006
+    renders: list[str] = ["at query"],  # noqa: B006
     suite: str = "libero_spatial",
     task_id: int = 0,
+    target: float = 1.6,
+    repeats: int = 1,
 ) -> list[dict]:
-    """Measure env steps per second for each worker count with rendering at queries only and every step.
+    """Measure each worker count's wall time twice on one kept pool: cold (processes started and envs built
+    inside the timing) and warm (the same episodes again on the live workers: start excluded).
 
     Args:
         episodes: episodes per configuration (init states 0..episodes-1).
-        max_steps: policy step limit (10 wait steps are added).
+        max_steps: policy step limit (10 wait steps are added); 220 is libero_spatial's published limit, what
+            a still policy runs in every evaluation episode.
         camera_size: camera resolution.
-        workers: worker counts to compare.
+        workers: worker counts to compare (the first is the baseline of the speed-ups).
+        renders: ``"at query"`` (only the frames the policy reads) and / or ``"every step"`` (video).
         suite: LIBERO suite.
         task_id: task index.
+        target: the wall speed-up, start included, the second worker count should reach.
+        repeats: rounds over all worker counts, in turn (the first process of a run also pays cold file
+            caches); each time is the fastest of its rounds.
 
     Returns:
-        One row per configuration: wall-clock and in-episode steps/s.
+        One row per configuration: cold and warm wall seconds, in-episode steps/s and speed-ups.
     """
     import torch
 
     from clap_lightning.sim.env import select_renderer
     from clap_lightning.sim.protocol import RolloutProtocol, episode_keys
-    from clap_lightning.sim.workers import run_episodes
+    from clap_lightning.sim.workers import THREAD_VARIABLES, WorkerPool, available_cores
 
+    unknown = set(renders) - {"at query", "every step"}
+    if unknown:
+        raise ValueError(f"renders: unknown {sorted(unknown)}; use 'at query' and / or 'every step'")
     torch.set_num_threads(1)
     renderer = select_renderer()
     # the still policy declares no instruction convention: the base suites' standard one
     protocol = RolloutProtocol(max_steps=max_steps, camera_size=camera_size, instruction="task_language")
     keys = episode_keys([suite], [task_id], list(range(episodes)))
     rows = []
-    for render_every_step in (False, True):
+    for render in renders:
+        timed = {n: {"cold_s": [], "warm_s": [], "episode_s": [], "started": 0} for n in workers}
+        for _ in range(repeats):
+            for num_workers in workers:
+                entry = timed[num_workers]
+                pool = WorkerPool(
+                    num_workers, protocol, record_video=render == "every step", keep_workers=True
+                )
+                with pool:
+                    for phase in ("cold", "warm"):
+                        start = time.perf_counter()
+                        results = pool.run(keys, _StillPolicy())
+                        entry[f"{phase}_s"].append(time.perf_counter() - start)
+                        errors = [r.error for r in results if r.error]
+                        if errors:
+                            raise RuntimeError(f"benchmark episodes failed: {errors}")
+                entry["started"] = pool.started
+                entry["steps"] = sum(r.steps for r in results)
+                entry["episode_s"].append(sum(r.seconds for r in results) / min(num_workers, len(results)))
         for num_workers in workers:
-            start = time.perf_counter()
-            results = run_episodes(
-                keys, protocol, policy=_StillPolicy(), num_workers=num_workers, record_video=render_every_step
-            )
-            wall = time.perf_counter() - start
-            errors = [r.error for r in results if r.error]
-            if errors:
-                raise RuntimeError(f"benchmark episodes failed: {errors}")
-            steps = sum(r.steps for r in results)
-            episode_time = sum(r.seconds for r in results) / min(num_workers, len(results))
-            rows.append(
-                {
-                    "workers": num_workers,
-                    "render": "every step" if render_every_step else "at query",
-                    "episodes": len(results),
-                    "steps": steps,
-                    "wall_s": wall,
-                    "wall_steps_per_s": steps / wall,
-                    "episode_steps_per_s": steps / episode_time,
-                }
-            )
-    threads = os.environ.get("LP_NUM_THREADS", "unset (one per core)")
+            entry = timed[num_workers]
+            row = {"workers": num_workers, "render": render, "episodes": len(keys), "steps": entry["steps"]}
+            row |= {
+                "cold_s": min(entry["cold_s"]),
+                "warm_s": min(entry["warm_s"]),
+                "started": entry["started"],
+            }
+            row["episode_steps_per_s"] = entry["steps"] / min(entry["episode_s"])
+            base = next(r for r in rows if r["render"] == render) if num_workers != workers[0] else row
+            row["cold_speedup"] = base["cold_s"] / row["cold_s"]
+            row["warm_speedup"] = base["warm_s"] / row["warm_s"]
+            row["episode_speedup"] = row["episode_steps_per_s"] / base["episode_steps_per_s"]
+            rows.append(row)
+    threads = ", ".join(f"{n}={os.environ[n]}" for n in THREAD_VARIABLES if n in os.environ)
     print(
-        f"\nrenderer={renderer} camera={camera_size}px suite={suite} task={task_id} steps/episode={max_steps + 10} "
-        f"LP_NUM_THREADS={threads}"
+        f"\nrenderer={renderer} camera={camera_size}px suite={suite} task={task_id} episodes={len(keys)} "
+        f"steps/episode={max_steps + 10} cores={available_cores()} native threads per worker: "
+        f"{threads or 'cores / workers'}"
     )
     print(
-        f"{'workers':>7} {'render':>11} {'episodes':>8} {'steps':>6} {'wall s':>7} {'steps/s wall':>12} {'steps/s in-episode':>18}"
+        f"{'workers':>7} {'render':>10} {'cold s':>7} {'warm s':>7} {'started':>7} {'cold ×':>7} {'warm ×':>7} "
+        f"{'in-episode steps/s':>18} {'×':>5}"
     )
     for r in rows:
         print(
-            f"{r['workers']:>7} {r['render']:>11} {r['episodes']:>8} {r['steps']:>6} {r['wall_s']:>7.1f} "
-            f"{r['wall_steps_per_s']:>12.2f} {r['episode_steps_per_s']:>18.2f}"
+            f"{r['workers']:>7} {r['render']:>10} {r['cold_s']:>7.1f} {r['warm_s']:>7.1f} {r['started']:>7} "
+            f"{r['cold_speedup']:>7.2f} {r['warm_speedup']:>7.2f} {r['episode_steps_per_s']:>18.2f} "
+            f"{r['episode_speedup']:>5.2f}"
         )
     print(
-        "wall includes worker start and env construction; in-episode = steps / (episode seconds per worker)"
+        f"cold: processes started and envs built inside the timing; warm: the same {len(keys)} episodes again on "
+        f"the kept workers (start excluded); the fastest of {repeats} rounds; × against {workers[0]} worker(s)"
     )
+    if len(workers) > 1:
+        for render in renders:
+            second = next(r for r in rows if r["render"] == render and r["workers"] == workers[1])
+            verdict = "met" if second["cold_speedup"] >= target else "not met"
+            print(
+                f"target: {workers[1]} workers ≥ {target}× wall, start included ({render}): "
+                f"{second['cold_speedup']:.2f}× — {verdict}"
+            )
     return rows
 
 

@@ -52,6 +52,9 @@ class LiberoRolloutCallback(Callback):
             recorded at. It is settled with the policy as ``evaluate`` settles it (``settle_protocol``): its
             instruction convention, when not given, is the one the training data declares.
         worker_timeout_s: a worker silent this long while working is killed and its episode retried once.
+        keep_workers: keep the simulator processes and their envs alive between rollouts (they hold their
+            memory through training, ≈ 2 GB each); later rollouts then start no process and build no env.
+            False starts and stops them at every rollout.
         env_factory: advanced / tests: ``(suite, task_id, protocol) -> env`` instead of the LIBERO env.
     """
 
@@ -67,6 +70,7 @@ class LiberoRolloutCallback(Callback):
         max_videos: int = 4,
         protocol: RolloutProtocol | None = None,
         worker_timeout_s: float = 600.0,
+        keep_workers: bool = True,
         env_factory: EnvFactory | None = None,
     ):
         self.init_states = select_init_states(init_states, episodes_per_task, default=2)
@@ -80,7 +84,8 @@ class LiberoRolloutCallback(Callback):
         self.record_video, self.max_videos = record_video, max_videos
         self.configured = protocol if protocol is not None else RolloutProtocol()
         self.protocol = settle_protocol(self.configured)  # settled again per rollout with the module's policy
-        self.worker_timeout_s = worker_timeout_s
+        self.worker_timeout_s, self.keep_workers = worker_timeout_s, keep_workers
+        self._pool, self._pool_settings = None, None
         self.env_factory = env_factory or libero_env
         self.last_results: list[EpisodeResult] = []
         self.last_metrics: dict[str, float] = {}
@@ -117,20 +122,54 @@ class LiberoRolloutCallback(Callback):
             shown = getattr(trainer, "progress_bar_callback", None) is not None and trainer.global_rank == 0
             title = f"rollout at epoch {trainer.current_epoch}"
             with EpisodeProgress(len(keys), title, enabled=shown) as bar:
-                self.last_results = run_episodes(
-                    keys,
-                    self.protocol,
-                    policy=policy,
-                    num_workers=self.num_workers,
-                    env_factory=self.env_factory,
-                    record_video=bool(video_keys),
-                    video_keys=video_keys,
-                    on_result=lambda result: bar.update(result.success),
-                    worker_timeout_s=self.worker_timeout_s,
-                )
+
+                def on_result(result: EpisodeResult) -> None:
+                    bar.update(result.success)
+
+                if self.num_workers == 0:
+                    self.last_results = run_episodes(
+                        keys,
+                        self.protocol,
+                        policy=policy,
+                        num_workers=0,
+                        env_factory=self.env_factory,
+                        record_video=bool(video_keys),
+                        video_keys=video_keys,
+                        on_result=on_result,
+                    )
+                else:
+                    self.last_results = self._worker_pool(video_keys).run(keys, policy, on_result)
         finally:
             pl_module.train(was_training)
         self._log(trainer, pl_module)
+
+    def _worker_pool(self, video_keys: set):
+        """The pool of this rollout: the kept one when its protocol and videos are this rollout's, else a new one."""
+        from clap_lightning.sim.workers import WorkerPool
+
+        settings = (self.protocol, frozenset(video_keys))
+        if self._pool is None or self._pool_settings != settings:
+            self.close_workers()
+            self._pool = WorkerPool(
+                self.num_workers,
+                self.protocol,
+                self.env_factory,
+                record_video=bool(video_keys),
+                video_keys=video_keys,
+                worker_timeout_s=self.worker_timeout_s,
+                keep_workers=self.keep_workers,
+            )
+            self._pool_settings = settings
+        return self._pool
+
+    def close_workers(self) -> None:
+        """Stop the kept simulator processes (the next rollout starts new ones)."""
+        if self._pool is not None:
+            self._pool.close()
+        self._pool, self._pool_settings = None, None
+
+    def teardown(self, trainer: pl.Trainer, pl_module: pl.LightningModule, stage: str) -> None:
+        self.close_workers()
 
     def _settle_protocol(self, policy) -> None:
         """Run ``policy`` under the protocol ``evaluate`` would (its training data's instruction convention unless

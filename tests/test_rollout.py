@@ -3,8 +3,11 @@ sharding, batching across workers, and worker crash → retry → failure withou
 
 from __future__ import annotations
 
+import functools
 import json
+import os
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -313,6 +316,87 @@ def test_workers_batch_queries_into_one_call_and_match_in_process(tmp_path):
         keys, protocol, step_policy_factory=FakeExpert, num_workers=2, env_factory=fake_env_factory()
     )
     assert sorted((r.key, r.success, r.steps) for r in expert) == [(k, True, 10 + 10 + k[2]) for k in keys]
+
+
+def test_kept_workers_and_their_envs_serve_the_next_run_and_a_dead_one_is_replaced(tmp_path):
+    builds = tmp_path / "builds"  # each env build leaves one file here
+    builds.mkdir()
+    keys = episode_keys(["libero_spatial"], [0], [0, 1, 2, 3])  # one task: each worker builds one env
+    protocol = RolloutProtocol(max_steps=8)
+    factory = fake_env_factory(start_barrier=(str(builds), 1))
+    with WorkerPool(2, protocol, env_factory=factory, worker_timeout_s=30, keep_workers=True) as pool:
+        first = pool.run(keys, FakeChunkPolicy(STILL))
+        assert pool.started == 2 and pool.live_workers == 2 and len(list(builds.iterdir())) == 2
+        second = pool.run(keys, FakeChunkPolicy(STILL))  # no process started, no env built
+        assert pool.started == 2 and len(list(builds.iterdir())) == 2
+        assert sorted((r.key, r.steps) for r in first) == sorted((r.key, r.steps) for r in second)
+        pool._kept[0].process.kill()  # dies while idle
+        pool._kept[0].process.join(5)
+        third = pool.run(keys[:2], FakeChunkPolicy(STILL))
+        assert pool.started == 3 and sorted(r.key for r in third) == keys[:2]
+        assert all(r.error is None for r in first + second + third)
+    assert pool.live_workers == 0
+    once = WorkerPool(1, protocol, env_factory=fake_env_factory())  # the default: stopped after each run
+    once.run(keys[:1], FakeChunkPolicy(STILL))
+    once.run(keys[:1], FakeChunkPolicy(STILL))
+    assert once.started == 2 and once.live_workers == 0
+
+
+def _env_noting_threads(suite, task_id, protocol, folder):
+    """An env factory that notes the worker's thread-pool variables (a file per variable) before building."""
+    from clap_lightning.sim.workers import THREAD_VARIABLES
+
+    for name in THREAD_VARIABLES:
+        (Path(folder) / name).write_text(os.environ.get(name, "unset"))
+    return FakeLiberoEnv(suite, task_id, camera_size=protocol.camera_size)
+
+
+def test_workers_thread_pools_get_their_share_of_the_cores_unless_the_user_set_them(tmp_path, monkeypatch):
+    from clap_lightning.sim.workers import THREAD_VARIABLES
+
+    for name in THREAD_VARIABLES:
+        monkeypatch.delenv(name, raising=False)
+    monkeypatch.setenv("MKL_NUM_THREADS", "3")  # the user's choice wins
+    factory = functools.partial(_env_noting_threads, folder=str(tmp_path))
+    keys = episode_keys(["libero_spatial"], [0], [0])
+    pool = WorkerPool(1, RolloutProtocol(max_steps=8), env_factory=factory, threads_per_worker=2)
+    assert all(r.error is None for r in pool.run(keys, FakeChunkPolicy(STILL)))
+    seen = {name: (tmp_path / name).read_text() for name in THREAD_VARIABLES}
+    assert seen == {
+        "OMP_NUM_THREADS": "2",
+        "OPENBLAS_NUM_THREADS": "2",
+        "MKL_NUM_THREADS": "3",
+        "LP_NUM_THREADS": "2",
+    }
+    assert "OMP_NUM_THREADS" not in os.environ  # the parent's environment is restored
+    assert WorkerPool(64, RolloutProtocol()).threads_per_worker == 1  # never below one
+    with pytest.raises(ValueError, match="threads_per_worker must be >= 1"):
+        WorkerPool(1, RolloutProtocol(), threads_per_worker=0)
+
+
+def test_callback_keeps_its_workers_across_rollouts_until_teardown(monkeypatch):
+    from types import SimpleNamespace
+
+    callback = LiberoRolloutCallback(
+        suites=["libero_goal"],
+        task_ids=[0],
+        episodes_per_task=2,
+        num_workers=1,
+        env_factory=fake_env_factory(),
+    )
+    monkeypatch.setattr(LiberoRolloutCallback, "_log", lambda *args: None)
+    trainer = SimpleNamespace(sanity_checking=False, current_epoch=0, global_rank=0, world_size=1)
+    module = SimpleNamespace(
+        training=True, eval=lambda: None, train=lambda mode: None, as_policy=FakeChunkPolicy
+    )
+    callback.on_train_epoch_end(trainer, module)
+    pool = callback._pool
+    trainer.current_epoch = 1
+    callback.on_train_epoch_end(trainer, module)
+    assert callback._pool is pool and pool.started == 1 and pool.live_workers == 1
+    assert len(callback.last_results) == 2 and all(r.error is None for r in callback.last_results)
+    callback.teardown(trainer, module, "fit")
+    assert callback._pool is None and pool.live_workers == 0
 
 
 def test_killed_worker_is_retried_then_counted_failed_without_hanging(tmp_path):

@@ -5,6 +5,16 @@ the parent: the queries of all workers are answered by ONE ``policy.act`` call. 
 episodes inside each worker instead: a privileged step policy's (the scripted expert, a replay) or ``record``'s.
 A worker that dies or stops making progress is replaced and its episode retried once, then counted as failed;
 every wait has a timeout. Evaluation, the rollout callback and recording all run on this one pool.
+
+A pool made with ``keep_workers=True`` keeps its processes, and each one's env, alive between ``run`` calls
+until ``close()`` (or the ``with`` block's end): the rollout callback's second and later rollouts then start no
+process and build no env (the ≈ 20 s a worker's imports and first scene cost here). A worker that died while
+idle is replaced at the next ``run``.
+
+Each worker's native thread pools (OpenBLAS / OpenMP, Mesa's software rasteriser) are sized to its share of the
+cores (``threads_per_worker``), so N workers on N cores do not oversubscribe them: on a 2-core machine two
+workers with a thread each ran 2.0× the steps of one (1.5× with the libraries' defaults;
+``benchmarks/bench_rollout.py``). Variables the user set are left alone.
 """
 
 from __future__ import annotations
@@ -37,6 +47,16 @@ log = logging.getLogger(__name__)
 
 Key = tuple[str, int, int]
 HEARTBEAT_S = 5.0
+THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "LP_NUM_THREADS")
+"""Native thread-pool sizes a worker is started with (read by the libraries when they load)."""
+
+
+def available_cores() -> int:
+    """Cores this process may run on (its affinity mask, e.g. a container's share), at least 1."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # pragma: no cover - not on Linux
+        return max(1, os.cpu_count() or 1)
 
 
 class _PolicyError(RuntimeError):
@@ -157,6 +177,10 @@ class WorkerPool:
         batch_wait_s: how long the first pending query waits for the other workers' queries.
         max_attempts: tries per episode when its worker dies (1 retry by default).
         start_timeout_s: progress timeout for a worker that has not reported since it was spawned (imports).
+        keep_workers: keep the processes (and their envs) alive after ``run`` for the next one; ``close()``
+            stops them. Without it every ``run`` starts its workers and stops them at its end.
+        threads_per_worker: native threads each worker's libraries may use (``THREAD_VARIABLES`` a user has
+            not set); None: the available cores divided among the workers, at least 1.
     """
 
     def __init__(
@@ -171,9 +195,14 @@ class WorkerPool:
         batch_wait_s: float = 5.0,
         max_attempts: int = 2,
         start_timeout_s: float = 180.0,
+        keep_workers: bool = False,
+        threads_per_worker: int | None = None,
     ):
         if num_workers < 1:
             raise ValueError(f"num_workers must be >= 1, got {num_workers}")
+        if threads_per_worker is not None and threads_per_worker < 1:
+            raise ValueError(f"threads_per_worker must be >= 1, got {threads_per_worker}")
+        self.threads_per_worker = threads_per_worker or max(1, available_cores() // num_workers)
         self.num_workers, self.protocol = num_workers, protocol
         self.env_factory, self.runner = env_factory, runner
         self.record_video, self.video_keys = record_video, None if video_keys is None else set(video_keys)
@@ -187,6 +216,39 @@ class WorkerPool:
         self._next_job_id = 0
         self.restarts = 0
         self.batch_sizes: list[int] = []
+        self.keep_workers = keep_workers
+        self._kept: list[_Worker] = []  # idle live workers between runs (keep_workers)
+        self.started = 0  # processes spawned over the pool's life
+
+    def __enter__(self) -> WorkerPool:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
+        """Stop the kept workers (a pool can still ``run`` afterwards: it starts new ones)."""
+        kept, self._kept = self._kept, []
+        for worker in kept:
+            _stop(worker)
+
+    @property
+    def live_workers(self) -> int:
+        """Kept worker processes alive now."""
+        return sum(w.process.is_alive() for w in self._kept)
+
+    def _take_kept(self) -> list[_Worker]:
+        """The kept workers still alive (those that died while idle are reaped)."""
+        kept, self._kept = self._kept, []
+        alive = []
+        for worker in kept:
+            if worker.process.is_alive():
+                worker.job, worker.query, worker.env_ready = None, None, False
+                alive.append(worker)
+            else:
+                log.warning("a kept rollout worker died while idle (exit code %s)", _exitcode(worker))
+                _kill(worker)
+        return alive
 
     def _start_worker(self) -> _Worker:
         parent_conn, child_conn = self._context.Pipe()
@@ -202,8 +264,16 @@ class WorkerPool:
             daemon=True,
             name="libero-rollout-worker",
         )
-        process.start()
+        # a spawned process inherits this environment when it starts: size its thread pools, then restore
+        unset = [name for name in THREAD_VARIABLES if name not in os.environ]
+        os.environ.update({name: str(self.threads_per_worker) for name in unset})
+        try:
+            process.start()
+        finally:
+            for name in unset:
+                os.environ.pop(name, None)
         child_conn.close()
+        self.started += 1
         return _Worker(process, parent_conn)
 
     def run(
@@ -215,7 +285,8 @@ class WorkerPool:
         """Run all episodes ``keys`` and return their results (in completion order)."""
         if (policy is None) == (self.runner is None):
             raise ValueError("WorkerPool.run needs a chunk policy, or a runner, not both or none")
-        session = _Session(self, keys, on_result)
+        session = _Session(self, keys, on_result, self._take_kept())
+        finished = False
         try:
             session.start()
             first_query_at: float | None = None
@@ -236,9 +307,13 @@ class WorkerPool:
                     if not stepping or now - (first_query_at or now) >= self.batch_wait_s:
                         self._answer(policy, querying)
                         first_query_at = None
+            finished = True
         finally:
-            for worker in session.workers:
-                _stop(worker)
+            if finished and self.keep_workers:
+                self._kept = session.workers
+            else:
+                for worker in session.workers:
+                    _stop(worker)
         return session.results
 
     def _answer(self, policy: ChunkPolicy, querying: list[_Worker]) -> None:
@@ -350,17 +425,23 @@ def run_episodes(
 class _Session:
     """One ``WorkerPool.run``: the episodes still to run, the live workers, the results so far."""
 
-    def __init__(self, pool: WorkerPool, keys: list[Key], on_result) -> None:
+    def __init__(self, pool: WorkerPool, keys: list[Key], on_result, kept: list[_Worker]) -> None:
         self.pool, self.on_result = pool, on_result
         self.pending = [_Pending(key) for key in keys]
         self.results: list[EpisodeResult] = []
-        self.workers: list[_Worker] = []
+        self.workers: list[_Worker] = list(kept)
         self.startup_deaths = 0
 
     def start(self) -> None:
-        for _ in range(min(self.pool.num_workers, len(self.pending))):
+        """Give the kept workers their episodes (each its own env's task first), then spawn what is missing: all
+        processes start at once (their imports and env builds overlap)."""
+        for worker in self.workers:
+            self.assign(worker)
+        while len(self.workers) < min(self.pool.num_workers, len(self.workers) + len(self.pending)):
             self.workers.append(self.pool._start_worker())
-            self.assign(self.workers[-1])
+        for worker in self.workers:
+            if worker.job is None:
+                self.assign(worker)
 
     def finish(self, result: EpisodeResult) -> None:
         self.results.append(result)
