@@ -4,8 +4,10 @@
 on them), prefills a text prompt of ``--context`` tokens, then times passes that feed k tokens over the cache
 with transformers' past recording on (what the fast decoder's verification does, so that rejected tokens can be
 rolled back), rolling each back so that every pass sees the same cache length; and the one-token step without
-recording (what ``generate`` runs). Best of ``--repeats`` passes each; printed as seconds and as a ratio to the
-one-token step. The fast decoder's draft length trades exactly this cost against its drafts' acceptance
+recording (what ``generate`` runs); and the same verification passes with the closed head (``decoding.py``: the
+final hidden states times ``--closed`` vocabulary rows instead of the LM head over the whole vocabulary, what a
+pass that reads no free-text position runs). Best of ``--repeats`` passes each; printed as seconds and as a
+ratio to the one-token step. The fast decoder's draft length trades exactly this cost against its drafts' acceptance
 (``clap_lightning/pass_costs.py``).
 """
 
@@ -21,6 +23,7 @@ def bench_pass_cost(
     repeats: int = 4,
     threads: int | None = 1,
     device: str = "cpu",
+    closed: int = 64,
 ) -> list[dict]:
     """Time k-token verification passes and the one-token ``generate`` step.
 
@@ -31,6 +34,7 @@ def bench_pass_cost(
         repeats: passes per width (the best is reported).
         threads: torch CPU threads (None leaves torch's default).
         device: where the model runs.
+        closed: vocabulary rows of the closed head (the grammar's ids outside free text: a few dozen).
 
     Returns:
         One row per measurement: ``kind``, ``width``, ``seconds`` and ``ratio`` to the one-token step.
@@ -53,8 +57,23 @@ def bench_pass_cost(
         if device.startswith("cuda"):
             torch.cuda.synchronize()
 
+    head = model.get_output_embeddings()
+    closed_rows = head.weight[torch.randperm(head.weight.shape[0], device=device)[:closed]]
+    no_positions = torch.empty(0, dtype=torch.long, device=device)
+
+    def verify(feed, cache) -> None:
+        """The fast decoder's pass reading only closed-vocabulary positions: no LM head over the vocabulary."""
+        out = model(
+            input_ids=feed,
+            past_key_values=cache,
+            use_cache=True,
+            logits_to_keep=no_positions,
+            output_hidden_states=True,
+        )
+        torch.nn.functional.linear(out.hidden_states[-1], closed_rows)
+
     @torch.no_grad()
-    def timed(width: int, record: bool) -> float:
+    def timed(width: int, record: bool, closed_head: bool = False) -> float:
         cache = backbone.decoding_cache()
         model(input_ids=prompt, past_key_values=cache, use_cache=True)
         if record:
@@ -64,7 +83,10 @@ def bench_pass_cost(
         for _ in range(repeats + 1):  # the first pass warms the allocator
             sync()
             start = time.perf_counter()
-            model(input_ids=feed, past_key_values=cache, use_cache=True)
+            if closed_head:
+                verify(feed, cache)
+            else:
+                model(input_ids=feed, past_key_values=cache, use_cache=True)
             sync()
             best = min(best, time.perf_counter() - start)
             if record:
@@ -79,6 +101,11 @@ def bench_pass_cost(
     for width in widths:
         seconds = timed(width, record=True)
         rows.append({"kind": "verification", "width": width, "seconds": seconds, "ratio": seconds / step})
+    for width in widths:
+        seconds = timed(width, record=True, closed_head=True)
+        rows.append(
+            {"kind": "verification, closed head", "width": width, "seconds": seconds, "ratio": seconds / step}
+        )
     print(
         f"\none pass over a {context}-token cache, {size} ({sum(p.numel() for p in model.parameters()) / 1e6:.0f} M "
         f"parameters) on {device}, {torch.get_num_threads()} thread(s), best of {repeats}"

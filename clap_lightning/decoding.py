@@ -15,6 +15,12 @@ restores them (what assisted generation does). transformers crops a whole batch 
 batch accept different counts, so here linear layers are restored per row from the same recorded history, and
 attention layers keep rejected entries masked out (``attention_mask`` 0: holes never attended to).
 
+Outside free text a position chooses among the grammar's closed vocabulary (digits, space, literals, end of
+turn: a few dozen ids), so a verification pass that reads no free-text position skips the LM head over the
+whole vocabulary (248 k rows at Qwen3.5, 30 % of the 0.8B model's weights) and multiplies the final hidden states
+by those ids' rows only (``closed_head``). Whether the model's last hidden state is what its LM head reads is
+checked once per model on a prefill (the logits it computed anyway), else the full head is kept.
+
 Identity holds in exact arithmetic; in floating point a multi-token forward may round differently from a
 one-token one (different matmul shapes), which can flip a near-tie between two tokens. The tests check identity
 on real inputs (``tests/test_decoding.py``) and ``bench`` reports whether both paths wrote the same tokens.
@@ -49,6 +55,10 @@ from clap_lightning.representations.segments import Free
 COMPILE_WIDTHS = (2, 4, 8)
 
 _COMPILED_ATTRIBUTE = "_clap_compiled_forward"  # kept on the model: it lives and dies with it
+_HEAD_CHECK_ATTRIBUTE = (
+    "_clap_closed_head_checked"  # the model's verdict: its last hidden state feeds its head
+)
+_NO_POSITIONS = torch.empty(0, dtype=torch.long)  # ``logits_to_keep``: the LM head over no position
 
 
 def compiled_forward(model: torch.nn.Module) -> Callable:
@@ -103,6 +113,9 @@ class ConstrainedDecoder:
             and kept for its lifetime. Where a fed token costs nearly a pass (a CPU at real size) and drafts are
             mostly wrong, that is none: one pass per chosen token, as ``generate``, with the forced tokens fed
             along. False feeds every draft the adaptive length allows.
+        closed_head: in passes that read no free-text position, compute the logits of the grammar's closed
+            vocabulary only, from the model's last hidden state (module docstring); used where the model's output
+            embedding is a plain linear layer whose input that state is (checked once per model).
     """
 
     def __init__(
@@ -117,9 +130,10 @@ class ConstrainedDecoder:
         forced: bool = True,
         compile: bool = False,
         cost_aware: bool = True,
+        closed_head: bool = True,
     ) -> None:
         self.backbone, self.model = backbone, backbone.model
-        self.cost_aware = cost_aware
+        self.cost_aware, self.closed_head = cost_aware, closed_head
         self.grammar, self.eos, self.pad = grammar, eos, pad
         self.compile = compile
         self._forward = compiled_forward(self.model) if compile else self.model
@@ -129,6 +143,7 @@ class ConstrainedDecoder:
         # so that a tie breaks towards the lower id exactly as argmax over the full masked vocabulary does.
         self.closed_ids = sorted(grammar.vocabulary())
         self._column = {t: i for i, t in enumerate(self.closed_ids)}
+        self._closed_index = torch.tensor(self.closed_ids, dtype=torch.long)
         # The most tokens one row feeds per pass: a chosen token, the run the grammar forces after it, drafts.
         self.feed_limit = max_draft + grammar.longest_literal() + 3
         self.stats = DecodeStats()
@@ -165,13 +180,33 @@ class ConstrainedDecoder:
 
         cache = self.backbone.decoding_cache()
         positions = self._prompt_positions(inputs)
-        out = model(**inputs, position_ids=positions, cache=cache, use_cache=True, logits_to_keep=1)
+        head = self._head()
+        check = head is not None and _HEAD_CHECK_ATTRIBUTE not in self.model.__dict__
+        out = model(
+            **inputs,
+            position_ids=positions,
+            cache=cache,
+            use_cache=True,
+            logits_to_keep=1,
+            **({"output_hidden_states": True} if check else {}),
+        )
         stats.forward_passes += 1
+        if check:
+            self.model.__dict__[_HEAD_CHECK_ATTRIBUTE] = _feeds_head(
+                head, out.hidden_states[-1][:, -1:], out.logits
+            )
+        if head is not None and not self.model.__dict__[_HEAD_CHECK_ATTRIBUTE]:
+            head = None
+        # this call's rows of the closed vocabulary (the weights may change between calls, e.g. in training)
+        closed_weight = None if head is None else head.weight[self._closed_index.to(head.weight.device)]
+        closed_bias = (
+            None if head is None or head.bias is None else head.bias[self._closed_index.to(head.bias.device)]
+        )
         keep = self.feed_limit
         self.backbone.start_recording(cache, keep)
         next_position = positions[..., -1] + 1  # (B,) or (planes, B)
 
-        choices = self._choose(out.logits[:, -1:], [[(0, grammar.allowed(b))] for b in range(batch)])
+        choices = self._choose(out.logits[:, -1:], None, [[(0, grammar.allowed(b))] for b in range(batch)])
         pending: list[list[int]] = []
         done = [False] * batch
         self._draft_length = [
@@ -200,6 +235,16 @@ class ConstrainedDecoder:
                 fresh[b, : len(feed)] = 1
             attention = torch.cat([attention, fresh.to(device)], dim=1)
             step = torch.arange(length, device=device)
+            # Logit rows to read: the last pending token's (predicts the first draft) and each draft token's.
+            reads = [
+                [len(pending[b]) - 1 + j for j in range(len(drafts[b]) + 1)] if feeds[b] else []
+                for b in range(batch)
+            ]
+            # The choices depend on the grammar state at each drafted position: walk the drafts on a copy.
+            states = [self._states_along(b, drafts[b]) if feeds[b] else [] for b in range(batch)]
+            closed_only = closed_weight is not None and not any(
+                isinstance(s, Free) for row in states for s in row
+            )
             tick = time.perf_counter()
             out = self._forward(
                 input_ids=ids.to(device),
@@ -207,19 +252,23 @@ class ConstrainedDecoder:
                 position_ids=next_position[..., None] + step,
                 cache=cache,
                 use_cache=True,
+                **(
+                    {"logits_to_keep": _NO_POSITIONS.to(device), "output_hidden_states": True}
+                    if closed_only
+                    else {}
+                ),
             )
             stats.forward_passes += 1
-            # Logit rows to read: the last pending token's (predicts the first draft) and each draft token's.
-            reads = [
-                [len(pending[b]) - 1 + j for j in range(len(drafts[b]) + 1)] if feeds[b] else []
-                for b in range(batch)
-            ]
             kept = [0] * batch
             pending_next: list[list[int]] = [[] for _ in range(batch)]
-            # The choices depend on the grammar state at each drafted position: walk the drafts on a copy.
-            states = [self._states_along(b, drafts[b]) if feeds[b] else [] for b in range(batch)]
+            if closed_only:
+                closed = torch.nn.functional.linear(out.hidden_states[-1], closed_weight, closed_bias)
+                logits = None
+            else:
+                closed, logits = None, out.logits
             choices = self._choose(
-                out.logits,
+                logits,
+                closed,
                 [[(r, s) for r, s in zip(reads[b], states[b], strict=False)] for b in range(batch)],
             )
             if costs is not None:  # the choices read the logits on the host: the pass has finished
@@ -304,13 +353,24 @@ class ConstrainedDecoder:
             sets.append(probe.allowed(0) if token != self.eos else [self.eos])
         return sets
 
-    def _choose(self, logits: torch.Tensor, reads: list[list]) -> list[list[int]]:
+    def _head(self) -> torch.nn.Linear | None:
+        """The model's output embedding where the closed head may stand in for it (a plain linear layer)."""
+        if not self.closed_head:
+            return None
+        get = getattr(self.model, "get_output_embeddings", None)
+        head = get() if get is not None else None
+        return head if type(head) is torch.nn.Linear else None
+
+    def _choose(
+        self, logits: torch.Tensor | None, closed: torch.Tensor | None, reads: list[list]
+    ) -> list[list[int]]:
         """Grammar-masked argmax at the requested (position, allowed) pairs of each row.
 
         A single allowed token needs no logits; a list is chosen among the grammar's closed vocabulary, whose
-        logits leave the device once per pass; ``Free`` (a text span) is the argmax without its banned ids.
+        logits (``closed``, or the full ``logits``' columns) leave the device once per pass; ``Free`` (a text span)
+        is the argmax of the full logits without its banned ids.
         """
-        closed = logits[..., self.closed_ids].float().cpu()
+        closed = (closed if closed is not None else logits[..., self.closed_ids]).float().cpu()
         free_best: dict[tuple[int, ...], list] = {}
         out: list[list[int]] = []
         for b, row_reads in enumerate(reads):
@@ -330,3 +390,14 @@ class ConstrainedDecoder:
                     chosen.append(self.closed_ids[columns[best]])
             out.append(chosen)
         return out
+
+
+def _feeds_head(head: torch.nn.Linear, hidden: torch.Tensor, logits: torch.Tensor) -> bool:
+    """Whether ``head(hidden)`` gives ``logits``: the last hidden state is what the LM head reads (some models scale
+    or soft-cap logits after it, or report a state before the final norm)."""
+    if hidden.shape[:-1] != logits.shape[:-1]:
+        return False
+    mine = torch.nn.functional.linear(hidden, head.weight, head.bias).float()
+    return bool(
+        torch.allclose(mine, logits.float(), rtol=1e-3, atol=1e-3 * float(logits.float().abs().max()) + 1e-5)
+    )
