@@ -86,6 +86,7 @@ class DecodeStats:
     forced_tokens: int = 0  # tokens appended by the grammar without their own logits
     drafted_tokens: int = 0  # draft tokens fed for verification
     accepted_tokens: int = 0  # draft tokens kept
+    closed_head_passes: int = 0  # verification passes that computed the closed vocabulary's logits only
     seconds: float = 0.0
 
 
@@ -262,6 +263,7 @@ class ConstrainedDecoder:
             kept = [0] * batch
             pending_next: list[list[int]] = [[] for _ in range(batch)]
             if closed_only:
+                stats.closed_head_passes += 1
                 closed = torch.nn.functional.linear(out.hidden_states[-1], closed_weight, closed_bias)
                 logits = None
             else:

@@ -115,6 +115,29 @@ def test_policy_fast_and_generate_agree_on_chunks():
     assert slow.last_stats.forward_passes == max(len(t) for t in slow._last_tokens)
 
 
+def test_closed_head_serves_grammar_positions_and_steps_aside_for_a_head_it_cannot_reproduce():
+    observations = _observations(2, seed=5)
+    vla0 = _policy("vla0")
+    inputs = vla0.prompt_inputs(observations)
+    assert vla0.generate_tokens(inputs, fast=True) == vla0.generate_tokens(inputs, fast=False)
+    vla0.generate_tokens(inputs, fast=True)  # last_stats are the last call's
+    stats = vla0.last_stats
+    assert stats.closed_head_passes == stats.forward_passes - 1  # every pass after the prefill: integers only
+    free = _policy("clap_free")  # free think text: its passes need the whole vocabulary's logits
+    free.generate_tokens(free.prompt_inputs(observations[:1]), fast=True)
+    assert 0 < free.last_stats.closed_head_passes < free.last_stats.forward_passes - 1
+    scaled = _policy(
+        "vla0"
+    )  # logits post-processed after the head: the check finds it, the full head is kept
+    head = scaled.backbone.model.get_output_embeddings()
+    plain = head.forward
+    head.forward = lambda hidden: 2.0 * plain(hidden)
+    inputs = scaled.prompt_inputs(observations)
+    assert scaled.generate_tokens(inputs, fast=True) == scaled.generate_tokens(inputs, fast=False)
+    scaled.generate_tokens(inputs, fast=True)
+    assert scaled.last_stats.closed_head_passes == 0
+
+
 def test_integer_drafter_completes_to_nearest_and_extrapolates():
     from clap_lightning.representations.base import TokenIds
 
