@@ -4,9 +4,9 @@ draft length that pays for itself.
 A draft of ``d`` tokens is worth feeding when the tokens it is expected to confirm per second beat those of a
 shorter one. On a GPU a pass costs about the same whatever a few more tokens it feeds (memory-bound), so long
 drafts pay even at modest acceptance. On a CPU at real size each fed token costs a sizeable part of a pass
-(Qwen3.5 0.8B, fp32, one thread, ``benchmarks/bench_pass_cost.py --size 0.8B``: a one-token pass 0.56 s, eight
-tokens 1.75 s: the BLAS kernels for a few rows cost several times their one-row kernel), so long drafts pay only
-when they are mostly right.
+(Qwen3.5 0.8B, fp32, one thread, ``benchmarks/bench_pass_cost.py --size 0.8B``: a one-token pass with the closed
+head 0.17 s, eight tokens 0.53 s, against ``generate``'s one-token step 0.21 s: MKL's float32 GEMM at 2–8 rows
+costs 3.7–4.8× its one-row GEMV on that CPU), so long drafts pay only when they are mostly right.
 
 The costs are kept per model and batch size for the model's lifetime (measured once, then used by every decoder
 of that model): the median of each width's recent passes (a pass slowed by another process, or a compiled

@@ -40,6 +40,8 @@ class Policy:
             first use; token-identical; see ``clap_lightning.decoding``). Ignored by ``generate``.
         cost_aware_drafts: feed only the part of each draft that pays for itself, judged from this model's
             measured pass costs and draft acceptance (``clap_lightning.pass_costs``); False feeds whole drafts.
+        closed_head: in passes that read only grammar-closed positions, compute the logits of the grammar's few
+            dozen ids instead of the whole vocabulary's (``clap_lightning.decoding``); False keeps the full head.
     """
 
     def __init__(
@@ -52,8 +54,10 @@ class Policy:
         stream_drafts: bool = True,
         compile: bool = False,
         cost_aware_drafts: bool = True,
+        closed_head: bool = True,
     ) -> None:
         self.backbone, self.representation, self.metadata = backbone, representation, metadata
+        self.closed_head = closed_head
         self.fast_decoding, self.max_draft, self.stream_drafts = fast_decoding, max_draft, stream_drafts
         self.compile, self.cost_aware_drafts = compile, cost_aware_drafts
         self.last_stats = None  # DecodeStats of the latest generate_chunks call
@@ -206,6 +210,7 @@ class Policy:
                 max_draft=self.max_draft,
                 compile=self.compile,
                 cost_aware=self.cost_aware_drafts,
+                closed_head=self.closed_head,
             )
             generated = decoder.decode(inputs, references)
             self.last_stats = decoder.stats

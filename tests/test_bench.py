@@ -23,8 +23,14 @@ def test_bench_runs_every_path_on_the_same_queries(checkpoint, tmp_path):
     out = tmp_path / "bench.json"
     report = bench(checkpoint, queries=2, warmup=0, output=str(out))  # timing is not the subject here
     methods = report["methods"]
-    assert list(methods) == ["generate+grammar", "generate+digits (VLA-0)", "fast (cold)", "fast (stream)"]
-    for name in ("fast (cold)", "fast (stream)"):
+    assert list(methods) == [
+        "generate+grammar",
+        "generate+digits (VLA-0)",
+        "fast (cold)",
+        "fast (stream)",
+        "fast (cold), full head",
+    ]
+    for name in ("fast (cold)", "fast (stream)", "fast (cold), full head"):
         assert methods[name]["identical_to_grammar_generate"]
         assert methods[name]["forward_passes"] < methods["generate+grammar"]["forward_passes"]
     assert methods["generate+digits (VLA-0)"]["latency_ratio_vs_vla0_generate"] == 1.0

@@ -91,8 +91,12 @@ def bench_policy(
         reference_lengths.append(max(len(r) for r in rows))
         return rows, policy.last_stats.forward_passes
 
-    def fast(x, previous, stream):
-        rows = policy.generate_tokens(x, references=previous if stream else None, fast=True)
+    def fast(x, previous, stream, closed_head=True):
+        kept, policy.closed_head = policy.closed_head, closed_head and policy.closed_head
+        try:
+            rows = policy.generate_tokens(x, references=previous if stream else None, fast=True)
+        finally:
+            policy.closed_head = kept
         return rows, policy.last_stats.forward_passes
 
     paths = {
@@ -100,6 +104,8 @@ def bench_policy(
         "generate+digits (VLA-0)": lambda x, prev, query: plain_generate(x, digits, query),
         "fast (cold)": lambda x, prev, query: fast(x, prev, False),
         "fast (stream)": lambda x, prev, query: fast(x, prev, True),
+        # the LM head over the whole vocabulary in every pass: what the closed head saves, side by side
+        "fast (cold), full head": lambda x, prev, query: fast(x, prev, False, closed_head=False),
     }
     if methods is not None:
         unknown = sorted(set(methods) - set(paths))
