@@ -106,3 +106,30 @@ def test_integer_predictability_counts_exact_draft_hits():
     assert hits["stream"] == pytest.approx(1.0)
     assert hits["cold_per_dim"][1] == pytest.approx(7 / 8) and hits["cold_per_dim"][0] == 1.0
     assert hits["median_step_change_per_dim"] == [0.0] * 7
+
+
+def test_bench_names_the_strides_target_and_what_decides_it():
+    from clap_lightning.inference.bench import target_lines
+
+    def method(latency, passes, ratio, per_token):
+        return {
+            "latency_s": latency,
+            "forward_passes": passes,
+            "latency_ratio_vs_vla0_generate": ratio,
+            "passes_per_token": per_token,
+        }
+
+    methods = {
+        "generate+grammar": method(2.0, 200, 1.0, 1.0),
+        "generate+digits (VLA-0)": method(2.0, 200, 1.0, 1.0),
+        "fast (cold)": method(1.2, 80, 0.6, 0.4),
+        "fast (stream)": method(0.4, 25, 0.2, 0.125),
+    }
+    assert target_lines({"stride": 8, "methods": methods}) == [
+        "target at stride 8: fast (cold) <= 0.5x of plain generate: 0.60x, not met "
+        "(0.40 passes per token, a pass costing 1.50 generate steps)"
+    ]
+    assert target_lines({"stride": 1, "methods": methods})[0].startswith(
+        "target at stride 1: fast (stream) <= 0.25x of plain generate: 0.20x, met"
+    )
+    assert target_lines({"stride": 4, "methods": methods}) == []  # no target at that stride

@@ -112,31 +112,39 @@ def bench_policy(
         if unknown:
             raise ValueError(f"bench methods {unknown} are not among {list(paths)}")
         paths = {n: run for n, run in paths.items() if n in methods or n == "generate+grammar"}
-    results, outputs = {}, {}
-    for name, run in paths.items():
-        previous, latencies, passes, tokens, rows_out = None, [], [], [], []
-        _reset_peak(device)
-        for i, x in enumerate(inputs):
+    # The methods take turns query by query, so that a machine that speeds up or slows down (other processes,
+    # clocks) shifts every method alike and the ratios stay side by side.
+    previous = {name: None for name in paths}
+    latencies = {name: [] for name in paths}
+    passes = {name: [] for name in paths}
+    tokens = {name: [] for name in paths}
+    outputs = {name: [] for name in paths}
+    peaks = dict.fromkeys(paths, 0.0)
+    for i, x in enumerate(inputs):
+        for name, run in paths.items():
+            _reset_peak(device)
             _sync(device)
             start = time.perf_counter()
-            rows, forward_passes = run(x, previous, i)
+            rows, forward_passes = run(x, previous[name], i)
             _sync(device)
             elapsed = time.perf_counter() - start
-            previous = rows
+            previous[name] = rows
+            peaks[name] = max(peaks[name], _peak_mb(device))
             if i >= warmup:
-                latencies.append(elapsed)
-                passes.append(forward_passes)
-                tokens.append(sum(len(r) for r in rows))
-                rows_out.append(rows)
-        mean = sum(latencies) / len(latencies)
-        results[name] = {
-            "latency_s": mean,
-            "generated_tokens": sum(tokens) / len(tokens),
-            "forward_passes": sum(passes) / len(passes),
-            "tokens_per_s": sum(tokens) / sum(latencies),
-            "peak_memory_mb": _peak_mb(device),
+                latencies[name].append(elapsed)
+                passes[name].append(forward_passes)
+                tokens[name].append(sum(len(r) for r in rows))
+                outputs[name].append(rows)
+    results = {
+        name: {
+            "latency_s": sum(latencies[name]) / len(latencies[name]),
+            "generated_tokens": sum(tokens[name]) / len(tokens[name]),
+            "forward_passes": sum(passes[name]) / len(passes[name]),
+            "tokens_per_s": sum(tokens[name]) / sum(latencies[name]),
+            "peak_memory_mb": peaks[name],
         }
-        outputs[name] = rows_out
+        for name in paths
+    }
     reference = outputs["generate+grammar"]
     baseline = results.get("generate+digits (VLA-0)", results["generate+grammar"])
     for name, result in results.items():
@@ -284,3 +292,29 @@ def _print(report: dict) -> None:
             f"integers the drafter predicts exactly: cold {hits['cold']:.0%}, "
             f"with the previous query {stream}; cold per dimension {dims}; median change per step (bins) {changes}\n"
         )
+    for line in target_lines(report):
+        out.write(line + "\n")
+
+
+TARGETS = {8: ("fast (cold)", 0.5), 1: ("fast (stream)", 0.25)}
+"""The fast decoder's latency targets against plain ``generate`` by query stride: every 8 steps (a chunk executed
+whole) the cold path at most 0.5×; every step (temporal ensembling) the stream path at most 0.25×."""
+
+
+def target_lines(report: dict) -> list[str]:
+    """The target of this stride, met or not, with what decides it (passes per token, the drafter's hits)."""
+    target = TARGETS.get(report["stride"])
+    if target is None or target[0] not in report["methods"]:
+        return []
+    method, limit = target
+    r = report["methods"][method]
+    ratio = r["latency_ratio_vs_vla0_generate"]
+    base = report["methods"].get("generate+digits (VLA-0)", report["methods"]["generate+grammar"])
+    pass_cost = (r["latency_s"] / max(r["forward_passes"], 1)) / (
+        base["latency_s"] / max(base["forward_passes"], 1)
+    )
+    verdict = "met" if ratio <= limit else "not met"
+    return [
+        f"target at stride {report['stride']}: {method} <= {limit}x of plain generate: {ratio:.2f}x, {verdict} "
+        f"({r['passes_per_token']:.2f} passes per token, a pass costing {pass_cost:.2f} generate steps)"
+    ]

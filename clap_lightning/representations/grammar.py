@@ -32,6 +32,12 @@ class _Row:
     done: bool = False
 
 
+def _copied(row: _Row) -> _Row:
+    """A copy of a row to try tokens on: its current and later segments' states copied; the finished ones
+    before them are shared (the machine never writes a segment's state again once it has left it)."""
+    return _Row(row.index, row.states[: row.index] + copy.deepcopy(row.states[row.index :]), row.done)
+
+
 def _union(a: list[int] | Free, b: list[int] | Free) -> list[int] | Free:
     if isinstance(a, Free) and isinstance(b, Free):
         return Free(tuple(t for t in a.banned if t in b.banned))
@@ -72,7 +78,7 @@ class ActionGrammar:
         """A one-row grammar holding a copy of ``row``'s state (a fresh row for None), to try tokens on."""
         probe = copy.copy(self)
         probe._prompt_length = None
-        probe.rows = [self._fresh() if row is None else copy.deepcopy(self.rows[row])]
+        probe.rows = [self._fresh() if row is None else _copied(self.rows[row])]
         return probe
 
     def walk(self, tokens: list[int]) -> list:
