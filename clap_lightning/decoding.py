@@ -55,9 +55,8 @@ from clap_lightning.representations.segments import Free
 COMPILE_WIDTHS = (2, 4, 8)
 
 _COMPILED_ATTRIBUTE = "_clap_compiled_forward"  # kept on the model: it lives and dies with it
-_HEAD_CHECK_ATTRIBUTE = (
-    "_clap_closed_head_checked"  # the model's verdict: its last hidden state feeds its head
-)
+# kept on the model: whether its last hidden state is what its LM head reads (checked once, on a prefill)
+_HEAD_CHECK_ATTRIBUTE = "_clap_closed_head_checked"
 _NO_POSITIONS = torch.empty(0, dtype=torch.long)  # ``logits_to_keep``: the LM head over no position
 
 
