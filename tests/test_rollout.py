@@ -369,6 +369,13 @@ def test_workers_thread_pools_get_their_share_of_the_cores_unless_the_user_set_t
         "LP_NUM_THREADS": "2",
     }
     assert "OMP_NUM_THREADS" not in os.environ  # the parent's environment is restored
+    # workers that render every step keep Mesa's default (a thread per core renders faster even when shared)
+    video = WorkerPool(
+        1, RolloutProtocol(max_steps=8), env_factory=factory, threads_per_worker=2, record_video=True
+    )
+    assert all(r.error is None for r in video.run(keys, FakeChunkPolicy(STILL)))
+    assert (tmp_path / "LP_NUM_THREADS").read_text() == "unset"
+    assert (tmp_path / "OPENBLAS_NUM_THREADS").read_text() == "2"
     assert WorkerPool(64, RolloutProtocol()).threads_per_worker == 1  # never below one
     with pytest.raises(ValueError, match="threads_per_worker must be >= 1"):
         WorkerPool(1, RolloutProtocol(), threads_per_worker=0)

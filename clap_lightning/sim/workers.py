@@ -11,10 +11,12 @@ until ``close()`` (or the ``with`` block's end): the rollout callback's second a
 process and build no env (the ≈ 20 s a worker's imports and first scene cost here). A worker that died while
 idle is replaced at the next ``run``.
 
-Each worker's native thread pools (OpenBLAS / OpenMP, Mesa's software rasteriser) are sized to its share of the
-cores (``threads_per_worker``), so N workers on N cores do not oversubscribe them: on a 2-core machine two
-workers with a thread each ran 2.0× the steps of one (1.5× with the libraries' defaults;
-``benchmarks/bench_rollout.py``). Variables the user set are left alone.
+Each worker's BLAS / OpenMP thread pools are sized to its share of the cores (``threads_per_worker``), and so is
+Mesa's software rasteriser where the workers render only the frames a policy reads: on a 2-core machine two
+workers then ran 1.82× the steps of one, against 1.51× with the libraries' defaults
+(``benchmarks/bench_rollout.py``). Workers that render every step (videos, recording) keep Mesa's default of a
+thread per core: there two workers ran 6.8 steps/s with it and 4.8 with one thread each. Variables the user set
+are left alone.
 """
 
 from __future__ import annotations
@@ -49,6 +51,7 @@ Key = tuple[str, int, int]
 HEARTBEAT_S = 5.0
 THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "LP_NUM_THREADS")
 """Native thread-pool sizes a worker is started with (read by the libraries when they load)."""
+RENDER_THREADS = "LP_NUM_THREADS"  # Mesa's llvmpipe: sized only for workers that render at queries alone
 
 
 def available_cores() -> int:
@@ -180,7 +183,8 @@ class WorkerPool:
         keep_workers: keep the processes (and their envs) alive after ``run`` for the next one; ``close()``
             stops them. Without it every ``run`` starts its workers and stops them at its end.
         threads_per_worker: native threads each worker's libraries may use (``THREAD_VARIABLES`` a user has
-            not set); None: the available cores divided among the workers, at least 1.
+            not set; Mesa's only when the workers render at queries alone: no video, no runner); None: the
+            available cores divided among the workers, at least 1.
     """
 
     def __init__(
@@ -265,7 +269,12 @@ class WorkerPool:
             name="libero-rollout-worker",
         )
         # a spawned process inherits this environment when it starts: size its thread pools, then restore
-        unset = [name for name in THREAD_VARIABLES if name not in os.environ]
+        renders_every_step = self.record_video or self.runner is not None  # videos; runners such as record's
+        unset = [
+            name
+            for name in THREAD_VARIABLES
+            if name not in os.environ and not (name == RENDER_THREADS and renders_every_step)
+        ]
         os.environ.update({name: str(self.threads_per_worker) for name in unset})
         try:
             process.start()
