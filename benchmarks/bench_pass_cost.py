@@ -7,7 +7,8 @@ rolled back), rolling each back so that every pass sees the same cache length; a
 recording (what ``generate`` runs); and the same verification passes with the closed head (``decoding.py``: the
 final hidden states times ``--closed`` vocabulary rows instead of the LM head over the whole vocabulary, what a
 pass that reads no free-text position runs). Best of ``--repeats`` passes each; printed as seconds and as a
-ratio to the one-token step. The fast decoder's draft length trades exactly this cost against its drafts' acceptance
+ratio to the one-token step. Two rows explain the cost: the closed-head passes without past recording, and one
+linear layer (the first MLP projection) at each width alone. The fast decoder's draft length trades exactly this cost against its drafts' acceptance
 (``clap_lightning/pass_costs.py``).
 """
 
@@ -34,7 +35,7 @@ def bench_pass_cost(
         repeats: passes per width (the best is reported).
         threads: torch CPU threads (None leaves torch's default).
         device: where the model runs.
-        closed: vocabulary rows of the closed head (the grammar's ids outside free text: a few dozen).
+        closed: vocabulary rows of the closed head (the grammar's ids outside free text: 37 for CLAP, 12 for VLA-0).
 
     Returns:
         One row per measurement: ``kind``, ``width``, ``seconds`` and ``ratio`` to the one-token step.
@@ -98,22 +99,42 @@ def bench_pass_cost(
 
     step = timed(1, record=False)
     rows = [{"kind": "generate step", "width": 1, "seconds": step, "ratio": 1.0}]
+    for kind, record, closed_head in (
+        ("verification", True, False),
+        ("verification, closed head", True, True),
+        ("unrecorded, closed head", False, True),  # what past recording itself costs
+    ):
+        for width in widths:
+            seconds = timed(width, record=record, closed_head=closed_head)
+            rows.append({"kind": kind, "width": width, "seconds": seconds, "ratio": seconds / step})
+    # The linear layers alone: the decoder's first MLP projection at each fed width (rows), one call each.
+    weight = next(m.weight for n, m in model.named_modules() if n.endswith("mlp.up_proj")).detach()
+    gemm = {}
     for width in widths:
-        seconds = timed(width, record=True)
-        rows.append({"kind": "verification", "width": width, "seconds": seconds, "ratio": seconds / step})
-    for width in widths:
-        seconds = timed(width, record=True, closed_head=True)
-        rows.append(
-            {"kind": "verification, closed head", "width": width, "seconds": seconds, "ratio": seconds / step}
+        x = torch.randn(width, weight.shape[1], device=device, dtype=weight.dtype)
+        gemm[width] = min(
+            _seconds(lambda x=x: torch.nn.functional.linear(x, weight), sync) for _ in range(repeats + 1)
         )
+    for width in widths:
+        rows.append({"kind": f"linear {tuple(weight.shape)}", "width": width, "seconds": gemm[width],
+                     "ratio": gemm[width] / gemm[widths[0]]})  # fmt: skip
     print(
         f"\none pass over a {context}-token cache, {size} ({sum(p.numel() for p in model.parameters()) / 1e6:.0f} M "
         f"parameters) on {device}, {torch.get_num_threads()} thread(s), best of {repeats}"
     )
     print(f"{'pass':28} {'tokens fed':>10} {'seconds':>9} {'× generate step':>16}")
     for row in rows:
-        print(f"{row['kind']:28} {row['width']:>10} {row['seconds']:>9.3f} {row['ratio']:>16.2f}")
+        print(f"{row['kind']:28} {row['width']:>10} {row['seconds']:>9.5f} {row['ratio']:>16.2f}")
+    print(f"(the linear rows' ratio is to the same layer at {widths[0]} row(s))")
     return rows
+
+
+def _seconds(work, sync) -> float:
+    sync()
+    start = time.perf_counter()
+    work()
+    sync()
+    return time.perf_counter() - start
 
 
 if __name__ == "__main__":

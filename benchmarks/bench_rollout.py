@@ -104,7 +104,7 @@ def bench_rollout(
     print(
         f"\nrenderer={renderer} camera={camera_size}px suite={suite} task={task_id} episodes={len(keys)} "
         f"steps/episode={max_steps + 10} cores={available_cores()} native threads per worker: "
-        f"{threads or 'cores / workers'}"
+        f"{threads or 'cores / workers (Mesa: its default when rendering every step)'}"
     )
     print(
         f"{'workers':>7} {'render':>10} {'cold s':>7} {'warm s':>7} {'started':>7} {'cold ×':>7} {'warm ×':>7} "

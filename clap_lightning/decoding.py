@@ -16,7 +16,7 @@ batch accept different counts, so here linear layers are restored per row from t
 attention layers keep rejected entries masked out (``attention_mask`` 0: holes never attended to).
 
 Outside free text a position chooses among the grammar's closed vocabulary (digits, space, literals, end of
-turn: a few dozen ids), so a verification pass that reads no free-text position skips the LM head over the
+turn: 37 ids for CLAP, 12 for VLA-0), so a verification pass that reads no free-text position skips the LM head over the
 whole vocabulary (248 k rows at Qwen3.5, 30 % of the 0.8B model's weights) and multiplies the final hidden states
 by those ids' rows only (``closed_head``). Whether the model's last hidden state is what its LM head reads is
 checked once per model on a prefill (the logits it computed anyway), else the full head is kept.

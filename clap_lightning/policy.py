@@ -40,8 +40,9 @@ class Policy:
             first use; token-identical; see ``clap_lightning.decoding``). Ignored by ``generate``.
         cost_aware_drafts: feed only the part of each draft that pays for itself, judged from this model's
             measured pass costs and draft acceptance (``clap_lightning.pass_costs``); False feeds whole drafts.
-        closed_head: in passes that read only grammar-closed positions, compute the logits of the grammar's few
-            dozen ids instead of the whole vocabulary's (``clap_lightning.decoding``); False keeps the full head.
+        closed_head: in passes that read only grammar-closed positions, compute the logits of the grammar's closed
+            ids only (37 for CLAP, 12 for VLA-0) instead of the whole vocabulary's (``clap_lightning.decoding``);
+            False keeps the full head.
     """
 
     def __init__(
