@@ -136,3 +136,27 @@ def describe_chunk(
     phrases = [phrase(i, values[i]) for i in PHRASE_ORDERS[order] if values[i] != 0]
     phrases.append(gripper_phrase(units.is_open(float(chunk[-1, 6]))))
     return ", ".join(phrases)
+
+
+def described_means(
+    said: dict[int, int],
+    is_open: bool | None,
+    horizon: int,
+    units: ActionUnits = ActionUnits(),
+    template_units: str = "physical",
+) -> list[float | None]:
+    """The per-step mean action a description states (x … yaw, gripper), ``describe_chunk`` read backwards.
+
+    ``said`` holds each phrased dimension's signed number (``move back 3 cm``: ``{0: -3}``); a dimension the
+    description leaves out summed to less than half its rounding step, so its mean is taken as 0. The gripper
+    is its phrase's command (None before the phrase). Each translation mean is known to ±0.5 cm over the chunk,
+    each rotation's to ±5 degrees: a prior for drafts, not the chunk's values.
+    """
+    check_template_options("xyz", template_units)
+    meters, radians = (
+        (units.meters_per_unit, units.radians_per_unit) if template_units == "physical" else (1.0, 1.0)
+    )
+    means: list[float | None] = [said.get(d, 0) / (100.0 * meters) / horizon for d in range(3)]
+    means += [math.radians(said.get(d, 0)) / radians / horizon for d in range(3, 6)]
+    gripper = None if is_open is None else (units.gripper_open if is_open else units.gripper_close)
+    return [*means, gripper]

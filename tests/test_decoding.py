@@ -171,6 +171,21 @@ def test_integer_drafter_completes_to_nearest_and_extrapolates():
     assert padded.draft([100, 1000, 110, 1000], None, "", limit=10) == [10, 11, 11, 10, 1, 11, 10, 10, 10, 1]
 
 
+def test_integer_drafter_starts_a_chunk_from_what_the_text_implies():
+    from clap_lightning.representations.base import TokenIds
+
+    ids = TokenIds(digits=tuple(range(10, 20)), space=1, question=2, eos=3, think_end=4)
+    drafter = IntegerDrafter(ids, num_integers=8, action_dim=2, num_bins=1000)
+    implied = [500.0, 1000.0]
+    assert drafter.draft([], None, "", limit=8) == []  # nothing to go on before the first step
+    # the first step from the text, the next ones holding it: "500 1000 "
+    assert drafter.draft([], None, "", limit=8, implied=implied) == [15, 10, 10, 1, 11, 10, 10, 10]
+    assert drafter.draft([480], None, "", limit=4, implied=implied) == [11, 10, 10, 10]
+    # before any integer the previous query's chunk comes first: "120 "
+    reference = [120, 1000, 130, 1000, 140, 1000, 150, 1000]
+    assert drafter.draft([], reference, "", limit=4, implied=implied) == [11, 12, 10, 1]
+
+
 def test_lookup_draft_continues_latest_match():
     assert lookup_draft([[1, 2, 3, 4, 5]], [9, 2, 3], limit=2) == [4, 5]
     tail = [7, 8, 9, 7, 8]

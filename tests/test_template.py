@@ -1,9 +1,17 @@
 """The CLAP language-action template, with hand-computed chunks (LIBERO units: 0.05 m, 0.5 rad per unit)."""
 
+import math
+
 import numpy as np
 import pytest
 
-from clap_lightning.template import ActionUnits, describe_chunk, largest_values, round_half_away
+from clap_lightning.template import (
+    ActionUnits,
+    describe_chunk,
+    described_means,
+    largest_values,
+    round_half_away,
+)
 
 
 def chunk(**per_step):
@@ -105,3 +113,17 @@ def test_largest_values_are_what_a_chunk_within_the_range_can_sum_to():
         "move forward 38 cm, move left 38 cm, move up 38 cm, tilt right 90 degrees, tilt forward 90 degrees, "
         "rotate clockwise 90 degrees, close gripper"
     )
+
+
+def test_described_means_read_the_template_backwards():
+    # "move forward 4 cm, move down 2 cm, rotate counterclockwise 10 degrees, close gripper" over 8 steps
+    means = described_means({0: 4, 2: -2, 5: 10}, False, 8)
+    yaw = math.radians(10) / 0.5 / 8  # 10 degrees = 0.349 units over the chunk
+    assert means == pytest.approx([0.1, 0.0, -0.05, 0.0, 0.0, yaw, 1.0])  # 4 cm = 0.8 units; close = +1
+    # a chunk holding those means is described by the same numbers
+    assert describe_chunk(chunk(x=0.1, z=-0.05, yaw=yaw, gripper=1.0)) == (
+        "move forward 4 cm, move down 2 cm, rotate counterclockwise 10 degrees, close gripper"
+    )
+    assert described_means({}, None, 8)[6] is None  # before the gripper phrase
+    raw = described_means({0: 4}, True, 8, template_units="raw")  # the paper's 100 × value cm
+    assert raw[0] == pytest.approx(0.005) and raw[6] == -1.0

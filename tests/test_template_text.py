@@ -235,3 +235,50 @@ def test_bad_options_are_refused():
         TemplateText(max_digits=0)
     with pytest.raises(ValueError, match="limits need one number per dimension"):
         TemplateText(limits=(38, 38, 38))
+
+
+def test_a_finished_description_implies_the_bins_of_its_mean_step(tokenizer, ids):
+    from clap_lightning.actions import ActionStats, Discretizer
+    from clap_lightning.representations.template_text import DescribedBins
+
+    stats = ActionStats((-0.375, -0.25, -1.0, -0.5, -0.5, -0.5, -1.0), (1.0, 1.0, 1.0, 0.5, 0.5, 0.5, 1.0))
+    segment = TemplateText(format="{}\n", bins=DescribedBins(Discretizer(stats, 1000), horizon=8))
+    segment = segment.bind(tokenizer, ids)
+    tokens = encode(
+        tokenizer, "move forward 4 cm, move down 2 cm, rotate counterclockwise 10 degrees, close gripper\n"
+    )
+    state = segment.start()
+    for token in tokens[:-1]:
+        segment.feed(state, token)
+    assert segment.implied(state) is None  # the description may still go on
+    segment.feed(state, tokens[-1])
+    assert state.said == {0: 4, 2: -2, 5: 10} and state.open is False
+    # per step: x 0.1 -> (0.1 + 0.375) / 1.375 * 1000 = 345.5; y, roll, pitch 0 -> the bin of 0; z -0.05 -> 475;
+    # yaw 10 degrees / 8 = 0.0436 units -> 543.6; close -> 1000
+    assert segment.implied(state) == [345.0, 200.0, 475.0, 500.0, 500.0, 544.0, 1000.0]
+    back = segment.start()
+    for token in encode(tokenizer, "move back 3 cm, open gripper\n"):
+        segment.feed(back, token)
+    assert back.said == {0: -3} and back.open is True
+    assert segment.implied(back)[0] == 218.0 and segment.implied(back)[6] == 0.0  # (-0.075 + 0.375) / 1.375
+
+
+def test_a_clap_policy_drafts_the_first_step_from_its_description(tokenizer, ids):
+    from backbones import TinyBackbone
+    from clap_lightning.actions import ActionStats
+    from clap_lightning.observation import ImagePreprocessing
+    from clap_lightning.policy import Policy
+    from clap_lightning.representations.drafts import RowHistory
+    from clap_lightning.spec import DataMetadata
+
+    stats = ActionStats((-0.9375,) * 3 + (-0.375,) * 3 + (-1.0,), (0.9375,) * 3 + (0.375,) * 3 + (1.0,))
+    metadata = DataMetadata(stats, ActionUnits(), ImagePreprocessing(image_size=64), 8)
+    policy = Policy(TinyBackbone(), ClapRepresentation(), metadata)
+    grammar = policy.grammar()
+    written = encode(tokenizer, "move forward 4 cm, close gripper\n</think>\n\n")
+    grammar.start(1)
+    for token in written:
+        grammar.advance(0, token)
+    draft = grammar.draft(0, RowHistory(tokens=list(written)), budget=12)
+    # x: 0.1 per step -> (0.1 + 0.9375) / 1.875 * 1000 = 553.3; the unsaid dimensions 0 -> 500
+    assert tokenizer.decode(draft) == "553 500 500 "

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from clap_lightning.actions import Discretizer
 from clap_lightning.plugins import records_init_args
 from clap_lightning.representations.base import (
     ACTION_DIM,
@@ -15,7 +16,7 @@ from clap_lightning.representations.base import (
     TokenIds,
 )
 from clap_lightning.representations.segments import FreeText, Literal, Segment
-from clap_lightning.representations.template_text import TemplateText
+from clap_lightning.representations.template_text import DescribedBins, TemplateText
 from clap_lightning.representations.vla0 import _check
 from clap_lightning.template import (
     PHRASE_ORDERS,
@@ -96,18 +97,26 @@ class ClapRepresentation(Representation):
     def reasoning(self, chunk: np.ndarray, units: ActionUnits) -> str:
         return describe_chunk(chunk, units, self.template_order, self.template_units)
 
-    def segments(self, limits: tuple[int, ...] | None = None) -> list[Segment]:
+    def segments(
+        self, limits: tuple[int, ...] | None = None, bins: DescribedBins | None = None
+    ) -> list[Segment]:
         # The generation prompt already ends in "<think>\n"; the chat template closes the span this way.
         return [
             description_span(
-                self.think_grammar, self.max_think_tokens, self.template_order, "{}\n", ("<think>",), limits
+                self.think_grammar,
+                self.max_think_tokens,
+                self.template_order,
+                "{}\n",
+                ("<think>",),
+                limits,
+                bins,
             ),
             Literal("</think>\n\n"),
             self.integers(),
         ]
 
     def generation_segments(self, stats, units: ActionUnits) -> list[Segment]:
-        return self.segments(template_limits(self, stats, units))
+        return self.segments(template_limits(self, stats, units), described_bins(self, stats, units))
 
     def completion(self, tokenizer, ids: TokenIds, bins, chunk, units, rng) -> Completion:
         if ids.think_end is None:
@@ -122,12 +131,25 @@ def description_span(
     format: str = "{}",
     strip: tuple[str, ...] = (),
     limits: tuple[int, ...] | None = None,
+    bins: DescribedBins | None = None,
 ) -> Segment:
     """The segment of a CLAP description: the template's grammar (its numbers at most ``limits`` per
-    dimension, when known), or free text of at most ``max_tokens``."""
+    dimension, when known; ``bins``: what its numbers say about the integers, for drafts), or free text of at
+    most ``max_tokens``."""
     if grammar:
-        return TemplateText(order=PHRASE_ORDERS[template_order], format=format, strip=strip, limits=limits)
+        return TemplateText(
+            order=PHRASE_ORDERS[template_order], format=format, strip=strip, limits=limits, bins=bins
+        )
     return FreeText(max_tokens, format=format, strip=strip)
+
+
+def described_bins(representation, stats, units: ActionUnits) -> DescribedBins | None:
+    """What a description's numbers say about the chunk's bins on the data's grid (None for actions that are
+    not the template's 7 dimensions)."""
+    if stats.dim != 7:
+        return None
+    discretizer = Discretizer(stats, representation.num_bins)
+    return DescribedBins(discretizer, representation.horizon, units, representation.template_units)
 
 
 def template_limits(representation, stats, units: ActionUnits) -> tuple[int, ...]:

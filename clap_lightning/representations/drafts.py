@@ -5,9 +5,11 @@ constrained greedy decoding would have chosen, so a bad draft costs nothing but 
 
 Each segment drafts its own span (``Segment.draft``) with these helpers:
 - integers (``Integers``): the next integers predicted from the chunk written so far (the same dimension one
-  step earlier, constant or linearly extrapolated: robot actions are smooth) or from a reference chunk (the
-  previous query of the same observation stream, at the step shift that fits best); the integer being written
-  is completed to the nearest value with its digits so far;
+  step earlier, constant or linearly extrapolated: robot actions are smooth), from a reference chunk (the
+  previous query of the same observation stream, at the step shift that fits best) or, for the first step, from
+  what the text before the integers states (``Segment.implied``: CLAP's description gives each dimension's sum
+  over the chunk, so its mean step); the integer being written is completed to the nearest value with its
+  digits so far;
 - text (``TextSpan``, e.g. the ``<think>`` span): prompt lookup, the continuation of the last n-gram found in
   the reference, the row's own output or the prompt.
 """
@@ -29,6 +31,7 @@ class RowHistory:
     prompt: list[int] = field(default_factory=list)  # prompt ids (prompt lookup)
     reference: list[int] | None = None  # the previous query's generated ids for this stream
     reference_states: list | None = None  # each grammar segment's final state over ``reference``
+    implied: list[float | None] | None = None  # per action dimension, what the row's earlier segments state
 
 
 def written(value: int, width: int | None = None) -> str:
@@ -53,10 +56,18 @@ class IntegerDrafter:
         self.ids, self.num_integers, self.action_dim, self.num_bins = ids, num_integers, action_dim, num_bins
         self.width = width
 
-    def predict(self, done: list[int], reference: list[int] | None, count: int) -> list[float] | None:
+    def predict(
+        self,
+        done: list[int],
+        reference: list[int] | None,
+        count: int,
+        implied: list[float | None] | None = None,
+    ) -> list[float] | None:
         """Predicted values of the next ``count`` integers (the current one first), or None without a basis.
 
-        ``done`` are the integers written so far, ``reference`` the previous query's integers (or None).
+        ``done`` are the integers written so far, ``reference`` the previous query's integers (or None),
+        ``implied`` what the text before the integers states per action dimension (CLAP's description: each
+        dimension's mean over the chunk), the first step's values where nothing else predicts them.
         """
         d = self.action_dim
         k = len(done)
@@ -69,28 +80,40 @@ class IntegerDrafter:
         if ref:
             steps = self.num_integers // d
             sources += [("reference", s) for s in range(steps)]
+        if implied is not None and len(implied) == d:
+            sources.append(("implied", None))
         if not sources:
             return None
+        # Before any integer is known: the previous query at the same step, else the text's statement.
+        untried = {("reference", 0): 0.5, ("implied", None): 0.75}
         best, best_error = None, float("inf")
         for source in sources:
-            known = [(self._value(source, done, j, ref), done[j]) for j in range(max(0, k - 2 * d), k)]
+            known = [
+                (self._value(source, done, j, ref, implied), done[j]) for j in range(max(0, k - 2 * d), k)
+            ]
             errors = [abs(p - v) for p, v in known if p is not None]
-            error = sum(errors) / len(errors) if errors else (0.5 if source == ("reference", 0) else 1.0)
+            error = sum(errors) / len(errors) if errors else untried.get(source, 1.0)
             if error < best_error:
                 best, best_error = source, error
         values = list(done)
         out = []
         for j in range(k, min(k + count, self.num_integers)):
-            value = self._value(best, values, j, ref)
+            value = self._value(best, values, j, ref, implied)
             if value is None:
                 break
             values.append(value)
             out.append(value)
         return out
 
-    def _value(self, source: tuple, values: list, j: int, ref: list[int]) -> float | None:
+    def _value(
+        self, source: tuple, values: list, j: int, ref: list[int], implied: list[float | None] | None = None
+    ) -> float | None:
         kind, shift = source
         d = self.action_dim
+        if kind == "implied":
+            if j < d:  # the first step: the stated mean; later steps hold the step before (smooth actions)
+                return implied[j]
+            kind = "constant"
         if kind == "reference":
             index = j + shift * d
             if index < len(ref):
@@ -102,12 +125,19 @@ class IntegerDrafter:
             return values[j - d] if j >= d else None
         return min(max(2 * values[j - d] - values[j - 2 * d], 0), self.num_bins)
 
-    def draft(self, done: list[int], reference: list[int] | None, current: str, limit: int) -> list[int]:
+    def draft(
+        self,
+        done: list[int],
+        reference: list[int] | None,
+        current: str,
+        limit: int,
+        implied: list[float | None] | None = None,
+    ) -> list[int]:
         """Tokens completing the current integer (digits so far ``current``) and the ones after it, up to the
-        last integer's last digit (what follows it is the next segment's)."""
+        last integer's last digit (what follows it is the next segment's); ``implied`` as in ``predict``."""
         if limit <= 0:
             return []
-        predicted = self.predict(done, reference, count=limit // 2 + 2)
+        predicted = self.predict(done, reference, count=limit // 2 + 2, implied=implied)
         if not predicted:
             return []
         tokens: list[int] = []

@@ -9,6 +9,7 @@ forced and for drafts.
 from __future__ import annotations
 
 import copy
+import dataclasses
 from dataclasses import dataclass
 
 import torch
@@ -167,7 +168,10 @@ class ActionGrammar:
         while len(out) < budget and not state.done:
             i = state.index
             reference = history.reference_states[i] if history.reference_states else None
-            seen = history if not out else RowHistory(history.tokens + out, history.prompt, history.reference)
+            # what the finished segments before this one state about it (the latest that says anything)
+            earlier = zip(self.segments[:i][::-1], state.states[:i][::-1], strict=True)
+            implied = next((v for s, st in earlier if (v := s.implied(st))), None)
+            seen = dataclasses.replace(history, tokens=history.tokens + out, implied=implied)
             proposal = self.segments[i].draft(state.states[i], reference, seen, budget - len(out))
             taken = 0
             for token in proposal[: budget - len(out)]:

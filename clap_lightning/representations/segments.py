@@ -89,6 +89,12 @@ class Segment(ABC):
         """The most tokens the segment can force in a row (each the only option after the one before)."""
         return 0
 
+    def implied(self, state) -> list[float | None] | None:
+        """What the segment's finished text says about the integers after it: per action dimension, the value
+        its integers probably hold (None where it says nothing); None when it says nothing at all. Drafts of
+        later segments start from it (``RowHistory.implied``)."""
+        return None
+
     def draft(self, state, reference, row: RowHistory, budget: int) -> list[int]:
         """Tokens that probably continue the segment (checked by the grammar; may run into the next segments).
 
@@ -323,7 +329,7 @@ class Integers(Segment):
     def draft(self, state, reference, row: RowHistory, budget: int) -> list[int]:
         drafter = IntegerDrafter(self.ids, self.count, self.period, self.max_value, self.width)
         known = reference.values if reference is not None else None
-        return drafter.draft(state.values, known, state.current, budget)
+        return drafter.draft(state.values, known, state.current, budget, row.implied)
 
     def render(self, tokenizer, context: RenderContext) -> Rendered:
         ids = self.ids

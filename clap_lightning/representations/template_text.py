@@ -14,8 +14,18 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 
+import numpy as np
+
+from clap_lightning.actions import Discretizer
 from clap_lightning.representations.segments import Free, TextSpan
-from clap_lightning.template import PHRASES, describe_phrase, gripper_phrase, phrase
+from clap_lightning.template import (
+    PHRASES,
+    ActionUnits,
+    describe_phrase,
+    described_means,
+    gripper_phrase,
+    phrase,
+)
 
 GRIPPER = -1
 """The head that writes the gripper phrase (the description's last)."""
@@ -31,6 +41,8 @@ class _Pieces:
     units: dict[str, tuple[int, ...]]
     comma: tuple[int, ...]
     end: tuple[int, ...]  # the format's text after the description ("\n" in CLAP's think span)
+    # +1 for a dimension's positive phrase and "open gripper", -1 for the negative one and "close gripper"
+    signs: dict[tuple[int, ...], int] = field(default_factory=dict)
 
 
 @dataclass
@@ -42,6 +54,33 @@ class _Description:
     rank: int = 0  # the first position of the template's order still free
     digits: str = ""
     at: int = 0  # tokens of the current forced piece written
+    sign: int = 1  # the current phrase's sign
+    said: dict[int, int] = field(default_factory=dict)  # each phrased dimension's signed number
+    open: bool | None = None  # the gripper phrase's state, once written
+    implied: list[float | None] | None = None  # ``TemplateText.implied`` once the description is done
+
+
+@dataclass(frozen=True)
+class DescribedBins:
+    """Where a description puts the integers after it: the bins of the per-step mean action it states
+    (``template.described_means``) on the data's grid. The fast decoder drafts a chunk's first step from them.
+
+    Args:
+        discretizer: the data's action statistics and bins (the representation's grid).
+        horizon: actions per chunk (a said number is the sum over them).
+        units: the data's action units.
+        template_units: the representation's ``template_units``.
+    """
+
+    discretizer: Discretizer
+    horizon: int
+    units: ActionUnits = ActionUnits()
+    template_units: str = "physical"
+
+    def __call__(self, said: dict[int, int], is_open: bool | None) -> list[float | None]:
+        means = described_means(said, is_open, self.horizon, self.units, self.template_units)
+        bins = self.discretizer.encode(np.asarray([0.0 if m is None else m for m in means]), clip=True)
+        return [None if m is None else float(b) for m, b in zip(means, bins, strict=True)]
 
 
 @dataclass(frozen=True)
@@ -62,6 +101,7 @@ class TemplateText(TextSpan):
     order: tuple[int, ...] = (0, 1, 2, 3, 4, 5)
     max_digits: int = 4
     limits: tuple[int, ...] | None = None
+    bins: DescribedBins | None = None
     pieces: _Pieces | None = None
 
     def __post_init__(self) -> None:
@@ -81,15 +121,16 @@ class TemplateText(TextSpan):
         def encode(text: str) -> tuple[int, ...]:
             return tuple(tokenizer.encode(text, add_special_tokens=False))
 
-        phrases = [(describe_phrase(d, sign), d) for d in self.order for sign in (1, -1)]
-        phrases += [(gripper_phrase(is_open), GRIPPER) for is_open in (True, False)]
+        phrases = [(describe_phrase(d, sign), d, sign) for d in self.order for sign in (1, -1)]
+        phrases += [(gripper_phrase(is_open), GRIPPER, 1 if is_open else -1) for is_open in (True, False)]
         pieces = _Pieces(
-            heads=tuple((encode(text), d) for text, d in phrases),
-            later_heads=tuple((encode(" " + text), d) for text, d in phrases),
+            heads=tuple((encode(text), d) for text, d, _ in phrases),
+            later_heads=tuple((encode(" " + text), d) for text, d, _ in phrases),
             space=encode(" "),
             units={unit: encode(" " + unit) for _, _, unit in PHRASES},
             comma=encode(","),
             end=encode(self.format[2:]) if self.format[2:] else (),
+            signs={encode(lead + text): sign for text, _, sign in phrases for lead in ("", " ")},
         )
         bound = dataclasses.replace(self, ids=ids, pieces=pieces)
         for heads in (pieces.heads, pieces.later_heads):
@@ -151,19 +192,30 @@ class TemplateText(TextSpan):
     def can_end(self, state) -> bool:
         return state.phase == "done"
 
+    def implied(self, state) -> list[float | None] | None:
+        if self.bins is None or state.phase != "done":
+            return None
+        if state.implied is None:  # asked at every draft of the integers after it
+            state.implied = self.bins(state.said, state.open)
+        return state.implied
+
     def feed(self, state, token: int) -> None:
         pieces = self.pieces
         if state.phase == "head":
             state.prefix.append(token)
-            done = [d for tokens, d in state.heads if list(tokens) == state.prefix]
+            done = [(tokens, d) for tokens, d in state.heads if list(tokens) == state.prefix]
             if done:
-                state.dimension, state.prefix = done[0], []
+                tokens, state.dimension = done[0]
+                state.sign, state.prefix = pieces.signs[tokens], []
+                if state.dimension == GRIPPER:
+                    state.open = state.sign > 0
                 self._enter(state, "end" if state.dimension == GRIPPER else "space")
             return
         if state.phase == "number":
             if token in self.ids.digits:
                 state.digits += str(self.ids.digits.index(token))
                 return
+            state.said = {**state.said, state.dimension: state.sign * int(state.digits)}
             state.at = 1
             state.phase = "unit"
             if state.at == len(self._unit_of(state.dimension)):
