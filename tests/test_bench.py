@@ -108,6 +108,27 @@ def test_integer_predictability_counts_exact_draft_hits():
     assert hits["median_step_change_per_dim"] == [0.0] * 7
 
 
+def test_bench_reports_how_well_the_description_predicts_a_chunks_first_step():
+    from backbones import TinyBackbone
+    from clap_lightning.actions import ActionStats
+    from clap_lightning.inference.bench import integer_predictability
+    from clap_lightning.observation import ImagePreprocessing
+    from clap_lightning.representations import ClapRepresentation
+    from clap_lightning.spec import DataMetadata
+    from clap_lightning.template import ActionUnits
+
+    stats = ActionStats((-0.9375,) * 3 + (-0.375,) * 3 + (-1.0,), (0.9375,) * 3 + (0.375,) * 3 + (1.0,))
+    metadata = DataMetadata(stats, ActionUnits(), ImagePreprocessing(image_size=64), 8)
+    policy = Policy(TinyBackbone(), ClapRepresentation(), metadata)
+    # "move forward 4 cm": x 0.1 per step -> bin 553, the unsaid dimensions 500, close -> 1000; the chunk's
+    # first step misses x by 3 and pitch by 20 bins
+    first = [550, 500, 500, 500, 520, 500, 1000]
+    text = "move forward 4 cm, close gripper\n</think>\n\n" + " ".join(map(str, first * 8)) + "<|im_end|>"
+    row = policy.backbone.tokenizer.encode(text, add_special_tokens=False)
+    hits = integer_predictability(policy, [[row]])
+    assert hits["first_step_from_text"] == {"exact": 5 / 7, "median_error": 0.0}
+
+
 def test_bench_names_the_strides_target_and_what_decides_it():
     from clap_lightning.inference.bench import target_lines
 

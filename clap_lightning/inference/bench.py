@@ -212,7 +212,33 @@ def integer_predictability(policy, queries: list[list[list[int]]]) -> dict | Non
         "stream": float(np.mean(stream)) if stream else None,
         "cold_per_dim": [float(np.mean(h)) if h else None for h in per_dim],
         "median_step_change_per_dim": np.median(np.abs(np.diff(steps, axis=1)), axis=(0, 1)).tolist(),
+        "first_step_from_text": _first_step_from_text(policy, queries, chunks, dim),
     }
+
+
+def _first_step_from_text(policy, queries, chunks, dim: int) -> dict | None:
+    """How well the text before the integers (CLAP's description: each dimension's mean over the chunk)
+    predicts the chunk's first step, the drafter's only basis there on a cold query: exact hits and the median
+    error in bins. None where the representation's text states nothing (VLA-0) or the policy has no grammar."""
+    import numpy as np
+
+    grammar = getattr(policy, "grammar", None)
+    if grammar is None:
+        return None
+    grammar = grammar()
+    errors = []
+    for rows, values_rows in zip(queries, chunks, strict=True):
+        for row, values in zip(rows, values_rows, strict=True):
+            states = grammar.walk(row)
+            implied = next(
+                (v for s, st in zip(grammar.segments, states, strict=True) if (v := s.implied(st))), None
+            )
+            if implied is None:
+                continue
+            errors += [abs(round(v) - values[j]) for j, v in enumerate(implied[:dim]) if v is not None]
+    if not errors:
+        return None
+    return {"exact": float(np.mean([e == 0 for e in errors])), "median_error": float(np.median(errors))}
 
 
 def _observations(policy, data: str | None, episode: int, count: int, stride: int = 1):
@@ -292,6 +318,12 @@ def _print(report: dict) -> None:
             f"integers the drafter predicts exactly: cold {hits['cold']:.0%}, "
             f"with the previous query {stream}; cold per dimension {dims}; median change per step (bins) {changes}\n"
         )
+        text = hits.get("first_step_from_text")
+        if text:
+            out.write(
+                f"a chunk's first step from the description before it: {text['exact']:.0%} of its integers "
+                f"exactly, median error {text['median_error']:g} bins\n"
+            )
     for line in target_lines(report):
         out.write(line + "\n")
 
