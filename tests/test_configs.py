@@ -107,6 +107,33 @@ def test_learning_benchmark_config_layers_on_the_quickstart(tmp_path):
     assert representation.horizon == 8
 
 
+def test_the_bench_checkpoints_configs_change_only_what_they_say(tmp_path):
+    """configs/examples/quickstart_vla0.yaml (the quickstart as VLA-0) and quickstart_every_step.yaml (the learning
+    benchmark's recipe on the quickstart's demos): the checkpoints docs/performance.md measures decoding on."""
+    from clap_lightning.representations import Vla0Representation
+
+    quickstart = ["--config", str(CONFIGS / "quickstart.yaml")]
+    vla0 = build_cli([*quickstart, "--config", str(CONFIGS / "examples" / "quickstart_vla0.yaml")], run=False)
+    assert type(vla0.model.representation) is Vla0Representation and vla0.model.representation.horizon == 8
+    assert vla0.datamodule.train_stride == 8 and vla0.trainer.max_epochs == 60
+    (checkpoints,) = [c for c in vla0.trainer.callbacks if type(c).__name__ == "ModelCheckpoint"]
+    assert Path(checkpoints.dirpath).parts[-2:] == ("quickstart_vla0", "checkpoints")
+    every = [*quickstart, "--config", str(CONFIGS / "examples" / "learning_benchmark.yaml")]
+    every += ["--config", str(CONFIGS / "examples" / "quickstart_every_step.yaml")]
+    cli = build_cli(every, run=False)
+    data = cli.datamodule
+    assert data.train_stride == 1 and not data.state and cli.trainer.max_steps == 1500
+    assert Path(data.source.root).name == "simulator_demos" and data.source.recording.init_states == [
+        0,
+        1,
+        2,
+        3,
+    ]
+    assert cli.model.representation.fixed_width
+    scheduler = cli.model.scheduler_factory(torch.optim.SGD([torch.zeros(1, requires_grad=True)], lr=1.0))
+    assert scheduler.total_steps == 1500
+
+
 @pytest.mark.parametrize("base", ["quickstart.yaml", "qwen3_5-0.8b-clap.yaml"])
 def test_clap_suffix_example_swaps_only_the_representation(base, tiny_model_dir, data_dir, tmp_path):
     from clap_lightning.representations import ClapSuffixRepresentation
