@@ -153,6 +153,9 @@ def test_integer_drafter_completes_to_nearest_and_extrapolates():
     # linear extrapolation fits best: 130 and 1000, and the eighth integer is the last
     assert tokens == [11, 13, 10, 1, 11, 10, 10, 10]
     assert drafter.draft(done, None, "12", limit=3) == [19, 1, 11]  # "12" completes to the nearest: 129
+    # an accelerating dimension (steps of 10, 20, 30): the quadratic fit predicts 200, the linear one 190
+    longer = IntegerDrafter(ids, num_integers=10, action_dim=2, num_bins=1000)
+    assert longer.predict([100, 1000, 110, 1000, 130, 1000, 160, 1000], None, 1) == [200]
     # a reference chunk (the previous query) at the step shift that fits best
     assert drafter.draft([120, 1000], [100, 1000, 120, 1000, 140, 1000, 160, 1000], "", limit=4) == [
         11,

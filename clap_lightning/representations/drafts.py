@@ -5,7 +5,7 @@ constrained greedy decoding would have chosen, so a bad draft costs nothing but 
 
 Each segment drafts its own span (``Segment.draft``) with these helpers:
 - integers (``Integers``): the next integers predicted from the chunk written so far (the same dimension one
-  step earlier, constant or linearly extrapolated: robot actions are smooth), from a reference chunk (the
+  step earlier, constant or extrapolated linearly or quadratically: robot actions are smooth), from a reference chunk (the
   previous query of the same observation stream, at the step shift that fits best) or, for the first step, from
   what the text before the integers states (``Segment.implied``: CLAP's description gives each dimension's sum
   over the chunk, so its mean step); the integer being written is completed to the nearest value with its
@@ -76,6 +76,8 @@ class IntegerDrafter:
             sources.append(("constant", None))
             if k >= 2 * d:
                 sources.append(("linear", None))
+            if k >= 3 * d:
+                sources.append(("quadratic", None))
         ref = reference or []
         if ref:
             steps = self.num_integers // d
@@ -123,6 +125,8 @@ class IntegerDrafter:
             return values[j - d] if j >= d else None
         if j < 2 * d:
             return values[j - d] if j >= d else None
+        if kind == "quadratic" and j >= 3 * d:  # the step-to-step change changing at a constant rate
+            return min(max(3 * values[j - d] - 3 * values[j - 2 * d] + values[j - 3 * d], 0), self.num_bins)
         return min(max(2 * values[j - d] - values[j - 2 * d], 0), self.num_bins)
 
     def draft(
