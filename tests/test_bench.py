@@ -85,8 +85,13 @@ def test_bench_gives_a_state_prompted_policy_the_episodes_states(checkpoint):
     # stride 2: the frames a policy executing 2-step chunks is queried at, cycling over the 5 steps
     strided = _observations(policy, data, 0, 4, stride=2)
     assert [list(o.state) for o in strided] == [list(states[t]) for t in (0, 2, 4, 1)]
+    # from step 3: the walk starts mid-episode
+    started = _observations(policy, data, 0, 3, stride=2, start=3)
+    assert [list(o.state) for o in started] == [list(states[t]) for t in (3, 0, 2)]
     with pytest.raises(ValueError, match="bench --stride must be >= 1"):
         bench_policy(policy, data, queries=1, warmup=0, stride=0)
+    with pytest.raises(ValueError, match="bench --start 5: episode 0 of .* has 5 steps"):
+        _observations(policy, data, 0, 1, start=5)
 
 
 def test_integer_predictability_counts_exact_draft_hits():
@@ -102,6 +107,7 @@ def test_integer_predictability_counts_exact_draft_hits():
         representation=Vla0Representation(), ids=None, decode=lambda row: " ".join(map(str, row))
     )
     hits = integer_predictability(policy, [[chunk], [chunk]])
+    assert hits["identical_consecutive"] == 1.0  # the same chunk for both queries
     assert hits["cold"] == pytest.approx(49 / 55)
     assert hits["stream"] == pytest.approx(1.0)
     assert hits["cold_per_dim"][1] == pytest.approx(7 / 8) and hits["cold_per_dim"][0] == 1.0
@@ -154,3 +160,11 @@ def test_bench_names_the_strides_target_and_what_decides_it():
         "target at stride 1: fast (stream) <= 0.25x of plain generate: 0.20x, met"
     )
     assert target_lines({"stride": 4, "methods": methods}) == []  # no target at that stride
+    # a stream ratio met by a model that wrote one chunk for most frames says so
+    blind = {"stride": 1, "methods": methods, "integer_predictability": {"identical_consecutive": 0.8}}
+    assert (
+        len(target_lines(blind)) == 2
+        and "80% of consecutive queries wrote the identical chunk" in (target_lines(blind)[1])
+    )
+    tracking = {"stride": 1, "methods": methods, "integer_predictability": {"identical_consecutive": 0.1}}
+    assert len(target_lines(tracking)) == 1

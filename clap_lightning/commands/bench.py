@@ -16,6 +16,7 @@ def bench(
     output: str | None = None,
     compile: bool = False,
     stride: int = 1,
+    start: int = 0,
 ) -> dict:
     """Measure decoding latency, forward passes and tokens/s of each decoding path.
 
@@ -36,6 +37,8 @@ def bench(
         stride: steps between the episode frames of consecutive queries (and of a batch's rows): 1 queries
             every step; the policy's action horizon queries where a policy executing whole chunks is queried.
             Stream drafts come from the previous query, so acceptance depends on it.
+        start: the episode step of the first query (the first steps of a LIBERO episode barely move the
+            robot: a walk from mid-episode measures a model that must follow the frames).
     """
     import torch
 
@@ -55,4 +58,5 @@ def bench(
         output=output,
         label=str(checkpoint),
         stride=stride,
+        start=start,
     )

@@ -43,13 +43,14 @@ def bench_policy(
     output: str | None = None,
     label: str = "",
     stride: int = 1,
+    start: int = 0,
 ) -> dict:
     """Measure a policy's decoding paths (on its device, with its decoding options); the ``bench`` command
     (``clap_lightning.commands.bench``) loads a checkpoint and calls this.
 
     Args:
         policy: the ``Policy`` to measure.
-        data, episode, queries, warmup, batch_size, output, stride: as in the ``bench`` command.
+        data, episode, queries, warmup, batch_size, output, stride, start: as in the ``bench`` command.
         methods: the decoding paths to run (names as printed); None runs all. ``generate+grammar`` always
             runs: it is the reference of the identical column.
         equal_lengths: plain ``generate`` writes at least as many tokens per query as the reference did (for
@@ -62,7 +63,9 @@ def bench_policy(
     count = warmup + queries
     if stride < 1:
         raise ValueError(f"bench --stride must be >= 1, got {stride}")
-    observations = _observations(policy, data, episode, count * batch_size, stride)
+    if start < 0:
+        raise ValueError(f"bench --start must be >= 0, got {start}")
+    observations = _observations(policy, data, episode, count * batch_size, stride, start)
     batches = [observations[i * batch_size : (i + 1) * batch_size] for i in range(count)]
     inputs = [policy.prompt_inputs(b) for b in batches]
     model = policy.backbone.model
@@ -159,6 +162,7 @@ def bench_policy(
         "warmup": warmup,
         "batch_size": batch_size,
         "stride": stride,
+        "start": start,
         "compile": policy.compile,
         "representation": type(policy.representation).__name__,
         "methods": results,
@@ -213,7 +217,15 @@ def integer_predictability(policy, queries: list[list[list[int]]]) -> dict | Non
         "cold_per_dim": [float(np.mean(h)) if h else None for h in per_dim],
         "median_step_change_per_dim": np.median(np.abs(np.diff(steps, axis=1)), axis=(0, 1)).tolist(),
         "first_step_from_text": _first_step_from_text(policy, queries, chunks, dim),
+        # a model that writes the same chunk for different frames makes stream drafts right for no merit
+        "identical_consecutive": _identical_consecutive(chunks),
     }
+
+
+def _identical_consecutive(chunks: list[list[list[int]]]) -> float | None:
+    """The fraction of consecutive queries (per row) whose chunks are identical, None for a single query."""
+    pairs = [chunks[q][r] == chunks[q - 1][r] for q in range(1, len(chunks)) for r in range(len(chunks[q]))]
+    return sum(pairs) / len(pairs) if pairs else None
 
 
 def _first_step_from_text(policy, queries, chunks, dim: int) -> dict | None:
@@ -241,9 +253,9 @@ def _first_step_from_text(policy, queries, chunks, dim: int) -> dict | None:
     return {"exact": float(np.mean([e == 0 for e in errors])), "median_error": float(np.median(errors))}
 
 
-def _observations(policy, data: str | None, episode: int, count: int, stride: int = 1):
-    """The queries' observations: an episode's frames ``stride`` steps apart (and robot states, for a policy
-    whose prompt carries them), or random frames (and mid-range states)."""
+def _observations(policy, data: str | None, episode: int, count: int, stride: int = 1, start: int = 0):
+    """The queries' observations: an episode's frames ``stride`` steps apart from step ``start`` (and robot
+    states, for a policy whose prompt carries them), or random frames (and mid-range states)."""
     import numpy as np
 
     from clap_lightning.observation import Observation
@@ -263,7 +275,9 @@ def _observations(policy, data: str | None, episode: int, count: int, stride: in
     info = episodes[episode]
     states = None if stats is None else source.states(episode)
     # Walk the episode's frames; a short episode is walked again from its start.
-    steps = [(i * stride) % info.length for i in range(count)]
+    if start >= info.length:
+        raise ValueError(f"bench --start {start}: episode {episode} of {data} has {info.length} steps")
+    steps = [(start + i * stride) % info.length for i in range(count)]
     return [
         Observation(*source.frames(episode, t), info.instruction, None if states is None else states[t])
         for t in steps
@@ -318,6 +332,9 @@ def _print(report: dict) -> None:
             f"integers the drafter predicts exactly: cold {hits['cold']:.0%}, "
             f"with the previous query {stream}; cold per dimension {dims}; median change per step (bins) {changes}\n"
         )
+        same = hits.get("identical_consecutive")
+        if same is not None:
+            out.write(f"consecutive queries that wrote the identical chunk: {same:.0%}\n")
         text = hits.get("first_step_from_text")
         if text:
             out.write(
@@ -346,7 +363,14 @@ def target_lines(report: dict) -> list[str]:
         base["latency_s"] / max(base["forward_passes"], 1)
     )
     verdict = "met" if ratio <= limit else "not met"
-    return [
+    lines = [
         f"target at stride {report['stride']}: {method} <= {limit}x of plain generate: {ratio:.2f}x, {verdict} "
         f"({r['passes_per_token']:.2f} passes per token, a pass costing {pass_cost:.2f} generate steps)"
     ]
+    same = (report.get("integer_predictability") or {}).get("identical_consecutive")
+    if method == "fast (stream)" and same is not None and same > 0.5:
+        lines.append(
+            f"  but {same:.0%} of consecutive queries wrote the identical chunk: the previous query drafts a model "
+            "that does not follow the frames; a walk from mid-episode (--start) measures one that must"
+        )
+    return lines
