@@ -122,7 +122,7 @@ def test_the_bench_checkpoints_configs_change_only_what_they_say(tmp_path):
     every += ["--config", str(CONFIGS / "examples" / "quickstart_every_step.yaml")]
     cli = build_cli(every, run=False)
     data = cli.datamodule
-    assert data.train_stride == 1 and not data.state and cli.trainer.max_steps == 1500
+    assert data.train_stride == 1 and not data.state and cli.trainer.max_steps == 3000
     assert Path(data.source.root).name == "simulator_demos" and data.source.recording.init_states == [
         0,
         1,
@@ -131,7 +131,7 @@ def test_the_bench_checkpoints_configs_change_only_what_they_say(tmp_path):
     ]
     assert cli.model.representation.fixed_width
     scheduler = cli.model.scheduler_factory(torch.optim.SGD([torch.zeros(1, requires_grad=True)], lr=1.0))
-    assert scheduler.total_steps == 1500
+    assert scheduler.total_steps == 3000
 
 
 @pytest.mark.parametrize("base", ["quickstart.yaml", "qwen3_5-0.8b-clap.yaml"])

@@ -1,5 +1,5 @@
 # The learning benchmark's recipe (configs/examples/learning_benchmark.yaml: every recorded step, integers
-# zero-padded, images and instruction only) on the quickstart's four demos, for 1500 steps: a policy meant to be
+# zero-padded, images and instruction only) on the quickstart's four demos, for 3000 steps: a policy meant to be
 # queried at every step (temporal ensembling), what `bench --stride 1` measures fast decoding on
 # (docs/performance.md). Layered on both:
 #   python -m clap_lightning fit --config configs/quickstart.yaml \
@@ -9,7 +9,7 @@ model:
     class_path: torch.optim.lr_scheduler.OneCycleLR
     init_args:
       max_lr: 0.003
-      total_steps: 1500
+      total_steps: 3000
       pct_start: 0.1
 data:
   source:
@@ -19,7 +19,7 @@ data:
       recording:
         init_states: [0, 1, 2, 3]
 trainer:
-  max_steps: 1500
+  max_steps: 3000
   default_root_dir: runs/quickstart_every_step
   callbacks:
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint
