@@ -136,7 +136,7 @@ def _decode(size, device, dtype, batch_sizes, compiles, queries) -> list[dict]:
                         "method": method, "seconds": r["latency_s"], "forward_passes": r["forward_passes"],
                         "tokens_per_s": r["tokens_per_s"], "peak_mib": r["peak_memory_mb"],
                         "identical": r["identical_to_grammar_generate"],
-                        "ratio": r["latency_ratio_vs_vla0_generate"] if not compiled else None,
+                        "ratio": r["latency_ratio"] if not compiled else None,
                     }
                 )  # fmt: skip
     del policy

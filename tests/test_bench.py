@@ -33,7 +33,8 @@ def test_bench_runs_every_path_on_the_same_queries(checkpoint, tmp_path):
     for name in ("fast (cold)", "fast (stream)", "fast (cold), full head"):
         assert methods[name]["identical_to_grammar_generate"]
         assert methods[name]["forward_passes"] < methods["generate+grammar"]["forward_passes"]
-    assert methods["generate+digits (VLA-0)"]["latency_ratio_vs_vla0_generate"] == 1.0
+    assert report["baseline"] in ("generate+digits (VLA-0)", "generate+grammar")
+    assert methods[report["baseline"]]["latency_ratio"] == 1.0
     assert (
         json.loads(out.read_text())["methods"]["fast (cold)"]["generated_tokens"]
         == (methods["fast (cold)"]["generated_tokens"])
@@ -138,19 +139,15 @@ def test_bench_reports_how_well_the_description_predicts_a_chunks_first_step():
 def test_bench_names_the_strides_target_and_what_decides_it():
     from clap_lightning.inference.bench import target_lines
 
-    def method(latency, passes, ratio, per_token):
-        return {
-            "latency_s": latency,
-            "forward_passes": passes,
-            "latency_ratio_vs_vla0_generate": ratio,
-            "passes_per_token": per_token,
-        }
+    def method(latency, passes, tokens=200):
+        return {"latency_s": latency, "forward_passes": passes, "generated_tokens": tokens,
+                "passes_per_token": passes / tokens}  # fmt: skip
 
     methods = {
-        "generate+grammar": method(2.0, 200, 1.0, 1.0),
-        "generate+digits (VLA-0)": method(2.0, 200, 1.0, 1.0),
-        "fast (cold)": method(1.2, 80, 0.6, 0.4),
-        "fast (stream)": method(0.4, 25, 0.2, 0.125),
+        "generate+grammar": method(2.0, 200),
+        "generate+digits (VLA-0)": method(2.0, 200, tokens=205),  # as many tokens, within 5 %
+        "fast (cold)": method(1.2, 80),
+        "fast (stream)": method(0.4, 25),
     }
     assert target_lines({"stride": 8, "methods": methods}) == [
         "target at stride 8: fast (cold) <= 0.5x of plain generate: 0.60x, not met "
@@ -158,6 +155,18 @@ def test_bench_names_the_strides_target_and_what_decides_it():
     ]
     assert target_lines({"stride": 1, "methods": methods})[0].startswith(
         "target at stride 1: fast (stream) <= 0.25x of plain generate: 0.20x, met"
+    )
+    # a CLAP model allowed digits only ends at once: the ratio is to constrained generate, and says so
+    short = {
+        **methods,
+        "generate+digits (VLA-0)": method(0.1, 10, tokens=10),
+        "generate+grammar": method(4.0, 200),
+    }
+    lines = target_lines({"stride": 8, "methods": short})
+    assert lines[0].startswith("target at stride 8: fast (cold) <= 0.5x of constrained generate: 0.30x, met")
+    assert lines[1] == (
+        "  (the baseline is constrained generate: plain generate + digits wrote 10 tokens a query, the model's "
+        "answer 200)"
     )
     assert target_lines({"stride": 4, "methods": methods}) == []  # no target at that stride
     # a stream ratio met by a model that wrote one chunk for most frames says so

@@ -149,10 +149,10 @@ def bench_policy(
         for name in paths
     }
     reference = outputs["generate+grammar"]
-    baseline = results.get("generate+digits (VLA-0)", results["generate+grammar"])
+    baseline = baseline_method(results)
     for name, result in results.items():
         result["identical_to_grammar_generate"] = outputs[name] == reference
-        result["latency_ratio_vs_vla0_generate"] = result["latency_s"] / baseline["latency_s"]
+        result["latency_ratio"] = result["latency_s"] / results[baseline]["latency_s"]
         result["passes_per_token"] = result["forward_passes"] / max(result["generated_tokens"], 1)
     report = {
         "checkpoint": label,
@@ -165,6 +165,7 @@ def bench_policy(
         "start": start,
         "compile": policy.compile,
         "representation": type(policy.representation).__name__,
+        "baseline": baseline,
         "methods": results,
         "integer_predictability": integer_predictability(policy, reference),
     }
@@ -172,6 +173,25 @@ def bench_policy(
     if output:
         Path(output).write_text(json.dumps(report, indent=2))
     return report
+
+
+DIGITS = "generate+digits (VLA-0)"
+REFERENCE = "generate+grammar"
+LENGTH_TOLERANCE = 0.05
+"""Plain ``generate`` + digits is the ratios' baseline while it writes as many tokens as the reference (within 5 %):
+a model trained to write text first (CLAP) may end at once when only digits are allowed."""
+
+
+def baseline_method(results: dict) -> str:
+    """The method the latency ratios divide by: plain ``generate`` + digits (what VLA-0 deploys) where it wrote
+    as many tokens as constrained ``generate``, else constrained ``generate`` itself (the same tokens as the fast
+    decoder: plain ``generate`` with the grammar's logits processor)."""
+    digits, reference = results.get(DIGITS), results[REFERENCE]
+    if digits is not None and abs(digits["generated_tokens"] - reference["generated_tokens"]) <= (
+        LENGTH_TOLERANCE * reference["generated_tokens"]
+    ):
+        return DIGITS
+    return REFERENCE
 
 
 def integer_predictability(policy, queries: list[list[list[int]]]) -> dict | None:
@@ -315,11 +335,12 @@ def _print(report: dict) -> None:
         f"bench: {report['representation']} on {report['device']} ({report['threads']} threads), "
         f"batch {report['batch_size']}, mean over {report['queries']} queries after {report['warmup']} warm-up\n"
     )
+    out.write(f"ratio: latency over {report['baseline']}'s\n")
     header = f"{'method':26s} {'latency s':>10s} {'ratio':>6s} {'tokens':>7s} {'passes':>7s} {'pass/tok':>8s} {'tok/s':>7s} {'peak MB':>8s} identical"
     out.write(header + "\n")
     for name, r in report["methods"].items():
         out.write(
-            f"{name:26s} {r['latency_s']:10.3f} {r['latency_ratio_vs_vla0_generate']:6.2f} {r['generated_tokens']:7.1f} "
+            f"{name:26s} {r['latency_s']:10.3f} {r['latency_ratio']:6.2f} {r['generated_tokens']:7.1f} "
             f"{r['forward_passes']:7.1f} {r['passes_per_token']:8.2f} {r['tokens_per_s']:7.1f} {r['peak_memory_mb']:8.0f} "
             f"{r['identical_to_grammar_generate']}\n"
         )
@@ -356,17 +377,26 @@ def target_lines(report: dict) -> list[str]:
     if target is None or target[0] not in report["methods"]:
         return []
     method, limit = target
-    r = report["methods"][method]
-    ratio = r["latency_ratio_vs_vla0_generate"]
-    base = report["methods"].get("generate+digits (VLA-0)", report["methods"]["generate+grammar"])
+    methods = report["methods"]
+    r = methods[method]
+    name = report.get("baseline") or baseline_method(methods)
+    base = methods[name]
+    ratio = r["latency_s"] / base["latency_s"]
     pass_cost = (r["latency_s"] / max(r["forward_passes"], 1)) / (
         base["latency_s"] / max(base["forward_passes"], 1)
     )
     verdict = "met" if ratio <= limit else "not met"
+    of = "plain generate" if name == DIGITS else "constrained generate"
     lines = [
-        f"target at stride {report['stride']}: {method} <= {limit}x of plain generate: {ratio:.2f}x, {verdict} "
+        f"target at stride {report['stride']}: {method} <= {limit}x of {of}: {ratio:.2f}x, {verdict} "
         f"({r['passes_per_token']:.2f} passes per token, a pass costing {pass_cost:.2f} generate steps)"
     ]
+    if name != DIGITS and DIGITS in methods:
+        lines.append(
+            f"  (the baseline is constrained generate: plain generate + digits wrote "
+            f"{methods[DIGITS]['generated_tokens']:.0f} tokens a query, the model's answer "
+            f"{methods[REFERENCE]['generated_tokens']:.0f})"
+        )
     same = (report.get("integer_predictability") or {}).get("identical_consecutive")
     if method == "fast (stream)" and same is not None and same > 0.5:
         lines.append(
