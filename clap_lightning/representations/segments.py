@@ -2,7 +2,8 @@
 
 A representation lists its segments (``Representation.segments``); everything else follows from them: the
 training tokens (``render``), the generation grammar (``options`` / ``feed`` / ``can_end``: what may come next,
-what is forced), the drafts of fast decoding (``draft``) and the parsing of generated text (``take``).
+what is forced), the drafts of fast decoding (``draft``, and ``implied``: what a finished segment says about the
+next ones) and the parsing of generated text (``take``).
 Segments are stateless; the per-row state of a generation is a small object each segment creates (``start``).
 
 Segments know texts; token ids come from ``bind(tokenizer, ids)`` (a copy with its ids filled in), called once

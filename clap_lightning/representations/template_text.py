@@ -6,7 +6,9 @@ the gripper phrase. Generated under ``TemplateText`` the description is always o
 integers inside the span, no phrase out of order or repeated, no missing gripper phrase, no unit after the
 wrong dimension. It walks the tokens the way the tokenizer writes a description, piece by piece (the phrase,
 the space, one token per digit, the unit, the comma); ``bind`` checks that on sample descriptions and refuses
-a tokenizer that merges across those pieces.
+a tokenizer that merges across those pieces. The state keeps what the description said (each dimension's
+signed number, the gripper phrase), from which the fast decoder drafts the integers after it (``implied``, with
+``DescribedBins``).
 """
 
 from __future__ import annotations
@@ -195,7 +197,9 @@ class TemplateText(TextSpan):
     def implied(self, state) -> list[float | None] | None:
         if self.bins is None or state.phase != "done":
             return None
-        if state.implied is None:  # asked at every draft of the integers after it
+        # asked at every draft of the integers after it; a function of the finished state, so caching it on a
+        # state that probes share (grammar._copied) changes nothing they read
+        if state.implied is None:
             state.implied = self.bins(state.said, state.open)
         return state.implied
 
