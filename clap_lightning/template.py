@@ -124,6 +124,18 @@ def describe_chunk(
     ``template_units="raw"`` ignores the declared metres / radians per unit (the gripper convention still holds).
     """
     check_template_options(order, template_units)
+    values, is_open = described_values(chunk, units, template_units)
+    phrases = [phrase(i, values[i]) for i in PHRASE_ORDERS[order] if values[i] != 0]
+    phrases.append(gripper_phrase(is_open))
+    return ", ".join(phrases)
+
+
+def described_values(
+    chunk: np.ndarray, units: ActionUnits = ActionUnits(), template_units: str = "physical"
+) -> tuple[list[int], bool]:
+    """The numbers ``describe_chunk`` says for a (h, 7) chunk (x … yaw, signed; 0 for a dimension it leaves out)
+    and whether its gripper phrase is "open"."""
+    check_template_options("xyz", template_units)
     chunk = np.asarray(chunk, dtype=np.float64)
     if chunk.ndim != 2 or chunk.shape[1] != 7:
         raise ValueError(f"the language-action template needs an (h, 7) chunk, got shape {chunk.shape}")
@@ -133,9 +145,7 @@ def describe_chunk(
     )
     values = [round_half_away(100.0 * meters * v) for v in total[:3]]
     values += [round_half_away(math.degrees(radians * v), 10) for v in total[3:6]]
-    phrases = [phrase(i, values[i]) for i in PHRASE_ORDERS[order] if values[i] != 0]
-    phrases.append(gripper_phrase(units.is_open(float(chunk[-1, 6]))))
-    return ", ".join(phrases)
+    return values, units.is_open(float(chunk[-1, 6]))
 
 
 def described_means(

@@ -282,3 +282,32 @@ def test_a_clap_policy_drafts_the_first_step_from_its_description(tokenizer, ids
     draft = grammar.draft(0, RowHistory(tokens=list(written)), budget=12)
     # x: 0.1 per step -> (0.1 + 0.9375) / 1.875 * 1000 = 553.3; the unsaid dimensions 0 -> 500
     assert tokenizer.decode(draft) == "553 500 500 "
+
+
+def test_a_clap_suffix_policy_drafts_its_description_from_the_integers_before_it(tokenizer, ids):
+    from backbones import TinyBackbone
+    from clap_lightning.actions import ActionStats
+    from clap_lightning.observation import ImagePreprocessing
+    from clap_lightning.policy import Policy
+    from clap_lightning.representations import ClapSuffixRepresentation
+    from clap_lightning.representations.drafts import RowHistory
+    from clap_lightning.spec import DataMetadata
+
+    stats = ActionStats((-0.9375,) * 3 + (-0.375,) * 3 + (-1.0,), (0.9375,) * 3 + (0.375,) * 3 + (1.0,))
+    metadata = DataMetadata(stats, ActionUnits(), ImagePreprocessing(image_size=64), 8)
+    policy = Policy(TinyBackbone(), ClapSuffixRepresentation(), metadata)
+    grammar = policy.grammar()
+    # x bin 553 -> 0.099 per step, 4 cm over 8 steps; z bin 447 -> -0.099, down 4 cm; the rest 0; 1000 -> close
+    chunk = " ".join(["553 500 447 500 500 500 1000"] * 8)
+    written = encode(tokenizer, chunk + "\nmove forward")
+    grammar.start(1)
+    for token in written:
+        grammar.advance(0, token)
+    draft = grammar.draft(0, RowHistory(tokens=list(written)), budget=40)
+    assert tokenizer.decode(draft) == " 4 cm, move down 4 cm, close gripper<|im_end|>"
+    # a description that went another way is not drafted from the chunk
+    other = encode(tokenizer, chunk + "\nmove back")
+    grammar.start(1)
+    for token in other:
+        grammar.advance(0, token)
+    assert "4 cm" not in tokenizer.decode(grammar.draft(0, RowHistory(tokens=list(other)), budget=40))

@@ -6,8 +6,14 @@ import numpy as np
 
 from clap_lightning.plugins import records_init_args
 from clap_lightning.representations.base import ACTION_DIM, HORIZON, NUM_BINS, UNMASKED_PROB, Representation
-from clap_lightning.representations.clap import check_clap_options, description_span, template_limits
+from clap_lightning.representations.clap import (
+    check_clap_options,
+    described_bins,
+    description_span,
+    template_limits,
+)
 from clap_lightning.representations.segments import Literal, Segment
+from clap_lightning.representations.template_text import DescribedBins
 from clap_lightning.template import ActionUnits, describe_chunk
 
 
@@ -71,14 +77,21 @@ class ClapSuffixRepresentation(Representation):
     def reasoning(self, chunk: np.ndarray, units: ActionUnits) -> str:
         return describe_chunk(chunk, units, self.template_order, self.template_units)
 
-    def segments(self, limits: tuple[int, ...] | None = None) -> list[Segment]:
+    def segments(
+        self, limits: tuple[int, ...] | None = None, bins: DescribedBins | None = None
+    ) -> list[Segment]:
         return [
             self.integers(),
             Literal("\n"),
             description_span(
-                self.description_grammar, self.max_description_tokens, self.template_order, limits=limits
+                self.description_grammar,
+                self.max_description_tokens,
+                self.template_order,
+                limits=limits,
+                bins=bins,
             ),
         ]
 
     def generation_segments(self, stats, units: ActionUnits) -> list[Segment]:
-        return self.segments(template_limits(self, stats, units))
+        # bins: the description is drafted from the integers written before it
+        return self.segments(template_limits(self, stats, units), described_bins(self, stats, units))

@@ -32,6 +32,7 @@ class RowHistory:
     reference: list[int] | None = None  # the previous query's generated ids for this stream
     reference_states: list | None = None  # each grammar segment's final state over ``reference``
     implied: list[float | None] | None = None  # per action dimension, what the row's earlier segments state
+    chunk: list[int] | None = None  # the integers of the whole chunk, once an earlier segment wrote them
 
 
 def written(value: int, width: int | None = None) -> str:

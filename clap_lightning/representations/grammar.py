@@ -169,9 +169,10 @@ class ActionGrammar:
             i = state.index
             reference = history.reference_states[i] if history.reference_states else None
             # what the finished segments before this one state about it (the latest that says anything)
-            earlier = zip(self.segments[:i][::-1], state.states[:i][::-1], strict=True)
+            earlier = list(zip(self.segments[:i][::-1], state.states[:i][::-1], strict=True))
             implied = next((v for s, st in earlier if (v := s.implied(st))), None)
-            seen = dataclasses.replace(history, tokens=history.tokens + out, implied=implied)
+            chunk = next((v for s, st in earlier if (v := s.stated_chunk(st))), None)
+            seen = dataclasses.replace(history, tokens=history.tokens + out, implied=implied, chunk=chunk)
             proposal = self.segments[i].draft(state.states[i], reference, seen, budget - len(out))
             taken = 0
             for token in proposal[: budget - len(out)]:

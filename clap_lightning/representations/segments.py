@@ -96,6 +96,11 @@ class Segment(ABC):
         later segments start from it (``RowHistory.implied``)."""
         return None
 
+    def stated_chunk(self, state) -> list[int] | None:
+        """The integers of the whole chunk this segment has written (``Integers``, once complete), else None.
+        Drafts of later segments describe it (``RowHistory.chunk``: a description after the integers)."""
+        return None
+
     def draft(self, state, reference, row: RowHistory, budget: int) -> list[int]:
         """Tokens that probably continue the segment (checked by the grammar; may run into the next segments).
 
@@ -326,6 +331,13 @@ class Integers(Segment):
 
     def vocabulary(self) -> set[int]:
         return {*self.ids.digits, self.ids.space}
+
+    def stated_chunk(self, state) -> list[int] | None:
+        values = state.values + ([int(state.current)] if state.current else [])
+        complete = len(values) == self.count and (
+            not self.fixed_width or len(state.current) in (0, self.width)
+        )
+        return values if complete else None
 
     def draft(self, state, reference, row: RowHistory, budget: int) -> list[int]:
         drafter = IntegerDrafter(self.ids, self.count, self.period, self.max_value, self.width)

@@ -25,6 +25,7 @@ from clap_lightning.template import (
     ActionUnits,
     describe_phrase,
     described_means,
+    described_values,
     gripper_phrase,
     phrase,
 )
@@ -60,6 +61,7 @@ class _Description:
     said: dict[int, int] = field(default_factory=dict)  # each phrased dimension's signed number
     open: bool | None = None  # the gripper phrase's state, once written
     implied: list[float | None] | None = None  # ``TemplateText.implied`` once the description is done
+    written: list[int] = field(default_factory=list)  # the span's tokens so far (drafts from a chunk)
 
 
 @dataclass(frozen=True)
@@ -83,6 +85,11 @@ class DescribedBins:
         means = described_means(said, is_open, self.horizon, self.units, self.template_units)
         bins = self.discretizer.encode(np.asarray([0.0 if m is None else m for m in means]), clip=True)
         return [None if m is None else float(b) for m, b in zip(means, bins, strict=True)]
+
+    def values(self, bins: list[int]) -> tuple[list[int], bool]:
+        """What the description of a chunk written as ``bins`` says (``template.described_values``)."""
+        actions = self.discretizer.decode(np.asarray(bins).reshape(self.horizon, -1))
+        return described_values(actions, self.units, self.template_units)
 
 
 @dataclass(frozen=True)
@@ -203,7 +210,33 @@ class TemplateText(TextSpan):
             state.implied = self.bins(state.said, state.open)
         return state.implied
 
+    def draft(self, state, reference, row, budget: int) -> list[int]:
+        # After the integers (the causal-order control) the description is the chunk's, nearly to the token.
+        if self.bins is not None and row.chunk is not None:
+            tokens = self._description_tokens(*self.bins.values(row.chunk))
+            n = len(state.written)
+            if tokens[:n] == state.written:
+                return tokens[n : n + budget]
+        return super().draft(state, reference, row, budget)
+
+    def _description_tokens(self, values: list[int], is_open: bool) -> list[int]:
+        """The tokens of the description saying ``values`` (x … yaw) and the gripper, piece by piece."""
+        pieces = self.pieces
+        out: list[int] = []
+        for d in [*(d for d in self.order if values[d] != 0), GRIPPER]:
+            sign = (1 if is_open else -1) if d == GRIPPER else (1 if values[d] > 0 else -1)
+            heads = pieces.later_heads if out else pieces.heads
+            out += next(t for t, e in heads if e == d and pieces.signs[t] == sign)
+            if d == GRIPPER:
+                break
+            out += pieces.space
+            out += [self.ids.digits[int(c)] for c in str(abs(values[d]))]
+            out += self._unit_of(d)
+            out += pieces.comma
+        return out + list(pieces.end)
+
     def feed(self, state, token: int) -> None:
+        state.written.append(token)
         pieces = self.pieces
         if state.phase == "head":
             state.prefix.append(token)
