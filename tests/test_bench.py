@@ -134,6 +134,13 @@ def test_bench_reports_how_well_the_description_predicts_a_chunks_first_step():
     row = policy.backbone.tokenizer.encode(text, add_special_tokens=False)
     hits = integer_predictability(policy, [[row]])
     assert hits["first_step_from_text"] == {"exact": 5 / 7, "median_error": 0.0}
+    # the causal-order control writes its description after the integers: nothing predicts their first step
+    from clap_lightning.representations import ClapSuffixRepresentation
+
+    suffix = Policy(TinyBackbone(), ClapSuffixRepresentation(), metadata)
+    text = " ".join(map(str, first * 8)) + "\nmove forward 4 cm, close gripper<|im_end|>"
+    row = suffix.backbone.tokenizer.encode(text, add_special_tokens=False)
+    assert integer_predictability(suffix, [[row]])["first_step_from_text"] is None
 
 
 def test_bench_names_the_strides_target_and_what_decides_it():

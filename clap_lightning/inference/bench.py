@@ -252,7 +252,11 @@ def _first_step_from_text(policy, queries, chunks, dim: int) -> dict | None:
     """How well the text before the integers (CLAP's description: each dimension's mean over the chunk)
     predicts the chunk's first step, the drafter's only basis there on a cold query: exact hits and the median
     error in bins. None where the representation's text states nothing (VLA-0) or the policy has no grammar."""
+    import itertools
+
     import numpy as np
+
+    from clap_lightning.representations.segments import Integers
 
     grammar = getattr(policy, "grammar", None)
     if grammar is None:
@@ -262,9 +266,11 @@ def _first_step_from_text(policy, queries, chunks, dim: int) -> dict | None:
     for rows, values_rows in zip(queries, chunks, strict=True):
         for row, values in zip(rows, values_rows, strict=True):
             states = grammar.walk(row)
-            implied = next(
-                (v for s, st in zip(grammar.segments, states, strict=True) if (v := s.implied(st))), None
+            # the text before the integers (a description after them, the causal-order control's, drafts nothing)
+            before = itertools.takewhile(
+                lambda pair: not isinstance(pair[0], Integers), zip(grammar.segments, states, strict=True)
             )
+            implied = next((v for s, st in before if (v := s.implied(st))), None)
             if implied is None:
                 continue
             errors += [abs(round(v) - values[j]) for j, v in enumerate(implied[:dim]) if v is not None]
