@@ -93,14 +93,17 @@ def largest_values(
         raise ValueError(
             f"largest_values needs 6 dimensions and a positive horizon, got {len(low)}, {horizon}"
         )
-    meters, radians = (
-        (units.meters_per_unit, units.radians_per_unit) if template_units == "physical" else (1.0, 1.0)
-    )
+    meters, radians = _scale(units, template_units)
     largest = [horizon * max(abs(float(a)), abs(float(b))) for a, b in zip(low[:6], high[:6], strict=True)]
     return tuple(
         [round_half_away(100.0 * meters * v) for v in largest[:3]]
         + [round_half_away(math.degrees(radians * v), 10) for v in largest[3:]]
     )
+
+
+def _scale(units: ActionUnits, template_units: str) -> tuple[float, float]:
+    """Metres and radians per action unit as the template speaks them (``raw``: the action values themselves)."""
+    return (units.meters_per_unit, units.radians_per_unit) if template_units == "physical" else (1.0, 1.0)
 
 
 def check_template_options(order: str, template_units: str) -> None:
@@ -140,9 +143,7 @@ def described_values(
     if chunk.ndim != 2 or chunk.shape[1] != 7:
         raise ValueError(f"the language-action template needs an (h, 7) chunk, got shape {chunk.shape}")
     total = chunk[:, :6].sum(axis=0)
-    meters, radians = (
-        (units.meters_per_unit, units.radians_per_unit) if template_units == "physical" else (1.0, 1.0)
-    )
+    meters, radians = _scale(units, template_units)
     values = [round_half_away(100.0 * meters * v) for v in total[:3]]
     values += [round_half_away(math.degrees(radians * v), 10) for v in total[3:6]]
     return values, units.is_open(float(chunk[-1, 6]))
@@ -163,9 +164,7 @@ def described_means(
     each rotation's to ±5 degrees: a prior for drafts, not the chunk's values.
     """
     check_template_options("xyz", template_units)
-    meters, radians = (
-        (units.meters_per_unit, units.radians_per_unit) if template_units == "physical" else (1.0, 1.0)
-    )
+    meters, radians = _scale(units, template_units)
     means: list[float | None] = [said.get(d, 0) / (100.0 * meters) / horizon for d in range(3)]
     means += [math.radians(said.get(d, 0)) / radians / horizon for d in range(3, 6)]
     gripper = None if is_open is None else (units.gripper_open if is_open else units.gripper_close)

@@ -31,6 +31,13 @@ class DigitsOnlyProcessor:
         return masked
 
 
+DIGITS = "generate+digits (VLA-0)"
+REFERENCE = "generate+grammar"
+LENGTH_TOLERANCE = 0.05
+"""Plain ``generate`` + digits is the ratios' baseline while it writes as many tokens as the reference (within 5 %):
+a model trained to write text first (CLAP) may end at once when only digits are allowed."""
+
+
 def bench_policy(
     policy,
     data: str | None = None,
@@ -103,8 +110,8 @@ def bench_policy(
         return rows, policy.last_stats.forward_passes
 
     paths = {
-        "generate+grammar": grammar_generate,
-        "generate+digits (VLA-0)": lambda x, prev, query: plain_generate(x, digits, query),
+        REFERENCE: grammar_generate,
+        DIGITS: lambda x, prev, query: plain_generate(x, digits, query),
         "fast (cold)": lambda x, prev, query: fast(x, prev, False),
         "fast (stream)": lambda x, prev, query: fast(x, prev, True),
         # the LM head over the whole vocabulary in every pass: what the closed head saves, side by side
@@ -114,7 +121,7 @@ def bench_policy(
         unknown = sorted(set(methods) - set(paths))
         if unknown:
             raise ValueError(f"bench methods {unknown} are not among {list(paths)}")
-        paths = {n: run for n, run in paths.items() if n in methods or n == "generate+grammar"}
+        paths = {n: run for n, run in paths.items() if n in methods or n == REFERENCE}
     # The methods take turns query by query, so that a machine that speeds up or slows down (other processes,
     # clocks) shifts every method alike and the ratios stay side by side.
     previous = {name: None for name in paths}
@@ -148,7 +155,7 @@ def bench_policy(
         }
         for name in paths
     }
-    reference = outputs["generate+grammar"]
+    reference = outputs[REFERENCE]
     baseline = baseline_method(results)
     for name, result in results.items():
         result["identical_to_grammar_generate"] = outputs[name] == reference
@@ -173,13 +180,6 @@ def bench_policy(
     if output:
         Path(output).write_text(json.dumps(report, indent=2))
     return report
-
-
-DIGITS = "generate+digits (VLA-0)"
-REFERENCE = "generate+grammar"
-LENGTH_TOLERANCE = 0.05
-"""Plain ``generate`` + digits is the ratios' baseline while it writes as many tokens as the reference (within 5 %):
-a model trained to write text first (CLAP) may end at once when only digits are allowed."""
 
 
 def baseline_method(results: dict) -> str:
@@ -373,8 +373,8 @@ def _print(report: dict) -> None:
 
 
 TARGETS = {8: ("fast (cold)", 0.5), 1: ("fast (stream)", 0.25)}
-"""The fast decoder's latency targets against plain ``generate`` by query stride: every 8 steps (a chunk executed
-whole) the cold path at most 0.5×; every step (temporal ensembling) the stream path at most 0.25×."""
+"""The fast decoder's latency targets against the baseline (``baseline_method``) by query stride: every 8 steps (a
+chunk executed whole) the cold path at most 0.5×; every step (temporal ensembling) the stream path at most 0.25×."""
 
 
 def target_lines(report: dict) -> list[str]:
