@@ -27,6 +27,7 @@ class TinyBackbone(HFBackbone):
         freeze_vision: keep the vision tower's weights fixed.
         pretrained: load the built (random) weights; False builds from the config only (the released sizes
             always are).
+        attn_implementation: ``sdpa``, ``eager`` or None for the library's choice (as ``HFBackbone``).
     """
 
     def __init__(
@@ -39,6 +40,7 @@ class TinyBackbone(HFBackbone):
         gradient_checkpointing: bool = False,
         freeze_vision: bool = False,
         pretrained: bool = True,
+        attn_implementation: str | None = None,
     ) -> None:
         import contextlib
 
@@ -62,6 +64,7 @@ class TinyBackbone(HFBackbone):
                     lora=lora,
                     gradient_checkpointing=gradient_checkpointing,
                     freeze_vision=freeze_vision,
+                    attn_implementation=attn_implementation,
                     pretrained=pretrained and not real,  # no weights are written for those
                 )
         finally:

@@ -1,0 +1,481 @@
+"""Where a training step's time goes on this CPU, and the step's speed options side by side in one run.
+
+The benchmark's recipe (``configs/quickstart.yaml`` + ``configs/examples/learning_benchmark.yaml``: the ``small``
+tiny model, CLAP with zero-padded integers, every recorded step, batch 4) on recorded demos (``--data``, recorded
+first when absent). Prints:
+
+- the step's parts at ``--batch_size``: forward and backward of the vision tower, the gated-DeltaNet layers, the
+  attention layers, the rest of the decoder (MLPs, norms, embeddings), the LM head with its cross-entropy, then the
+  optimizer (clipping, AdamW) and the data (collating a batch), in ms per step and share of the step;
+- the step's FLOPs (matmuls counted by ``torch.utils.flop_counter``, attention's quadratic terms by formula) against
+  this CPU's measured matmul rate (a large square GEMM and the decoder's own shapes): the roofline, the least time
+  a step of these FLOPs can take here;
+- samples/s of each variant (``--variants``: the recipe's options a user sets in YAML, each against today's
+  recipe) and of each batch size (``--batch_sizes``), the variants taking turns step by step so that a drifting
+  machine slows them alike; ``--compile true`` adds ``torch.compile`` of the decoder's forward (its compile time
+  printed apart).
+
+::
+
+    python benchmarks/bench_train.py [--data data/simulator_demos] [--batch_sizes '[4, 8, 16, 32]'] [--compile true]
+"""
+
+from __future__ import annotations
+
+import statistics
+import sys
+import time
+from contextlib import contextmanager
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # bench_learning's LightningCLI call
+
+RECIPE = ["--config", "configs/quickstart.yaml", "--config", "configs/examples/learning_benchmark.yaml"]
+"""The learning benchmark's recipe, as ``bench_learning.py`` and ``bench_layouts.py`` train it."""
+
+FAST = [
+    "--model.optimizer.init_args.fused=true",
+    "--model.loss_chunk_size=null",
+]
+"""The options this benchmark found faster at the same samples and targets (see docs/learning.md)."""
+
+FITS: dict[str, list[str]] = {
+    "today's recipe": [],
+    "fast options": FAST,
+    "fast options + one data worker": [*FAST, "--data.num_workers=1"],
+}
+"""``Trainer.fit`` runs compared end to end (data loading and collation in the loop)."""
+
+VARIANTS: dict[str, list[str]] = {
+    "today's recipe": [],
+    "fused AdamW": ["--model.optimizer.init_args.fused=true"],
+    "loss in one piece": ["--model.loss_chunk_size=null"],
+    "eager attention": ["--model.backbone.init_args.attn_implementation=eager"],
+    "all of the above but eager": FAST,
+}
+"""Named variants: LightningCLI overrides on top of ``RECIPE``."""
+
+
+def build(data: str, batch_size: int, overrides: list[str]):
+    """(module, datamodule) of the recipe with ``overrides``, the datamodule set up on ``data``'s demos."""
+    from bench_learning import project_cli
+
+    cli = project_cli(
+        [
+            *RECIPE,
+            "--data.source.init_args.root", data,
+            "--data.source.init_args.recording.init_states=[0, 1, 2, 3]",
+            f"--data.batch_size={batch_size}",
+            "--trainer.logger=false",
+            "--trainer.callbacks=[]",
+            *overrides,
+        ],
+        run=False,
+    )  # fmt: skip
+    module, datamodule = cli.model, cli.datamodule
+    datamodule.setup("fit")
+    module.metadata = datamodule.metadata()
+    datamodule.collate_fns = {"train": module.collator(train=True)}
+    return module, datamodule
+
+
+class Trainee:
+    """One variant's module, optimizer and batches, stepping as ``Trainer.fit`` does (loss, backward, clipping at
+    1.0, the optimizer step).
+
+    Args:
+        module: a ``VLAModule`` with its metadata.
+        batches: collated training batches, taken in turn.
+        collate_s: seconds the collation of one batch took.
+        compile: ``torch.compile`` the decoder's forward (its backward through AOTAutograd), compiled by a first
+            step here (``compile_s``).
+    """
+
+    def __init__(self, module, batches: list[dict], collate_s: float = 0.0, compile: bool = False):
+        import torch
+
+        self.module, self.batches, self.collate_s = module, batches, collate_s
+        self.module.train()
+        optimizers = self.module.configure_optimizers()
+        self.optimizer = optimizers["optimizer"] if isinstance(optimizers, dict) else optimizers
+        self.turn, self.compile_s = 0, 0.0
+        if compile:
+            model = self.module.backbone.base_model.model
+            model.forward = torch.compile(model.forward, dynamic=False)
+            start = time.perf_counter()
+            self.step()
+            self.compile_s = time.perf_counter() - start
+
+    @classmethod
+    def of_recipe(cls, data: str, batch_size: int, overrides: list[str], batches: int, compile: bool = False):
+        """The recipe with ``overrides`` on ``data``'s demos, its first ``batches`` batches collated."""
+        import torch
+
+        torch.manual_seed(0)
+        module, datamodule = build(data, batch_size, overrides)
+        loader = iter(datamodule.train_dataloader())
+        start = time.perf_counter()
+        collated = [next(loader) for _ in range(batches)]
+        return cls(module, collated, (time.perf_counter() - start) / batches, compile=compile)
+
+    def step(self, parts: dict | None = None) -> float:
+        import torch
+
+        batch = self.batches[self.turn % len(self.batches)]
+        self.turn += 1
+        start = time.perf_counter()
+        loss = self.module.forward_loss(batch)[0]
+        forward = time.perf_counter()
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        backward = time.perf_counter()
+        torch.nn.utils.clip_grad_norm_(self.module.parameters(), 1.0)
+        self.optimizer.step()
+        end = time.perf_counter()
+        if parts is not None:
+            parts.setdefault("backward_span", []).append((forward, backward))
+            for name, seconds in (("forward", forward - start), ("backward", backward - forward), ("optimizer", end - backward)):
+                parts.setdefault(name, []).append(seconds)
+        return end - start
+
+
+def module_groups(module) -> dict[str, list]:
+    """The backbone's modules by part: vision tower, DeltaNet and attention layers, the LM head."""
+    model = module.backbone.base_model
+    layers = model.model.language_model.layers
+    return {
+        "vision tower": [model.model.visual],
+        "gated DeltaNet": [layer.linear_attn for layer in layers if hasattr(layer, "linear_attn")],
+        "attention": [layer.self_attn for layer in layers if hasattr(layer, "self_attn")],
+        "LM head + cross-entropy": [module.backbone.output_embeddings()],
+    }
+
+
+class _Stamp:
+    """An identity in the autograd graph whose backward records when the gradient reached it."""
+
+    @staticmethod
+    def apply(tensor, clock: dict, key: str):
+        import torch
+
+        class Stamp(torch.autograd.Function):
+            @staticmethod
+            def forward(ctx, x):
+                return x.view_as(x)
+
+            @staticmethod
+            def backward(ctx, grad):
+                clock.setdefault(key, []).append(time.perf_counter())
+                return grad
+
+        return Stamp.apply(tensor) if tensor.requires_grad else tensor
+
+
+@contextmanager
+def timed_modules(groups: dict[str, list], totals: dict[str, float], clocks: list):
+    """Adds each group's forward seconds to ``totals`` (``<group> forward``, from its pre-hook to its hook) and
+    appends ``(group, clock)`` to ``clocks``: the times the gradient reached each module's output (``out``) and its
+    hidden-state input (``in``), stamped by identities in the autograd graph (the CPU's autograd runs one node at a
+    time, in the calling thread)."""
+    handles = []
+    for name, modules in groups.items():
+        for m in modules:
+            clock: dict = {}
+
+            def pre(_m, args, kwargs, clock=clock):
+                clock["f"] = time.perf_counter()
+                if args and hasattr(args[0], "requires_grad"):
+                    return (_Stamp.apply(args[0], clock, "in"), *args[1:]), kwargs
+                if "hidden_states" in kwargs:
+                    return args, {**kwargs, "hidden_states": _Stamp.apply(kwargs["hidden_states"], clock, "in")}
+                return None
+
+            def post(_m, _args, output, name=name, clock=clock):
+                totals[f"{name} forward"] = totals.get(f"{name} forward", 0.0) + time.perf_counter() - clock["f"]
+                if hasattr(output, "requires_grad"):
+                    return _Stamp.apply(output, clock, "out")
+                if isinstance(output, tuple) and output and hasattr(output[0], "requires_grad"):
+                    return (_Stamp.apply(output[0], clock, "out"), *output[1:])
+                if isinstance(output, dict):  # a ModelOutput (the vision tower's): each tensor field
+                    for key, value in list(output.items()):
+                        if hasattr(value, "requires_grad"):
+                            output[key] = _Stamp.apply(value, clock, "out")
+                    return output
+                return None
+
+            handles += [m.register_forward_pre_hook(pre, with_kwargs=True), m.register_forward_hook(post)]
+            clocks.append((name, clock))
+    try:
+        yield
+    finally:
+        for handle in handles:
+            handle.remove()
+
+
+def breakdown(trainee: Trainee, steps: int) -> dict[str, float]:
+    """Milliseconds per step of each part: module hooks in some steps, the step's phases from plain steps."""
+    totals: dict[str, float] = {}
+    clocks: list = []
+    hooked: dict[str, list] = {}
+    with timed_modules(module_groups(trainee.module), totals, clocks):
+        for _ in range(steps):
+            trainee.step(hooked)
+    backward_ms: dict[str, float] = {}
+    for name, clock in clocks:
+        ins, outs = clock.get("in", []), clock.get("out", [])
+        if name == "vision tower":  # first in the graph: its backward ends with the step's
+            ends = [end for _, end in hooked["backward_span"]]
+            firsts = {min(e for e in ends if e >= o): o for o in sorted(outs, reverse=True)}
+            spans = [end - first for end, first in firsts.items()]  # from its first output's gradient
+        elif name.startswith("LM head"):  # the loss's backward starts the step's; the head's chunks run first
+            spans = [max(i for i in ins if s <= i <= e) - s for s, e in hooked["backward_span"]]
+        else:
+            spans = [i - o for o, i in zip(outs, ins)]
+        backward_ms[name] = backward_ms.get(name, 0.0) + 1000 * sum(spans) / steps
+    # forward_loss minus the backbone's forward: the LM head and its cross-entropy (the head's hooks would also
+    # count its recomputation inside the backward)
+    hidden: list[float] = []
+    backbone = trainee.module.backbone
+    original = backbone.hidden_states
+
+    def clocked(**inputs):
+        start = time.perf_counter()
+        out = original(**inputs)
+        hidden.append(time.perf_counter() - start)
+        return out
+
+    backbone.hidden_states = clocked
+    plain: dict[str, list] = {}
+    try:
+        for _ in range(steps):
+            trainee.step(plain)
+    finally:
+        del backbone.hidden_states
+    forward = 1000 * statistics.mean(plain["forward"])
+    backward = 1000 * statistics.mean(plain["backward"])
+    hooked_forward = 1000 * statistics.mean(hooked["forward"])
+    hooked_backward = 1000 * statistics.mean(hooked["backward"])
+    groups = ("vision tower", "gated DeltaNet", "attention")
+    # the hooks' own cost is spread over the parts in proportion: they are scaled to the plain phases
+    parts = {f"{g} forward": 1000 * totals.get(f"{g} forward", 0.0) / steps * forward / hooked_forward for g in groups}
+    parts["LM head + cross-entropy forward"] = forward - 1000 * statistics.mean(hidden)
+    parts["rest of the decoder forward"] = forward - sum(parts.values())
+    back = {f"{g} backward": backward_ms.get(g, 0.0) * backward / hooked_backward for g in (*groups, "LM head + cross-entropy")}
+    back["rest of the decoder backward"] = backward - sum(back.values())
+    parts.update(back)
+    parts["optimizer (clipping, AdamW)"] = 1000 * statistics.mean(plain["optimizer"])
+    parts["data (collating a batch)"] = 1000 * trainee.collate_s
+    return parts
+
+
+def attention_flops(module, batch: dict) -> float:
+    """Forward + backward FLOPs of the full-attention layers' quadratic terms (QKᵀ and AV; the backward twice the
+    forward; causal, so half of the square), which ``FlopCounterMode`` does not count for the CPU kernel."""
+    text = module.backbone.base_model.config.text_config
+    layers = sum(t == "full_attention" for t in text.layer_types)
+    width = text.num_attention_heads * text.head_dim
+    rows, length = batch["input_ids"].shape
+    forward = 2 * 2 * rows * length * length * width / 2 * layers
+    return 3 * forward
+
+
+def step_flops(trainee: Trainee) -> float:
+    """FLOPs of one training step (forward and backward), matmuls counted, attention's quadratic terms added."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    batch = trainee.batches[0]
+    with FlopCounterMode(display=False) as counter:
+        loss = trainee.module.forward_loss(batch)[0]
+        loss.backward()
+    trainee.optimizer.zero_grad(set_to_none=True)
+    return counter.get_total_flops() + attention_flops(trainee.module, batch)
+
+
+def matmul_rate(shapes: list[tuple[int, int, int]], repeats: int = 20) -> float:
+    """GFLOP/s of float32 matmuls of ``shapes`` ((m, k, n) each), best of ``repeats``."""
+    import torch
+
+    flops, best = 0.0, 0.0
+    for m, k, n in shapes:
+        a, b = torch.randn(m, k), torch.randn(k, n)
+        for _ in range(3):
+            a @ b
+        times = []
+        for _ in range(repeats):
+            start = time.perf_counter()
+            a @ b
+            times.append(time.perf_counter() - start)
+        flops += 2 * m * k * n
+        best += min(times)
+    return flops / best / 1e9
+
+
+def race(trainees: dict[str, Trainee], steps: int, warmup: int = 2) -> dict[str, float]:
+    """Median seconds per step of each trainee, taking turns step by step."""
+    for trainee in trainees.values():
+        for _ in range(warmup):
+            trainee.step()
+    times: dict[str, list[float]] = {name: [] for name in trainees}
+    for _ in range(steps):
+        for name, trainee in trainees.items():
+            times[name].append(trainee.step())
+    return {name: statistics.median(t) for name, t in times.items()}
+
+
+def fit_rate(data: str, overrides: list[str], steps: int, warmup: int = 3) -> float:
+    """Samples/s of ``Trainer.fit`` on the recipe with ``overrides`` (the data loader, collation and logging
+    included; checkpointing off), timed from the first step after ``warmup`` to the last."""
+    import lightning as L
+
+    from bench_learning import project_cli
+
+    class Clock(L.Callback):
+        def on_train_batch_start(self, trainer, pl_module, batch, batch_idx):
+            if trainer.global_step == warmup:
+                self.start = time.perf_counter()
+
+        def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx):
+            self.end, self.rows = time.perf_counter(), batch["input_ids"].shape[0]
+
+    cli = project_cli(
+        [
+            *RECIPE,
+            "--data.source.init_args.root", data,
+            "--data.source.init_args.recording.init_states=[0, 1, 2, 3]",
+            "--trainer.logger=false",
+            "--trainer.callbacks=[]",
+            "--trainer.enable_checkpointing=false",
+            "--trainer.enable_progress_bar=false",
+            "--trainer.enable_model_summary=false",
+            f"--trainer.max_steps={warmup + steps}",
+            *overrides,
+        ],
+        run=False,
+    )  # fmt: skip
+    clock = Clock()
+    cli.trainer.callbacks.append(clock)
+    cli.trainer.fit(cli.model, datamodule=cli.datamodule)
+    return steps * clock.rows / (clock.end - clock.start)
+
+
+def bench_train(
+    data: str = "data/simulator_demos",
+    batch_size: int = 4,
+    batch_sizes: list[int] = [4, 8, 16, 32],  # noqa: B006 (jsonargparse reads the default)
+    variants: list[str] | None = None,
+    steps: int = 8,
+    threads: int | None = None,
+    compile: bool = False,
+    fit_steps: int = 20,
+    fit_repeats: int = 2,
+    output: str | None = None,
+) -> dict:
+    """Print the step's parts, its roofline, and samples/s of each variant and batch size.
+
+    Args:
+        data: root of the recorded demos (the quickstart's: libero_spatial task 0, init states 0-3; recorded when
+            absent).
+        batch_size: the recipe's batch (the breakdown's and the variants').
+        batch_sizes: batch sizes timed with today's recipe and with the fast options (``FAST``).
+        variants: names in ``VARIANTS`` (None: all).
+        steps: timed steps per variant (after 2 warm-up steps each).
+        threads: torch threads (None: torch's default, one per core).
+        compile: also time ``torch.compile`` of the decoder's forward (its backward through AOTAutograd).
+        fit_steps: timed steps of each ``Trainer.fit`` run in ``FITS`` (0 skips them).
+        fit_repeats: runs of each, in turn.
+        output: a JSON file for the results.
+    """
+    import torch
+
+    if threads is not None:
+        torch.set_num_threads(threads)
+    names = list(VARIANTS) if variants is None else variants
+    unknown = [n for n in names if n not in VARIANTS]
+    if unknown:
+        raise ValueError(f"unknown variants {unknown}; choose from {list(VARIANTS)}")
+    results: dict = {"threads": torch.get_num_threads(), "batch_size": batch_size}
+
+    today = Trainee.of_recipe(data, batch_size, [], batches=steps)
+    parts = breakdown(today, steps)
+    total = sum(v for k, v in parts.items() if not k.startswith("data"))
+    print(f"\nthe recipe's step at batch {batch_size}, {torch.get_num_threads()} threads: {total:.0f} ms (data apart)")
+    for name, ms in parts.items():
+        share = f"{100 * ms / total:5.1f} %" if not name.startswith("data") else "  (its own)"
+        print(f"  {name:34s} {ms:7.1f} ms {share}")
+    results["breakdown_ms"] = parts
+
+    flops = step_flops(today)
+    batch = today.batches[0]
+    rows = int(batch["input_ids"].numel())
+    hidden = today.module.backbone.base_model.config.text_config.hidden_size
+    square = matmul_rate([(1024, 1024, 1024)])
+    own = matmul_rate([(rows, hidden, 2 * hidden), (rows, 2 * hidden, hidden), (rows, hidden, hidden)])
+    print(
+        f"\nroofline: {flops / 1e9:.2f} GFLOP a step ({rows} token positions); this CPU's float32 matmul "
+        f"{square:.1f} GFLOP/s (1024³), {own:.1f} GFLOP/s at the decoder's shapes ({rows}×{hidden}×{2 * hidden})"
+    )
+    print(
+        f"  least time a step can take: {1000 * flops / 1e9 / square:.0f} ms at the square rate, "
+        f"{1000 * flops / 1e9 / own:.0f} ms at the decoder's; measured {total:.0f} ms "
+        f"({flops / 1e9 / (total / 1000):.1f} GFLOP/s achieved)"
+    )
+    results["roofline"] = {
+        "step_gflop": flops / 1e9,
+        "positions": rows,
+        "matmul_gflops_square": square,
+        "matmul_gflops_decoder_shapes": own,
+        "achieved_gflops": flops / 1e9 / (total / 1000),
+    }
+
+    if fit_steps:
+        runs: dict[str, list[float]] = {name: [] for name in FITS}
+        for _ in range(fit_repeats):
+            for name, overrides in FITS.items():
+                runs[name].append(fit_rate(data, [f"--data.batch_size={batch_size}", *overrides], fit_steps))
+        base = statistics.median(runs[next(iter(FITS))])
+        print(f"\nTrainer.fit at batch {batch_size} ({fit_steps} steps after 3, {fit_repeats} runs each, in turn):")
+        for name, rates in runs.items():
+            rate = statistics.median(rates)
+            print(f"  {name:44s} {rate:6.1f} samples/s {rate / base:5.2f}x  (runs: {', '.join(f'{r:.1f}' for r in rates)})")
+        results["fit_samples_per_s"] = runs
+    trainees = {name: Trainee.of_recipe(data, batch_size, VARIANTS[name], batches=steps) for name in names}
+    if not trainees and not compile:
+        return _write(results, output)
+    if compile:
+        trainees["torch.compile (decoder)"] = Trainee.of_recipe(data, batch_size, [], batches=steps, compile=True)
+        print(f"\ntorch.compile of the decoder: first step {trainees['torch.compile (decoder)'].compile_s:.0f} s")
+    seconds = race(trainees, steps)
+    base = seconds[next(iter(seconds))]
+    print(f"\nvariants at batch {batch_size}, {steps} steps each, taking turns:")
+    for name, s in seconds.items():
+        print(f"  {name:32s} {s:.3f} s/step {batch_size / s:6.1f} samples/s {base / s:5.2f}x")
+    results["variants"] = {n: {"s_per_step": s, "samples_per_s": batch_size / s} for n, s in seconds.items()}
+
+    if not batch_sizes:
+        return _write(results, output)
+    sized = {}
+    for size in batch_sizes:
+        sized[f"today, batch {size}"] = Trainee.of_recipe(data, size, [], batches=2)
+        sized[f"fast, batch {size}"] = Trainee.of_recipe(data, size, FAST, batches=2)
+    seconds = race(sized, max(2, steps // 2), warmup=1)
+    reference = seconds[f"today, batch {batch_sizes[0]}"] / batch_sizes[0]
+    print(f"\nbatch sizes ({max(2, steps // 2)} steps each, taking turns); ratio of samples/s to today at batch {batch_sizes[0]}:")
+    for name, s in seconds.items():
+        size = int(name.rsplit(" ", 1)[1])
+        print(f"  {name:20s} {s:.3f} s/step {size / s:6.1f} samples/s {reference * size / s:5.2f}x")
+    results["batch_sizes"] = {n: {"s_per_step": s} for n, s in seconds.items()}
+    return _write(results, output)
+
+
+def _write(results: dict, output: str | None) -> dict:
+    if output:
+        import json
+
+        Path(output).write_text(json.dumps(results, indent=1))
+    return results
+
+
+if __name__ == "__main__":
+    from jsonargparse import auto_cli
+
+    auto_cli(bench_train, as_positional=False)
