@@ -134,7 +134,11 @@ class Trainee:
         end = time.perf_counter()
         if parts is not None:
             parts.setdefault("backward_span", []).append((forward, backward))
-            for name, seconds in (("forward", forward - start), ("backward", backward - forward), ("optimizer", end - backward)):
+            for name, seconds in (
+                ("forward", forward - start),
+                ("backward", backward - forward),
+                ("optimizer", end - backward),
+            ):
                 parts.setdefault(name, []).append(seconds)
         return end - start
 
@@ -187,11 +191,16 @@ def timed_modules(groups: dict[str, list], totals: dict[str, float], clocks: lis
                 if args and hasattr(args[0], "requires_grad"):
                     return (_Stamp.apply(args[0], clock, "in"), *args[1:]), kwargs
                 if "hidden_states" in kwargs:
-                    return args, {**kwargs, "hidden_states": _Stamp.apply(kwargs["hidden_states"], clock, "in")}
+                    return args, {
+                        **kwargs,
+                        "hidden_states": _Stamp.apply(kwargs["hidden_states"], clock, "in"),
+                    }
                 return None
 
             def post(_m, _args, output, name=name, clock=clock):
-                totals[f"{name} forward"] = totals.get(f"{name} forward", 0.0) + time.perf_counter() - clock["f"]
+                totals[f"{name} forward"] = (
+                    totals.get(f"{name} forward", 0.0) + time.perf_counter() - clock["f"]
+                )
                 if hasattr(output, "requires_grad"):
                     return _Stamp.apply(output, clock, "out")
                 if isinstance(output, tuple) and output and hasattr(output[0], "requires_grad"):
@@ -230,7 +239,7 @@ def breakdown(trainee: Trainee, steps: int) -> dict[str, float]:
         elif name.startswith("LM head"):  # the loss's backward starts the step's; the head's chunks run first
             spans = [max(i for i in ins if s <= i <= e) - s for s, e in hooked["backward_span"]]
         else:
-            spans = [i - o for o, i in zip(outs, ins)]
+            spans = [i - o for o, i in zip(outs, ins, strict=True)]
         backward_ms[name] = backward_ms.get(name, 0.0) + 1000 * sum(spans) / steps
     # forward_loss minus the backbone's forward: the LM head and its cross-entropy (the head's hooks would also
     # count its recomputation inside the backward)
@@ -257,10 +266,16 @@ def breakdown(trainee: Trainee, steps: int) -> dict[str, float]:
     hooked_backward = 1000 * statistics.mean(hooked["backward"])
     groups = ("vision tower", "gated DeltaNet", "attention")
     # the hooks' own cost is spread over the parts in proportion: they are scaled to the plain phases
-    parts = {f"{g} forward": 1000 * totals.get(f"{g} forward", 0.0) / steps * forward / hooked_forward for g in groups}
+    parts = {
+        f"{g} forward": 1000 * totals.get(f"{g} forward", 0.0) / steps * forward / hooked_forward
+        for g in groups
+    }
     parts["LM head + cross-entropy forward"] = forward - 1000 * statistics.mean(hidden)
     parts["rest of the decoder forward"] = forward - sum(parts.values())
-    back = {f"{g} backward": backward_ms.get(g, 0.0) * backward / hooked_backward for g in (*groups, "LM head + cross-entropy")}
+    back = {
+        f"{g} backward": backward_ms.get(g, 0.0) * backward / hooked_backward
+        for g in (*groups, "LM head + cross-entropy")
+    }
     back["rest of the decoder backward"] = backward - sum(back.values())
     parts.update(back)
     parts["optimizer (clipping, AdamW)"] = 1000 * statistics.mean(plain["optimizer"])
@@ -326,7 +341,6 @@ def fit_rate(data: str, overrides: list[str], steps: int, warmup: int = 3) -> fl
     """Samples/s of ``Trainer.fit`` on the recipe with ``overrides`` (the data loader, collation and logging
     included; checkpointing off), timed from the first step after ``warmup`` to the last."""
     import lightning as L
-
     from bench_learning import project_cli
 
     class Clock(L.Callback):
@@ -398,7 +412,9 @@ def bench_train(
     today = Trainee.of_recipe(data, batch_size, [], batches=steps)
     parts = breakdown(today, steps)
     total = sum(v for k, v in parts.items() if not k.startswith("data"))
-    print(f"\nthe recipe's step at batch {batch_size}, {torch.get_num_threads()} threads: {total:.0f} ms (data apart)")
+    print(
+        f"\nthe recipe's step at batch {batch_size}, {torch.get_num_threads()} threads: {total:.0f} ms (data apart)"
+    )
     for name, ms in parts.items():
         share = f"{100 * ms / total:5.1f} %" if not name.startswith("data") else "  (its own)"
         print(f"  {name:34s} {ms:7.1f} ms {share}")
@@ -433,17 +449,25 @@ def bench_train(
             for name, overrides in FITS.items():
                 runs[name].append(fit_rate(data, [f"--data.batch_size={batch_size}", *overrides], fit_steps))
         base = statistics.median(runs[next(iter(FITS))])
-        print(f"\nTrainer.fit at batch {batch_size} ({fit_steps} steps after 3, {fit_repeats} runs each, in turn):")
+        print(
+            f"\nTrainer.fit at batch {batch_size} ({fit_steps} steps after 3, {fit_repeats} runs each, in turn):"
+        )
         for name, rates in runs.items():
             rate = statistics.median(rates)
-            print(f"  {name:44s} {rate:6.1f} samples/s {rate / base:5.2f}x  (runs: {', '.join(f'{r:.1f}' for r in rates)})")
+            print(
+                f"  {name:44s} {rate:6.1f} samples/s {rate / base:5.2f}x  (runs: {', '.join(f'{r:.1f}' for r in rates)})"
+            )
         results["fit_samples_per_s"] = runs
     trainees = {name: Trainee.of_recipe(data, batch_size, VARIANTS[name], batches=steps) for name in names}
     if not trainees and not compile:
         return _write(results, output)
     if compile:
-        trainees["torch.compile (decoder)"] = Trainee.of_recipe(data, batch_size, [], batches=steps, compile=True)
-        print(f"\ntorch.compile of the decoder: first step {trainees['torch.compile (decoder)'].compile_s:.0f} s")
+        trainees["torch.compile (decoder)"] = Trainee.of_recipe(
+            data, batch_size, [], batches=steps, compile=True
+        )
+        print(
+            f"\ntorch.compile of the decoder: first step {trainees['torch.compile (decoder)'].compile_s:.0f} s"
+        )
     seconds = race(trainees, steps)
     base = seconds[next(iter(seconds))]
     print(f"\nvariants at batch {batch_size}, {steps} steps each, taking turns:")
@@ -459,7 +483,9 @@ def bench_train(
         sized[f"fast, batch {size}"] = Trainee.of_recipe(data, size, FAST, batches=2)
     seconds = race(sized, max(2, steps // 2), warmup=1)
     reference = seconds[f"today, batch {batch_sizes[0]}"] / batch_sizes[0]
-    print(f"\nbatch sizes ({max(2, steps // 2)} steps each, taking turns); ratio of samples/s to today at batch {batch_sizes[0]}:")
+    print(
+        f"\nbatch sizes ({max(2, steps // 2)} steps each, taking turns); ratio of samples/s to today at batch {batch_sizes[0]}:"
+    )
     for name, s in seconds.items():
         size = int(name.rsplit(" ", 1)[1])
         print(f"  {name:20s} {s:.3f} s/step {size / s:6.1f} samples/s {reference * size / s:5.2f}x")
