@@ -10,10 +10,11 @@ first when absent). Prints:
 - the step's FLOPs (matmuls counted by ``torch.utils.flop_counter``, attention's quadratic terms by formula) against
   this CPU's measured matmul rate (a large square GEMM and the decoder's own shapes): the roofline, the least time
   a step of these FLOPs can take here;
-- samples/s of each variant (``--variants``: the recipe's options a user sets in YAML, each against today's
-  recipe) and of each batch size (``--batch_sizes``), the variants taking turns step by step so that a drifting
-  machine slows them alike; ``--compile true`` adds ``torch.compile`` of the decoder's forward (its compile time
-  printed apart).
+- samples/s of each variant (``--variants``: options a user sets in YAML, ``VARIANTS``), of ``Trainer.fit`` end to
+  end (``FITS``: the data loader in the loop) and of each batch size (``--batch_sizes``), before and with the
+  recipe's speed options (``options``); the variants take turns step by step, the fits run by run, so that a
+  drifting machine slows them alike; ``--compile true`` adds ``torch.compile`` of the decoder's forward (its
+  compile time printed apart).
 
 ::
 
@@ -33,25 +34,41 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))  # bench_learning's Lig
 RECIPE = ["--config", "configs/quickstart.yaml", "--config", "configs/examples/learning_benchmark.yaml"]
 """The learning benchmark's recipe, as ``bench_learning.py`` and ``bench_layouts.py`` train it."""
 
-FAST = [
-    "--model.optimizer.init_args.fused=true",
-    "--model.loss_chunk_size=null",
-]
-"""The options this benchmark found faster at the same samples and targets (see docs/learning.md)."""
+
+def options(
+    system_message: bool = False, loss_chunk_size: int | None = None, fused: bool = True
+) -> list[str]:
+    """Overrides of the recipe's three speed options; the defaults are the recipe's (``learning_benchmark.yaml``):
+    no system message (a constant prefix, 150 of a sample's 520 tokens with the tiny tokenizer), the loss's logits
+    in one piece (the tiny vocabulary's 1300 × 1280 logits need no chunks recomputed in the backward), AdamW's
+    fused kernel."""
+    return [
+        f"--model.representation.init_args.system_message={str(system_message).lower()}",
+        f"--model.loss_chunk_size={'null' if loss_chunk_size is None else loss_chunk_size}",
+        f"--model.optimizer.init_args.fused={str(fused).lower()}",
+    ]
+
+
+BEFORE = options(system_message=True, loss_chunk_size=256, fused=False)
+"""The recipe before these options (the system message, 256-position loss chunks, AdamW's foreach kernel)."""
+
+EAGER = ["--model.backbone.init_args.attn_implementation=eager"]
 
 FITS: dict[str, list[str]] = {
-    "today's recipe": [],
-    "fast options": FAST,
-    "fast options + one data worker": [*FAST, "--data.num_workers=1"],
+    "before": BEFORE,
+    "the recipe": [],
+    "the recipe + one data worker": ["--data.num_workers=1"],
 }
 """``Trainer.fit`` runs compared end to end (data loading and collation in the loop)."""
 
 VARIANTS: dict[str, list[str]] = {
-    "today's recipe": [],
-    "fused AdamW": ["--model.optimizer.init_args.fused=true"],
-    "loss in one piece": ["--model.loss_chunk_size=null"],
-    "eager attention": ["--model.backbone.init_args.attn_implementation=eager"],
-    "all of the above but eager": FAST,
+    "before": BEFORE,
+    "no system message": options(system_message=False, loss_chunk_size=256, fused=False),
+    "loss in one piece": options(system_message=True, loss_chunk_size=None, fused=False),
+    "fused AdamW": options(system_message=True, loss_chunk_size=256, fused=True),
+    "before, eager attention": [*BEFORE, *EAGER],
+    "the recipe": [],
+    "the recipe, eager attention": EAGER,
 }
 """Named variants: LightningCLI overrides on top of ``RECIPE``."""
 
@@ -384,18 +401,19 @@ def bench_train(
     fit_repeats: int = 2,
     output: str | None = None,
 ) -> dict:
-    """Print the step's parts, its roofline, and samples/s of each variant and batch size.
+    """Print the step's parts before and after the recipe's speed options, its roofline, and samples/s of each
+    variant, of ``Trainer.fit`` end to end and of each batch size.
 
     Args:
         data: root of the recorded demos (the quickstart's: libero_spatial task 0, init states 0-3; recorded when
             absent).
-        batch_size: the recipe's batch (the breakdown's and the variants').
-        batch_sizes: batch sizes timed with today's recipe and with the fast options (``FAST``).
-        variants: names in ``VARIANTS`` (None: all).
-        steps: timed steps per variant (after 2 warm-up steps each).
+        batch_size: the recipe's batch (the breakdown's, the variants' and the fits').
+        batch_sizes: batch sizes timed before and with the recipe's options (empty: none).
+        variants: names in ``VARIANTS`` (None: all; empty: none).
+        steps: timed steps per variant (after 2 warm-up steps each) and hooked steps of the breakdown.
         threads: torch threads (None: torch's default, one per core).
         compile: also time ``torch.compile`` of the decoder's forward (its backward through AOTAutograd).
-        fit_steps: timed steps of each ``Trainer.fit`` run in ``FITS`` (0 skips them).
+        fit_steps: timed steps of each ``Trainer.fit`` run in ``FITS`` (0: none).
         fit_repeats: runs of each, in turn.
         output: a JSON file for the results.
     """
@@ -409,39 +427,66 @@ def bench_train(
         raise ValueError(f"unknown variants {unknown}; choose from {list(VARIANTS)}")
     results: dict = {"threads": torch.get_num_threads(), "batch_size": batch_size}
 
-    today = Trainee.of_recipe(data, batch_size, [], batches=steps)
-    parts = breakdown(today, steps)
-    total = sum(v for k, v in parts.items() if not k.startswith("data"))
-    print(
-        f"\nthe recipe's step at batch {batch_size}, {torch.get_num_threads()} threads: {total:.0f} ms (data apart)"
-    )
-    for name, ms in parts.items():
-        share = f"{100 * ms / total:5.1f} %" if not name.startswith("data") else "  (its own)"
-        print(f"  {name:34s} {ms:7.1f} ms {share}")
+    pair = {
+        "before": Trainee.of_recipe(data, batch_size, BEFORE, batches=steps),
+        "the recipe": Trainee.of_recipe(data, batch_size, [], batches=steps),
+    }
+    parts = {name: breakdown(trainee, steps) for name, trainee in pair.items()}
+    totals = {name: sum(v for k, v in p.items() if not k.startswith("data")) for name, p in parts.items()}
+    print(f"\na step at batch {batch_size}, {torch.get_num_threads()} threads, ms (data apart: its own line)")
+    print(f"  {'':34s} {'before':>16s} {'the recipe':>16s}")
+    for key in parts["before"]:
+        cells = [
+            f"{parts[n][key]:7.1f}"
+            + (f" {100 * parts[n][key] / totals[n]:5.1f} %" if not key.startswith("data") else " " * 8)
+            for n in pair
+        ]
+        print(f"  {key:34s} {cells[0]:>16s} {cells[1]:>16s}")
+    print(f"  {'the step':34s} {totals['before']:7.1f} {'':7s} {totals['the recipe']:7.1f}")
     results["breakdown_ms"] = parts
 
-    flops = step_flops(today)
-    batch = today.batches[0]
-    rows = int(batch["input_ids"].numel())
-    hidden = today.module.backbone.base_model.config.text_config.hidden_size
     square = matmul_rate([(1024, 1024, 1024)])
-    own = matmul_rate([(rows, hidden, 2 * hidden), (rows, 2 * hidden, hidden), (rows, hidden, hidden)])
-    print(
-        f"\nroofline: {flops / 1e9:.2f} GFLOP a step ({rows} token positions); this CPU's float32 matmul "
-        f"{square:.1f} GFLOP/s (1024³), {own:.1f} GFLOP/s at the decoder's shapes ({rows}×{hidden}×{2 * hidden})"
-    )
-    print(
-        f"  least time a step can take: {1000 * flops / 1e9 / square:.0f} ms at the square rate, "
-        f"{1000 * flops / 1e9 / own:.0f} ms at the decoder's; measured {total:.0f} ms "
-        f"({flops / 1e9 / (total / 1000):.1f} GFLOP/s achieved)"
-    )
-    results["roofline"] = {
-        "step_gflop": flops / 1e9,
-        "positions": rows,
-        "matmul_gflops_square": square,
-        "matmul_gflops_decoder_shapes": own,
-        "achieved_gflops": flops / 1e9 / (total / 1000),
-    }
+    results["roofline"] = {"matmul_gflops_square": square}
+    print(f"\nroofline: this CPU's float32 matmul {square:.1f} GFLOP/s (1024³)")
+    for name, trainee in pair.items():
+        flops = step_flops(trainee)
+        batch = trainee.batches[0]
+        rows = int(batch["input_ids"].numel())
+        hidden = trainee.module.backbone.base_model.config.text_config.hidden_size
+        own = matmul_rate([(rows, hidden, 2 * hidden), (rows, 2 * hidden, hidden), (rows, hidden, hidden)])
+        achieved = flops / 1e9 / (totals[name] / 1000)
+        print(
+            f"  {name}: {flops / 1e9:.2f} GFLOP a step over {rows} token positions; at the decoder's shapes "
+            f"({rows}×{hidden}×{2 * hidden}) {own:.1f} GFLOP/s; least time a step can take {1000 * flops / 1e9 / max(square, own):.0f} ms, "
+            f"measured {totals[name]:.0f} ms ({achieved:.1f} GFLOP/s, {100 * achieved / max(square, own):.0f} % of the rate)"
+        )
+        results["roofline"][name] = {
+            "step_gflop": flops / 1e9,
+            "positions": rows,
+            "matmul_gflops_decoder_shapes": own,
+            "achieved_gflops": achieved,
+        }
+    del pair
+
+    trainees = {name: Trainee.of_recipe(data, batch_size, VARIANTS[name], batches=steps) for name in names}
+    if compile:
+        name = "the recipe, torch.compile (decoder)"
+        trainees[name] = Trainee.of_recipe(data, batch_size, [], batches=1, compile=True)
+        print(
+            f"\n{name}: its first step (compiling one shape) {trainees[name].compile_s:.0f} s; one batch repeated"
+        )
+    if trainees:
+        seconds = race(trainees, steps)
+        base = seconds[next(iter(seconds))]
+        print(
+            f"\nvariants at batch {batch_size}, {steps} steps each, taking turns (ratio: samples/s over the first):"
+        )
+        for name, sec in seconds.items():
+            print(f"  {name:40s} {sec:.3f} s/step {batch_size / sec:6.1f} samples/s {base / sec:5.2f}x")
+        results["variants"] = {
+            n: {"s_per_step": sec, "samples_per_s": batch_size / sec} for n, sec in seconds.items()
+        }
+        del trainees
 
     if fit_steps:
         runs: dict[str, list[float]] = {name: [] for name in FITS}
@@ -450,46 +495,29 @@ def bench_train(
                 runs[name].append(fit_rate(data, [f"--data.batch_size={batch_size}", *overrides], fit_steps))
         base = statistics.median(runs[next(iter(FITS))])
         print(
-            f"\nTrainer.fit at batch {batch_size} ({fit_steps} steps after 3, {fit_repeats} runs each, in turn):"
+            f"\nTrainer.fit at batch {batch_size}, {fit_steps} steps after 3, {fit_repeats} runs each in turn:"
         )
         for name, rates in runs.items():
             rate = statistics.median(rates)
-            print(
-                f"  {name:44s} {rate:6.1f} samples/s {rate / base:5.2f}x  (runs: {', '.join(f'{r:.1f}' for r in rates)})"
-            )
+            listed = ", ".join(f"{r:.1f}" for r in rates)
+            print(f"  {name:40s} {rate:6.1f} samples/s {rate / base:5.2f}x  (runs: {listed})")
         results["fit_samples_per_s"] = runs
-    trainees = {name: Trainee.of_recipe(data, batch_size, VARIANTS[name], batches=steps) for name in names}
-    if not trainees and not compile:
-        return _write(results, output)
-    if compile:
-        trainees["torch.compile (decoder)"] = Trainee.of_recipe(
-            data, batch_size, [], batches=steps, compile=True
-        )
-        print(
-            f"\ntorch.compile of the decoder: first step {trainees['torch.compile (decoder)'].compile_s:.0f} s"
-        )
-    seconds = race(trainees, steps)
-    base = seconds[next(iter(seconds))]
-    print(f"\nvariants at batch {batch_size}, {steps} steps each, taking turns:")
-    for name, s in seconds.items():
-        print(f"  {name:32s} {s:.3f} s/step {batch_size / s:6.1f} samples/s {base / s:5.2f}x")
-    results["variants"] = {n: {"s_per_step": s, "samples_per_s": batch_size / s} for n, s in seconds.items()}
 
-    if not batch_sizes:
-        return _write(results, output)
-    sized = {}
-    for size in batch_sizes:
-        sized[f"today, batch {size}"] = Trainee.of_recipe(data, size, [], batches=2)
-        sized[f"fast, batch {size}"] = Trainee.of_recipe(data, size, FAST, batches=2)
-    seconds = race(sized, max(2, steps // 2), warmup=1)
-    reference = seconds[f"today, batch {batch_sizes[0]}"] / batch_sizes[0]
-    print(
-        f"\nbatch sizes ({max(2, steps // 2)} steps each, taking turns); ratio of samples/s to today at batch {batch_sizes[0]}:"
-    )
-    for name, s in seconds.items():
-        size = int(name.rsplit(" ", 1)[1])
-        print(f"  {name:20s} {s:.3f} s/step {size / s:6.1f} samples/s {reference * size / s:5.2f}x")
-    results["batch_sizes"] = {n: {"s_per_step": s} for n, s in seconds.items()}
+    if batch_sizes:
+        sized = {}
+        for size in batch_sizes:
+            sized[f"before, batch {size}"] = Trainee.of_recipe(data, size, BEFORE, batches=2)
+            sized[f"the recipe, batch {size}"] = Trainee.of_recipe(data, size, [], batches=2)
+        seconds = race(sized, max(2, steps // 2), warmup=1)
+        reference = seconds[f"before, batch {batch_sizes[0]}"] / batch_sizes[0]
+        print(
+            f"\nbatch sizes, {max(2, steps // 2)} steps each, taking turns (ratio: samples/s over before at batch "
+            f"{batch_sizes[0]}):"
+        )
+        for name, sec in seconds.items():
+            size = int(name.rsplit(" ", 1)[1])
+            print(f"  {name:40s} {sec:.3f} s/step {size / sec:6.1f} samples/s {reference * size / sec:5.2f}x")
+        results["batch_sizes"] = {n: {"s_per_step": sec} for n, sec in seconds.items()}
     return _write(results, output)
 
 

@@ -47,8 +47,9 @@ def sample_chunk(seed=0):
         Vla0Representation(fixed_width=True),
         ClapRepresentation(fixed_width=True),
         ClapSuffixRepresentation(fixed_width=True),
+        ClapRepresentation(fixed_width=True, system_message=False),
     ],
-    ids=["vla0", "clap", "clap_suffix", "vla0_fixed", "clap_fixed", "clap_suffix_fixed"],
+    ids=["vla0", "clap", "clap_suffix", "vla0_fixed", "clap_fixed", "clap_suffix_fixed", "clap_no_system"],
 )
 def test_prompt_plus_completion_is_the_chat_template_rendering(processor, ids, representation):
     chunk, bins = sample_chunk()
@@ -74,6 +75,19 @@ def test_prompt_plus_completion_is_the_chat_template_rendering(processor, ids, r
     assert completion.labels == completion.input_ids
     digits = 4 * 56 if representation.fixed_width else sum(len(str(b)) for b in bins.reshape(-1))
     assert sum(completion.action_mask) == digits + 55  # digits plus the 55 separating spaces
+
+
+@pytest.mark.parametrize("representation", [Vla0Representation, ClapRepresentation, ClapSuffixRepresentation])
+def test_without_the_system_message_the_prompt_opens_with_the_user_turn(processor, representation):
+    from clap_lightning.collate import PromptBuilder
+
+    with_system = PromptBuilder(processor, representation()).prompt_text("pick up the bowl")
+    without = PromptBuilder(processor, representation(system_message=False)).prompt_text("pick up the bowl")
+    assert with_system.startswith("<|im_start|>system\n" + representation().system_prompt() + "<|im_end|>\n")
+    assert with_system.endswith(without)
+    assert without.startswith("<|im_start|>user\n") and "system" not in without
+    # the checkpoint rebuilds it from its recorded arguments
+    assert representation(system_message=False).init_args["system_message"] is False
 
 
 def test_fixed_width_zero_pads_every_integer_and_parses_back(processor, ids):

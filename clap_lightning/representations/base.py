@@ -65,6 +65,7 @@ class Representation(ABC):
     mask_p_max: float = 0.0
     unmasked_prob: float = UNMASKED_PROB
     fixed_width: bool = False
+    system_message: bool = True
 
     @abstractmethod
     def system_prompt(self) -> str:
@@ -192,8 +193,9 @@ class Representation(ABC):
             )
 
     def messages(self, instruction: str) -> list[dict]:
-        """The chat messages of a prompt: system text, then one image and the instruction."""
-        return [
-            {"role": "system", "content": [{"type": "text", "text": self.system_prompt()}]},
-            {"role": "user", "content": [{"type": "image"}, {"type": "text", "text": instruction}]},
-        ]
+        """The chat messages of a prompt: system text (unless ``system_message`` is false), then one image and the
+        instruction."""
+        user = {"role": "user", "content": [{"type": "image"}, {"type": "text", "text": instruction}]}
+        if not self.system_message:
+            return [user]
+        return [{"role": "system", "content": [{"type": "text", "text": self.system_prompt()}]}, user]

@@ -54,6 +54,9 @@ class ClapRepresentation(Representation):
         think_grammar: generation: the description can only be one of the template's sentences (its phrases
             in order, each at most once, a number and the right unit, then the gripper phrase); false leaves
             it free text of at most ``max_think_tokens`` tokens (integers and stray words included).
+        system_message: write the system message (the format's instructions) before the user turn; false leaves it
+            out, for a model trained from scratch, to which a constant prefix says nothing (with the tiny tokenizer
+            it is 150 of a CLAP sample's 520 tokens: ``benchmarks/bench_train.py``).
     """
 
     enable_thinking = True
@@ -70,6 +73,7 @@ class ClapRepresentation(Representation):
         template_units: str = "physical",
         fixed_width: bool = False,
         think_grammar: bool = True,
+        system_message: bool = True,
     ) -> None:
         check_clap_options(
             horizon, action_dim, num_bins, mask_p_max, unmasked_prob, template_order, template_units
@@ -84,6 +88,7 @@ class ClapRepresentation(Representation):
         )
         self.template_order, self.template_units = template_order, template_units
         self.fixed_width, self.think_grammar = fixed_width, think_grammar
+        self.system_message = system_message
 
     def system_prompt(self) -> str:
         # The paper's Table 1 text.

@@ -38,6 +38,7 @@ class ClapSuffixRepresentation(Representation):
         fixed_width: zero-pad every integer to the digits of ``num_bins`` (see ``ClapRepresentation``).
         description_grammar: generation: the description can only be one of the template's sentences (see
             ``ClapRepresentation.think_grammar``); false leaves it free text.
+        system_message: write the system message before the user turn (see ``ClapRepresentation``).
     """
 
     enable_thinking = False
@@ -54,6 +55,7 @@ class ClapSuffixRepresentation(Representation):
         template_units: str = "physical",
         fixed_width: bool = False,
         description_grammar: bool = True,
+        system_message: bool = True,
     ) -> None:
         check_clap_options(
             horizon, action_dim, num_bins, mask_p_max, unmasked_prob, template_order, template_units
@@ -65,6 +67,7 @@ class ClapSuffixRepresentation(Representation):
         self.max_description_tokens = max_description_tokens
         self.template_order, self.template_units = template_order, template_units
         self.fixed_width, self.description_grammar = fixed_width, description_grammar
+        self.system_message = system_message
 
     def system_prompt(self) -> str:
         return (

@@ -21,6 +21,7 @@ class Vla0Representation(Representation):
         mask_p_max: action masking: the largest fraction of input integers replaced by ``?`` (0 disables).
         unmasked_prob: action masking: probability that a sample is left unmasked.
         fixed_width: zero-pad every integer to the digits of ``num_bins`` (see ``ClapRepresentation``).
+        system_message: write the system message before the user turn (see ``ClapRepresentation``).
     """
 
     enable_thinking = False
@@ -33,11 +34,13 @@ class Vla0Representation(Representation):
         mask_p_max: float = 0.0,
         unmasked_prob: float = UNMASKED_PROB,
         fixed_width: bool = False,
+        system_message: bool = True,
     ) -> None:
         _check(horizon, action_dim, num_bins, mask_p_max, unmasked_prob)
         self.horizon, self.action_dim, self.num_bins = horizon, action_dim, num_bins
         self.mask_p_max, self.unmasked_prob = mask_p_max, unmasked_prob
         self.fixed_width = fixed_width
+        self.system_message = system_message
 
     def system_prompt(self) -> str:
         return (

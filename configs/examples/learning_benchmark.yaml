@@ -15,6 +15,17 @@ model:
     init_args:
       horizon: 8
       fixed_width: true
+      # no system message: a constant prefix teaches a model trained from scratch nothing, and with the tiny
+      # tokenizer it is 150 of a sample's 520 tokens (benchmarks/bench_train.py)
+      system_message: false
+  # the tiny vocabulary's logits fit in one piece: no chunks recomputed in the backward
+  loss_chunk_size: null
+  optimizer:
+    class_path: torch.optim.AdamW
+    init_args:
+      lr: 0.003
+      weight_decay: 1.0e-10
+      fused: true
   # the quickstart's one cycle, over this run's steps (bench_learning.py sets both to its largest --steps)
   lr_scheduler:
     class_path: torch.optim.lr_scheduler.OneCycleLR
