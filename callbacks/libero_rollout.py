@@ -39,8 +39,8 @@ class LiberoRolloutCallback(Callback):
         task_ids: task indices in every suite; None takes all.
         episodes_per_task: episodes per task, from init states ``0 .. n - 1``; None: 2, or ``init_states``.
         init_states: the init states of every task instead, a list (``[30, 31]``) or a range ``"30:50"``
-            (30 .. 49); episode ``i`` starts from init state ``i`` and the ``i``-th placement of the seeded
-            stream, as in ``evaluate``.
+            (30 .. 49; quoted in YAML, which reads a bare 30:50 as the number 1850); episode ``i`` starts from
+            init state ``i`` and the ``i``-th placement of the seeded stream, as in ``evaluate``.
         every_n_epochs: roll out after every n-th train epoch.
         num_workers: simulator worker processes per rank (≈ 2 GB RAM each); 0 runs in the trainer process.
         record_video: record and log videos of up to ``max_videos`` episodes (renders every step: slow).
@@ -63,7 +63,7 @@ class LiberoRolloutCallback(Callback):
         suites: list[str] = ["libero_spatial"],  # noqa: B006 (jsonargparse shows list defaults)
         task_ids: list[int] | None = None,
         episodes_per_task: int | None = None,
-        init_states: list[int] | str | None = None,
+        init_states: list[int] | str | int | None = None,
         every_n_epochs: int = 1,
         num_workers: int = 1,
         record_video: bool = False,

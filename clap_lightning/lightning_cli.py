@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import os
+import sys
 
-from lightning.pytorch.cli import LightningCLI, SaveConfigCallback
+from lightning.pytorch.cli import LightningArgumentParser, LightningCLI, SaveConfigCallback
 
+from clap_lightning.cli_parser import PROG, TRAINER_COMMANDS, OneLineErrors
 from clap_lightning.data.datamodule import ActionChunkDataModule
 from clap_lightning.module import VLAModule
 
@@ -18,8 +20,24 @@ class LoggedConfigCallback(SaveConfigCallback):
             trainer.logger.log_hyperparams(self.config.as_dict())
 
 
+class ClapArgumentParser(OneLineErrors, LightningArgumentParser):
+    """Lightning's parser, its errors in one line with the option meant (``cli_parser.OneLineErrors``)."""
+
+
 class ClapLightningCLI(LightningCLI):
-    """LightningCLI with this project's defaults (seeded, config saved beside the logs)."""
+    """LightningCLI with this project's defaults (seeded, config saved beside the logs), offering only the
+    trainer commands the module implements (``cli_parser.TRAINER_COMMANDS``)."""
+
+    @staticmethod
+    def subcommands() -> dict[str, set[str]]:
+        return {name: skip for name, skip in LightningCLI.subcommands().items() if name in TRAINER_COMMANDS}
+
+    def parse_arguments(self, parser, args) -> None:
+        argv = sys.argv[1:] if args is None else args
+        if isinstance(argv, list) and any(a.split("=")[0] == "--print_config" for a in argv):
+            # --print_config prints before jsonargparse checks the config: check it first, as fit would
+            parser.parse_args([a for a in argv if a.split("=")[0] != "--print_config"])
+        super().parse_arguments(parser, args)
 
     def add_arguments_to_parser(self, parser) -> None:
         parser.set_defaults({"trainer.log_every_n_steps": 10})
@@ -88,6 +106,8 @@ def build_cli(args: list[str] | None = None, run: bool = True) -> ClapLightningC
         seed_everything_default=0,
         save_config_callback=LoggedConfigCallback,
         save_config_kwargs={"overwrite": True},
+        parser_class=ClapArgumentParser,
+        parser_kwargs={"prog": PROG},
         args=args,
         run=run,
         auto_configure_optimizers=False,

@@ -66,7 +66,8 @@ class VLAModule(L.LightningModule):
         backbone: the vision-language model plugin (e.g. ``backbones.Qwen3_5Backbone``).
         representation: the output representation plugin (``Vla0Representation`` or ``ClapRepresentation``).
         optimizer: optimizer factory; the default is the paper's AdamW (lr 5e-6, weight decay 1e-10).
-        lr_scheduler: learning-rate scheduler factory; None keeps the rate constant (the paper).
+        lr_scheduler: learning-rate scheduler factory; None keeps the rate constant (the paper). A length the
+            config leaves out (``OneCycleLR``'s ``total_steps``) is the run's number of optimizer steps.
         val_generate_batches: validation batches decoded by constrained greedy generation for the action
             L1 error and the parse-failure rate (0 disables).
         seed: seed of the masking randomness in the collator.
@@ -271,9 +272,24 @@ class VLAModule(L.LightningModule):
         optimizer = self.optimizer_factory(params)
         if self.scheduler_factory is None:
             return optimizer
-        scheduler = self.scheduler_factory(optimizer)
+        scheduler = self.scheduler_factory(optimizer, **self._schedule_length_of_the_run())
         self._check_schedule_covers_the_run(scheduler)
         return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step"}}
+
+    def _schedule_length_of_the_run(self) -> dict:
+        """A schedule whose length the config leaves out (``OneCycleLR`` with ``total_steps`` null and no
+        ``epochs``) spans the run: ``total_steps`` is the trainer's estimated optimizer steps."""
+        # the factory is the partial that LightningCLI builds from the config, each constructor argument named
+        given = getattr(self.scheduler_factory, "keywords", {})
+        if "total_steps" not in given or given["total_steps"] is not None or given.get("epochs") is not None:
+            return {}
+        steps = self.trainer.estimated_stepping_batches
+        if steps == float("inf"):
+            raise ValueError(
+                "model.lr_scheduler.init_args.total_steps is left out and the run has no end to take it from: "
+                "set trainer.max_steps or trainer.max_epochs, or total_steps"
+            )
+        return {"total_steps": int(steps)}
 
     def _check_schedule_covers_the_run(self, scheduler) -> None:
         """A scheduler of fixed length (``OneCycleLR``'s ``total_steps``) raises at the first step past its end:

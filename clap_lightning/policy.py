@@ -83,6 +83,16 @@ class Policy:
     def horizon(self) -> int:
         return self.representation.horizon
 
+    @staticmethod
+    def default_device(device: str | None, local_rank: int = 0) -> str:
+        """The commands' one meaning of ``--device``: the device named, or with None this process's CUDA device
+        when there is one, else the CPU."""
+        if device is not None:
+            return device
+        import torch
+
+        return f"cuda:{local_rank}" if torch.cuda.is_available() else "cpu"
+
     @classmethod
     def from_checkpoint(cls, path: str, device: str | None = None, **options) -> Policy:
         """Load from a Lightning checkpoint written by ``fit`` (the backbone is rebuilt from its spec), or from a

@@ -24,13 +24,12 @@ model:
     init_args:
       lr: 0.003
       weight_decay: 1.0e-10
-  # One cycle over the run's 600 steps (60 epochs of 10 batches): warm-up, then annealing to ≈ 0, which
-  # takes the training token accuracy to 1.0.
+  # One cycle over the whole run (total_steps left out: the trainer's optimizer steps, 60 epochs of 10 batches
+  # on the default demos): warm-up, then annealing to ≈ 0, which takes the training token accuracy to 1.0.
   lr_scheduler:
     class_path: torch.optim.lr_scheduler.OneCycleLR
     init_args:
       max_lr: 0.003
-      total_steps: 600
       pct_start: 0.1
   val_generate_batches: 1
 data:

@@ -118,9 +118,177 @@ def test_a_schedule_shorter_than_the_run_fails_before_the_first_step(tmp_path, l
     assert not list(tmp_path.rglob("*.ckpt")) and not list(tmp_path.rglob("metrics.csv"))
 
 
+def test_a_schedule_whose_length_is_left_out_spans_the_run(tmp_path, libero_file):
+    """OneCycleLR without ``total_steps``: the trainer's optimizer steps (3 here), whatever the data gives."""
+    import torch
+
+    config = write_config(tmp_path, libero_file)
+    override = tmp_path / "schedule.yaml"
+    override.write_text(
+        "model:\n  lr_scheduler:\n    class_path: torch.optim.lr_scheduler.OneCycleLR\n"
+        "    init_args: {max_lr: 0.001}\n  val_generate_batches: 0\n"
+    )
+    main(["fit", "--config", str(config), "--config", str(override)])
+    (checkpoint,) = tmp_path.rglob("*.ckpt")
+    (scheduler,) = torch.load(checkpoint, weights_only=False)["lr_schedulers"]
+    assert scheduler["total_steps"] == 3 and scheduler["last_epoch"] == 3
+
+
 def test_unknown_command_names_the_known_ones():
-    with pytest.raises(SystemExit, match="known commands: fit, validate"):
+    with pytest.raises(SystemExit, match="known commands: fit, validate, evaluate"):
         main(["train"])
+    with pytest.raises(SystemExit, match="unknown command 'evalute'; did you mean 'evaluate'"):
+        main(["evalute"])
+
+
+@pytest.mark.parametrize("command", ["test", "predict"])
+def test_lightnings_test_and_predict_are_not_offered(command):
+    """The module has no test or predict step: the commands are not advertised, so they are not accepted."""
+    with pytest.raises(SystemExit, match=f"unknown command {command!r}"):
+        main([command])
+
+
+@pytest.mark.parametrize("argv", [[], ["--help"], ["-h"]])
+def test_top_level_help_lists_every_command_with_one_line(argv, capsys):
+    from clap_lightning.cli import COMMANDS
+    from clap_lightning.cli_parser import TRAINER_COMMANDS
+
+    main(argv)
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0] == "usage: python -m clap_lightning COMMAND [options]"
+    listed = [line.split()[0] for line in lines if line.startswith("  ")]
+    assert listed == [*TRAINER_COMMANDS, *COMMANDS]
+    assert len(listed) == 10 and "test" not in listed and "predict" not in listed
+    assert "  show-data        training samples as the model sees them (HTML)" in lines
+
+
+def test_a_misspelt_key_is_one_line_naming_the_key_meant(capsys):
+    from clap_lightning.cli import console_main
+
+    with pytest.raises(SystemExit) as exit_:
+        console_main(["fit", "--data.batchsize=8"])
+    assert exit_.value.code == 2
+    assert capsys.readouterr().err == (
+        "python -m clap_lightning fit: error: unrecognized arguments: --data.batchsize=8; did you mean "
+        "--data.batch_size? (python -m clap_lightning fit --help lists the options)\n"
+    )
+    with pytest.raises(SystemExit):
+        console_main(["evaluate", "--episodes_per_taks", "3"])
+    err = capsys.readouterr().err
+    assert err.startswith("python -m clap_lightning evaluate: error: ") and err.count("\n") == 1
+    assert "did you mean --episodes_per_task?" in err
+
+
+def test_a_user_error_is_one_line_and_the_debug_variable_raises_it(tmp_path, capsys, monkeypatch):
+    from clap_lightning.cli import console_main
+
+    missing = tmp_path / "missing.ckpt"
+    args = [
+        "evaluate",
+        "--ckpt_path",
+        str(missing),
+        "--suites",
+        "[libero_spatial]",
+        "--episodes_per_task",
+        "1",
+    ]
+    monkeypatch.delenv("CLAP_LIGHTNING_DEBUG", raising=False)
+    with pytest.raises(SystemExit) as exit_:
+        console_main(args)  # --ckpt_path: Lightning's spelling of --checkpoint, accepted
+    assert exit_.value.code == 1
+    assert capsys.readouterr().err == (
+        f"python -m clap_lightning evaluate: error: checkpoint {str(missing)!r} does not exist "
+        "(CLAP_LIGHTNING_DEBUG=1 shows the traceback)\n"
+    )
+    monkeypatch.setenv("CLAP_LIGHTNING_DEBUG", "1")
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        console_main(args)
+
+
+def test_print_config_fails_on_missing_required_keys_as_fit_would(capsys, tmp_path):
+    from clap_lightning.cli import console_main
+
+    with pytest.raises(SystemExit) as exit_:
+        console_main(["fit", "--print_config"])
+    assert exit_.value.code == 2
+    printed = capsys.readouterr()
+    assert printed.out == ""
+    assert (
+        "the following arguments are required: fit.model.backbone, fit.model.representation, fit.data.source"
+        in (printed.err)
+    )
+    config = write_config(tmp_path, str(tmp_path / "demos"))
+    with pytest.raises(SystemExit) as exit_:
+        console_main(["fit", "--config", str(config), "--print_config"])
+    assert exit_.value.code == 0 and "class_path: backbones.TinyBackbone" in capsys.readouterr().out
+
+
+def test_one_spelling_per_option_across_commands(capsys):
+    from clap_lightning.cli import command_arguments
+
+    assert command_arguments("serve", ["--ckpt_path", "a.ckpt", "--port", "1"]) == [
+        "--checkpoint",
+        "a.ckpt",
+        "--port",
+        "1",
+    ]
+    assert command_arguments("bench", ["--ckpt_path=a.ckpt"]) == ["--checkpoint=a.ckpt"]
+    assert command_arguments("show-data", ["--config", "a.yaml", "--samples", "2", "--config=b.yaml"]) == [
+        "--samples",
+        "2",
+        "--config=[a.yaml, b.yaml]",
+    ]
+    assert capsys.readouterr().err == ""
+    assert command_arguments("show-data", ["--configs", "[a.yaml, b.yaml]"]) == ["--config=[a.yaml, b.yaml]"]
+    assert capsys.readouterr().err == (
+        "python -m clap_lightning show-data: --configs is deprecated; give each file as --config FILE, as for fit\n"
+    )
+
+
+def test_device_none_means_cuda_when_available_in_every_command(monkeypatch):
+    import inspect
+
+    import torch
+
+    from clap_lightning.commands import bench, evaluate, serve
+    from clap_lightning.policy import Policy
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    assert Policy.default_device(None) == "cpu" and Policy.default_device("cuda:1") == "cuda:1"
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    assert Policy.default_device(None) == "cuda:0" and Policy.default_device(None, local_rank=3) == "cuda:3"
+    for command in (bench.bench, serve.serve, evaluate.evaluate):
+        assert "None: CUDA when available" in inspect.getdoc(command), command.__name__
+
+
+def test_a_large_evaluation_says_how_many_episodes_before_it_starts(monkeypatch, capsys):
+    from clap_lightning.commands.evaluate import evaluate
+    from clap_lightning.sim import evaluate as sim_evaluate
+
+    monkeypatch.setattr(sim_evaluate, "run_evaluation", lambda *args: {"ran": len(args[1])})
+    assert evaluate(policy="expert", progress=False) == {"ran": 2000}
+    assert capsys.readouterr().out == (
+        "evaluate: 2000 episodes (4 suites, 50 init states per task) into eval_results.json; --suites, "
+        "--task_ids and --episodes_per_task narrow it, a rerun resumes it\n"
+    )
+    assert evaluate(policy="expert", suites=["libero_spatial"], episodes_per_task=20) == {"ran": 200}
+    assert capsys.readouterr().out == ""
+
+
+def test_an_unquoted_yaml_range_of_init_states_is_refused_with_the_fix(tmp_path):
+    from clap_lightning.cli import command_parser
+    from clap_lightning.sim.protocol import select_init_states
+
+    config = tmp_path / "evaluate.yaml"
+    config.write_text("init_states: 30:50\n")
+    _, parser = command_parser("evaluate")
+    assert parser.parse_args(["--config", str(config)]).init_states == 1850  # YAML 1.1's base-60 integer
+    with pytest.raises(
+        ValueError, match=r"init_states 1850 is one number.*quote the range \(init_states: '30:50'\)"
+    ):
+        select_init_states(1850)
+    config.write_text("init_states: '30:50'\n")
+    assert select_init_states(parser.parse_args(["--config", str(config)]).init_states) == list(range(30, 50))
 
 
 def test_replay_bins_that_differ_from_the_representation_fail_before_recording(tmp_path, monkeypatch):
@@ -155,8 +323,8 @@ def test_show_data_renders_samples_as_the_model_sees_them(tmp_path):
     main(
         [
             "show-data",
-            "--configs",
-            f"[{config}]",
+            "--config",
+            str(config),
             "--output",
             str(output),
             "--samples",
@@ -173,5 +341,5 @@ def test_show_data_renders_samples_as_the_model_sees_them(tmp_path):
     assert page.count("<b>prompt</b>") == 3 and "&lt;|image_pad|&gt; × " in page
     assert page.count("&lt;/think&gt;") >= 6  # in every target and every masked input
     assert "class='masked'>?</b>" in page  # masking on: the model input shows the ? the loss does not see
-    with pytest.raises(FileNotFoundError, match="show-data --configs: .*nope.yaml"):
-        main(["show-data", "--configs", f"[{tmp_path / 'nope.yaml'}]"])
+    with pytest.raises(FileNotFoundError, match="show-data --config: .*nope.yaml"):
+        main(["show-data", "--config", str(tmp_path / "nope.yaml")])

@@ -28,7 +28,7 @@ def bench(
         warmup: unmeasured queries first (the paper: 1).
         batch_size: observations per query (consecutive frames; streams per row).
         max_draft: the fast decoder's longest draft.
-        device: ``cpu``, ``cuda`` ...; None keeps the checkpoint's (CPU).
+        device: ``cpu``, ``cuda`` ...; None: CUDA when available, else the CPU (as in ``evaluate``).
         threads: torch CPU threads (None leaves torch's default).
         output: also write the results as JSON to this file.
         compile: the fast decoder's verification forwards through ``torch.compile`` (``generate`` stays eager).
@@ -47,7 +47,9 @@ def bench(
 
     if threads is not None:
         torch.set_num_threads(threads)
-    policy = Policy.from_checkpoint(checkpoint, device=device, max_draft=max_draft, compile=compile)
+    policy = Policy.from_checkpoint(
+        checkpoint, device=Policy.default_device(device), max_draft=max_draft, compile=compile
+    )
     return bench_policy(
         policy,
         data,

@@ -11,6 +11,9 @@ from clap_lightning.sim.rollout import EnvFactory
 from clap_lightning.sim.suites import DEFAULT_SUITES
 
 POLICIES = ("model", "expert", "replay")
+ANNOUNCED_RUN = (
+    200  # a selection of more episodes than this says its size before it starts (hours of simulation)
+)
 
 
 def evaluate(
@@ -20,7 +23,7 @@ def evaluate(
     suites: list[str] = DEFAULT_SUITES,
     task_ids: list[int] | None = None,
     episodes_per_task: int | None = None,
-    init_states: list[int] | str | None = None,
+    init_states: list[int] | str | int | None = None,
     num_workers: int = 1,
     protocol: RolloutProtocol | None = None,
     record_video: bool = False,
@@ -56,8 +59,8 @@ def evaluate(
         episodes_per_task: init states ``0 .. N - 1`` of every task; None: all 50 (the comparable protocol), or
             ``init_states``.
         init_states: the init states of every task instead, a list (``[30, 31]``) or a range ``"30:50"``
-            (30 .. 49); episode ``i`` is init state ``i`` with the ``i``-th placement of the seeded stream
-            whichever others run. A results file is resumed only by a selection holding all its init states.
+            (30 .. 49; quoted in YAML, which reads a bare 30:50 as the number 1850); episode ``i`` is init state
+            ``i`` with the ``i``-th placement of the seeded stream whichever others run. A results file is resumed only by a selection holding all its init states.
         num_workers: parallel simulator processes (≈ 2 GB RAM each); 0 runs in this process.
         protocol: how episodes are run and judged (``RolloutProtocol``: seed, wait steps, step limits, chunk
             execution or temporal ensembling, camera size, hard reset, instruction convention), given as
@@ -67,7 +70,7 @@ def evaluate(
             wrist camera; each query's think text or integers, the executed action and the latency) to
             ``<output stem>_videos/<suite>_task<id>_ep<episode>.mp4``; its path goes into the episode's record.
         overwrite: discard an existing ``output`` instead of resuming it.
-        device: torch device for the model; None picks CUDA when available.
+        device: ``cpu``, ``cuda`` ...; None: CUDA when available (each rank its own), else the CPU.
         progress: show a progress bar.
         demos: ``policy="replay"``: LIBERO-format HDF5 demo files or folders; each task replays the mean of
             the demos with its instruction.
@@ -97,7 +100,8 @@ def evaluate(
     if demos is not None and policy != "replay":
         raise ValueError(f"--demos is read by --policy replay only; got --policy {policy}")
     # the selection is checked against the suite table before a checkpoint or a demo is read
-    keys = episode_keys(list(suites), task_ids, select_init_states(init_states, episodes_per_task))
+    selected = select_init_states(init_states, episodes_per_task)
+    keys = episode_keys(list(suites), task_ids, selected)
     record = {"kind": policy, "checkpoint": str(Path(checkpoint).resolve()) if checkpoint else None}
     if policy == "model" and policy_factory is None:
         if checkpoint is None:
@@ -111,6 +115,11 @@ def evaluate(
             record["demos"] = [str(Path(d).resolve()) for d in demos]
         evaluated = EvaluatedPolicy(
             record, step_policy_factory=policy_factory or _step_policies(policy, demos)
+        )
+    if len(keys) > ANNOUNCED_RUN:
+        print(
+            f"evaluate: {len(keys)} episodes ({len(suites)} suites, {len(selected)} init states per task) into "
+            f"{output}; --suites, --task_ids and --episodes_per_task narrow it, a rerun resumes it"
         )
     return run_evaluation(
         evaluated, keys, output, protocol, num_workers, record_video, overwrite, progress, env_factory

@@ -30,7 +30,7 @@ def serve(
         token_env: environment variable holding the token when ``token`` is not given.
         max_batch: most queued requests answered by one batched forward.
         max_body_mb: request bodies above this many MiB are refused (413).
-        device: ``cpu``, ``cuda`` ...; None keeps the checkpoint's (CPU).
+        device: ``cpu``, ``cuda`` ...; None: CUDA when available, else the CPU (as in ``evaluate``).
         fast_decoding: draft-and-verify decoding (token-identical to ``generate``).
         threads: torch CPU threads (None leaves torch's default).
         websocket_port: also serve openpi's websocket + msgpack protocol on this port (``openpi-client``'s
@@ -50,7 +50,9 @@ def serve(
         torch.set_num_threads(threads)
     if token is None and token_env:
         token = os.environ.get(token_env) or None
-    policy = Policy.from_checkpoint(checkpoint, device=device, fast_decoding=fast_decoding)
+    policy = Policy.from_checkpoint(
+        checkpoint, device=Policy.default_device(device), fast_decoding=fast_decoding
+    )
     app = create_app(
         policy,
         token=token,

@@ -1,4 +1,4 @@
-"""``python -m clap_lightning show-data --configs '[CONFIG]'``: training samples as the model sees them, in one
+"""``python -m clap_lightning show-data --config CONFIG``: training samples as the model sees them, in one
 HTML page (``clap_lightning.data.show``)."""
 
 from __future__ import annotations
@@ -7,7 +7,7 @@ from pathlib import Path
 
 
 def show_data(
-    configs: list[str],
+    config: list[str],
     output: str = "show_data.html",
     samples: int = 8,
     split: str = "train",
@@ -17,7 +17,8 @@ def show_data(
     """Render training samples as the model sees them into one HTML page.
 
     Args:
-        configs: the fit config file(s), as given to ``fit --config`` (later ones override earlier ones).
+        config: the fit config file(s), as given to ``fit --config`` (repeat ``--config FILE``; later ones
+            override earlier ones).
         output: the HTML file to write (images embedded).
         samples: how many samples (drawn at random with ``seed``).
         split: ``train`` (with the training augmentation and masking) or ``val``.
@@ -31,16 +32,16 @@ def show_data(
         raise ValueError(f"show-data --split must be train or val, got {split!r}")
     if samples < 1:
         raise ValueError(f"show-data --samples must be >= 1, got {samples}")
-    for file in configs:
+    for file in config:
         if not Path(file).is_file():
-            raise FileNotFoundError(f"show-data --configs: {file!r} does not exist")
+            raise FileNotFoundError(f"show-data --config: {file!r} does not exist")
     from clap_lightning.data.show import render_page, samples_as_the_model_sees_them
     from clap_lightning.lightning_cli import build_cli
 
-    args = [a for file in configs for a in ("--config", file)] + list(overrides or [])
+    args = [a for file in config for a in ("--config", file)] + list(overrides or [])
     cli = build_cli(args, run=False)  # the config's model and data, no training
     rows = samples_as_the_model_sees_them(cli.model, cli.datamodule, samples, split, seed)
-    page = render_page(rows, f"{len(rows)} {split} samples of {', '.join(configs)}")
+    page = render_page(rows, f"{len(rows)} {split} samples of {', '.join(config)}")
     path = Path(output)
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(page)

@@ -71,11 +71,7 @@ def model_record(checkpoint: str) -> dict:
 def _load_checkpoint(checkpoint: str, device: str | None, local_rank: int) -> ChunkPolicy:
     from clap_lightning.policy import Policy
 
-    if device is None:
-        import torch
-
-        device = f"cuda:{local_rank}" if torch.cuda.is_available() else None
-    return Policy.from_checkpoint(checkpoint, device=device)
+    return Policy.from_checkpoint(checkpoint, device=Policy.default_device(device, local_rank))
 
 
 def run_evaluation(

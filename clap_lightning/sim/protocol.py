@@ -149,14 +149,15 @@ def settle_protocol(protocol: RolloutProtocol, policy: Any = None) -> RolloutPro
 
 
 def select_init_states(
-    init_states: list[int] | str | None = None, episodes_per_task: int | None = None, default: int = 50
+    init_states: list[int] | str | int | None = None, episodes_per_task: int | None = None, default: int = 50
 ) -> list[int]:
     """The init states a selection runs in every task: ``init_states`` (a list, or a range ``"start:stop"``:
     ``"30:50"`` is 30 .. 49), else ``0 .. episodes_per_task - 1``, else ``0 .. default - 1``. Episode ``i``
     starts from init state ``i`` (and the ``i``-th placement of the seeded stream), whichever others run.
 
     Raises:
-        ValueError: both given, a malformed range, an empty list, duplicates, or fewer than one episode.
+        ValueError: both given, a malformed range, an empty list, duplicates, fewer than one episode, or one
+            number (what YAML makes of an unquoted ``30:50``).
     """
     if init_states is not None and episodes_per_task is not None:
         raise ValueError(
@@ -167,6 +168,11 @@ def select_init_states(
         if count < 1:
             raise ValueError(f"episodes_per_task must be >= 1 (init states 0 .. n - 1), got {count}")
         return list(range(count))
+    if isinstance(init_states, int):  # the union admits int only to say this
+        raise ValueError(
+            f"init_states {init_states} is one number, not a range or a list: YAML reads an unquoted 30:50 as the "
+            f"base-60 number 1850; quote the range (init_states: '30:50') or write a list ([{init_states}])"
+        )
     if isinstance(init_states, str):
         start, colon, stop = init_states.partition(":")
         try:
