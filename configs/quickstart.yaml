@@ -7,7 +7,7 @@
 # queried with), with the robot state in the prompt (data.state; not in the paper's recipe, which sees images
 # only). The demos are recorded with their actions on the policy's 1000-bin grid (replay_bins), so a model
 # that writes them exactly retraces them. val/vision_gap is measured on the held-out demo (≈ 0: three demos
-# teach no generalisation to an unseen init state). See the README for what it achieves.
+# teach no generalisation to an unseen init state). What it achieves: docs/learning.md, "The quickstart".
 seed_everything: 0
 model:
   backbone:
@@ -45,7 +45,7 @@ data:
         camera_size: 128
         # Re-record each demo by executing its actions as the 1000-bin representation writes them: without it
         # the binned chunks leave the robot a fraction of a millimetre off the demo, where the memorised model
-        # has never been (README, "What the quickstart learns").
+        # has never been (docs/learning.md, "Why a memorised policy needs binned replays").
         replay_bins: 1000
         # two processes render the replays (rendering dominates recording)
         num_workers: 2

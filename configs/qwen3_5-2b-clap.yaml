@@ -1,9 +1,10 @@
 # Qwen3.5-2B, CLAP (think template + integers), the paper's recipe: full fine-tune, AdamW lr 5e-6 constant,
 # weight decay 1e-10, batch 16 per GPU (8 GPUs with DDP = 128), 17,000 steps (one epoch of the four
 # LIBERO suites), bf16, on ALL demonstrations (validation off: give data.val_source for a separate set).
-# Data: LIBERO HDF5 folders (see README: "Data"); prompts follow LIBERO's task.language (instruction:
-# task_language), as the standard evaluation does. At the epoch end a LIBERO rollout of a few tasks runs;
-# the comparable 4-suite × 50-episode run is `evaluate` (README: "Comparable numbers").
+# Data: LIBERO HDF5 folders (README, "Train a paper config on your data"); prompts follow LIBERO's
+# task.language (instruction: task_language), as the standard evaluation does. At the epoch end a LIBERO
+# rollout of a few tasks runs; the comparable 4-suite × 50-episode run is `evaluate` (docs/protocol.md,
+# "Comparable numbers").
 #   python -m clap_lightning fit --config configs/qwen3_5-2b-clap.yaml
 seed_everything: 0
 model:

@@ -3,9 +3,9 @@
 # jitter), on N demos, images and instruction only (the paper's inputs), 6000 steps, evaluated on init states
 # it never saw with VLA-0's temporal ensembling (evaluate --protocol.ensemble 0.5: queried every step, acting on
 # the weighted mean of the chunks covering it). On 20 demos it succeeded from 6 / 10 held-out init states
-# (README, "Learning benchmark"). Trained on the query steps only (train_stride 8, whole chunks executed) the
-# best recipe gave 3 / 10; random crops (0.9) 0 / 10; the robot state in the prompt memorised and lost its
-# place off the demos; 40 demos memorised gave 2 and 1 / 10, DART demos 0 / 10.
+# (docs/learning.md, "The learning benchmark"). Trained on the query steps only (train_stride 8, whole chunks
+# executed) the best recipe gave 3 / 10; random crops (0.9) 0 / 10; the robot state in the prompt memorised and
+# lost its place off the demos; 40 demos memorised gave 2 and 1 / 10, DART demos 0 / 10.
 # Layered on the quickstart:
 #   python -m clap_lightning fit --config configs/quickstart.yaml --config configs/examples/learning_benchmark.yaml
 model:

@@ -2,7 +2,7 @@
 #   python -m clap_lightning fit --config configs/qwen3_5-0.8b-clap.yaml --config configs/strategies/ddp.yaml
 # data.batch_size stays per GPU. The training sampler shards by rank itself (resumable), so every rank
 # sees a disjoint slice of the same seeded order. Multi-node: set num_nodes and launch one process per
-# node with torchrun or SLURM (see README "Multi-node").
+# node with torchrun or SLURM (README, "Run on many GPUs").
 trainer:
   accelerator: gpu
   devices: 8
