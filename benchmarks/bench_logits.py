@@ -181,7 +181,7 @@ def compare(
     return results
 
 
-def main() -> None:
+def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--batch-size", type=int, default=4)
     parser.add_argument("--steps", type=int, default=3)
@@ -194,7 +194,11 @@ def main() -> None:
         "--variants", nargs="+", default=["full", "supervised", "chunked"], help="the variants to compare"
     )
     parser.add_argument("--variant", choices=["supervised", "chunked", "full"], help=argparse.SUPPRESS)
-    args = parser.parse_args()
+    return parser
+
+
+def main() -> None:
+    args = build_parser().parse_args()
     if args.variant:  # child process
         import torch
 

@@ -74,19 +74,25 @@ def _parser_class():
     return type("CommandParser", (OneLineErrors, ArgumentParser), {})
 
 
-def command_parser(command: str):
-    """(function, parser) of a plain command: the parser reads its options without running anything."""
+def function_parser(function, prog: str):
+    """The jsonargparse parser of a plain function (a command, a benchmark script): its signature as options, its
+    docstring as ``--help``, ``--config`` a YAML file of the options unless the function takes ``config``."""
     from jsonargparse import ActionConfigFile
 
-    function = _load(COMMANDS[command][0])
     doc = (inspect.getdoc(function) or "").split("\n\n")[0]
-    parser = _parser_class()(prog=f"{PROG} {command}", description=doc)
+    parser = _parser_class()(prog=prog, description=doc)
     if "config" not in inspect.signature(function).parameters:
-        parser.add_argument("--config", action=ActionConfigFile, help="a YAML file of this command's options")
+        parser.add_argument("--config", action=ActionConfigFile, help="a YAML file of these options")
     parser.add_function_arguments(
         function, as_group=False, as_positional=False, fail_untyped=True, sub_configs=True
     )
-    return function, parser
+    return parser
+
+
+def command_parser(command: str):
+    """(function, parser) of a plain command: the parser reads its options without running anything."""
+    function = _load(COMMANDS[command][0])
+    return function, function_parser(function, f"{PROG} {command}")
 
 
 def command_arguments(command: str, args: list[str]) -> list[str]:

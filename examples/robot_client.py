@@ -104,7 +104,7 @@ def run(
     return done, steps, log
 
 
-def main(argv: list[str] | None = None) -> tuple[bool, int]:
+def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--url", default="http://127.0.0.1:8000")
     parser.add_argument("--token", default=None, help="the server's bearer token")
@@ -115,7 +115,11 @@ def main(argv: list[str] | None = None) -> tuple[bool, int]:
     parser.add_argument("--task_id", type=int, default=0)
     parser.add_argument("--episode", type=int, default=0, help="init state of the stand-in")
     parser.add_argument("--camera_size", type=int, default=128)
-    args = parser.parse_args(argv)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> tuple[bool, int]:
+    args = build_parser().parse_args(argv)
 
     from clap_lightning.serving.client import PolicyClient
     from clap_lightning.sim.env import LiberoEnv
