@@ -47,8 +47,8 @@ class LiberoRolloutCallback(Callback):
         max_videos: videos logged per rollout (rank 0's first episodes of distinct tasks).
         protocol: how episodes are run (``RolloutProtocol``, the one ``evaluate`` takes: seed, step limits,
             camera size, hard reset, ...); None is the standard protocol. For a cheaper training-time signal set
-            ``hard_reset: false`` (≈ 0.3 s instead of ≈ 5.5 s per reset: same placements and first frames,
-            physics equal up to the contact solver's last bits) and a smaller ``camera_size`` the data was
+            ``hard_reset: false`` (cheaper per reset, timed in docs/performance.md: same placements and first
+            frames, physics equal up to the contact solver's last bits) and a smaller ``camera_size`` the data was
             recorded at. It is settled with the policy as ``evaluate`` settles it (``settle_protocol``): its
             instruction convention, when not given, is the one the training data declares.
         worker_timeout_s: a worker silent this long while working is killed and its episode retried once.

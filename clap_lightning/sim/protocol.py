@@ -45,10 +45,11 @@ class RolloutProtocol:
             between −1 and +1 where they disagree) is snapped to +1 (close) when positive, else −1 (open), as
             VLA-0's LIBERO evaluation does after averaging; without ``ensemble`` it changes nothing.
         camera_size: square resolution of both camera frames.
-        hard_reset: rebuild the MuJoCo model on every reset (LIBERO's default and the standard scripts', ≈ 5.5 s)
-            instead of reusing it (≈ 0.3 s). The fast reset gives the same placements and first frames, but the
-            contact solver's warm start differs in its last bits on some tasks (libero_object task 5: qpos 2e-16
-            apart after the wait steps), so it is not the protocol default.
+        hard_reset: a new simulation on every reset (LIBERO's default and the standard scripts') instead of
+            reusing it (the fast reset, cheaper; both timed in docs/performance.md, "Targets"). The fast reset
+            gives the same placements and first frames, but the contact solver's warm start differs in its last
+            bits on some tasks (libero_object task 5: qpos 2e-16 apart after the wait steps), so it is not the
+            protocol default.
         perturbation_seed: the seed of the generated LIBERO-PRO suites (``<suite>_env``, ``<suite>+env+swap``, ...):
             every random choice of the package's perturbators and each generated init state follow from it
             (``clap_lightning.sim.generated``); 28 is the seed the package's ``create_env`` documents. The
