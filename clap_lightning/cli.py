@@ -12,6 +12,7 @@ from clap_lightning.cli_parser import (
     PROG,
     TRAINER_COMMANDS,
     OneLineErrors,
+    checkpoint_spelling,
     close_match,
     is_user_error,
 )
@@ -46,8 +47,6 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "training samples as the model sees them (HTML)",
     ),
 }
-# The checkpoint option: `--checkpoint` in the plain commands; Lightning's spelling is accepted there too.
-CHECKPOINT_ALIASES = ("--ckpt_path",)
 
 
 def _load(target: str):
@@ -100,15 +99,13 @@ def command_arguments(command: str, args: list[str]) -> list[str]:
     ``show-data`` repeated ``--config FILE`` (as ``fit`` takes them) and the deprecated ``--configs``."""
     out, configs = [], []
     pending = None
-    for arg in args:
+    for arg in args if command == "show-data" else checkpoint_spelling(args, "--checkpoint"):
         if pending is not None:
             configs += _as_list(arg) if pending == "--configs" else [arg]
             pending = None
             continue
         name, eq, value = arg.partition("=")
-        if name in CHECKPOINT_ALIASES and command != "show-data":
-            out.append(f"--checkpoint{eq}{value}")
-        elif command == "show-data" and name in ("--config", "--configs"):
+        if command == "show-data" and name in ("--config", "--configs"):
             if name == "--configs":
                 sys.stderr.write(
                     f"{PROG} show-data: --configs is deprecated; give each file as --config FILE, as for fit\n"

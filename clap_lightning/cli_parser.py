@@ -19,6 +19,16 @@ TRAINER_COMMANDS: dict[str, str] = {
 }
 
 
+def checkpoint_spelling(args: list[str], canonical: str) -> list[str]:
+    """``args`` with the checkpoint option spelt ``canonical``: the plain commands take ``--checkpoint``, Lightning's
+    ``fit`` / ``validate`` take ``--ckpt_path``, and each accepts the other's spelling."""
+    out = []
+    for arg in args:
+        name, eq, value = arg.partition("=")
+        out.append(f"{canonical}{eq}{value}" if name in ("--checkpoint", "--ckpt_path") else arg)
+    return out
+
+
 def close_match(word: str, options) -> str | None:
     """The option nearest to a misspelt ``word`` (``--data.batchsize`` → ``--data.batch_size``), if any is near."""
     matches = difflib.get_close_matches(word, list(options), n=1, cutoff=0.75)

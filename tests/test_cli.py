@@ -82,7 +82,7 @@ def test_seeded_fit_logs_exact_losses_and_its_checkpoint_acts(tmp_path, capfd, r
     assert any(r.get("val/vision_gap") for r in rows)  # logged through validation_step, epoch end
     (checkpoint,) = tmp_path.rglob("*.ckpt")
     # `validate` on the checkpoint through the same CLI (statistics come back from the checkpoint).
-    main(["validate", "--config", str(config), f"--ckpt_path={checkpoint}"])
+    main(["validate", "--config", str(config), f"--checkpoint={checkpoint}"])  # Lightning's --ckpt_path
 
     from clap_lightning.observation import Observation
     from clap_lightning.policy import Policy
@@ -225,6 +225,7 @@ def test_print_config_fails_on_missing_required_keys_as_fit_would(capsys, tmp_pa
 
 def test_one_spelling_per_option_across_commands(capsys):
     from clap_lightning.cli import command_arguments
+    from clap_lightning.cli_parser import checkpoint_spelling
 
     assert command_arguments("serve", ["--ckpt_path", "a.ckpt", "--port", "1"]) == [
         "--checkpoint",
@@ -233,6 +234,12 @@ def test_one_spelling_per_option_across_commands(capsys):
         "1",
     ]
     assert command_arguments("bench", ["--ckpt_path=a.ckpt"]) == ["--checkpoint=a.ckpt"]
+    # and Lightning's commands take --checkpoint for their --ckpt_path
+    assert checkpoint_spelling(["--config", "c.yaml", "--checkpoint=last"], "--ckpt_path") == [
+        "--config",
+        "c.yaml",
+        "--ckpt_path=last",
+    ]
     assert command_arguments("show-data", ["--config", "a.yaml", "--samples", "2", "--config=b.yaml"]) == [
         "--samples",
         "2",
