@@ -28,9 +28,10 @@ MENTION = "mention"  # a command and some of its options named in prose: the opt
 
 def command_lines(path: Path) -> list[str]:
     """The command lines ``path`` shows: the lines of fenced code blocks (Markdown), the comment lines and docstring
-    lines that start with ``python`` (YAML, Python), and inline code spans (all), continuations joined."""
+    lines that start with ``python`` (YAML, Python), and inline code spans (in Markdown also across a line break),
+    continuations joined."""
     text = re.sub(r"\\+\n[ \t]*#?[ \t]*", " ", path.read_text())  # in a docstring the continuation is \\
-    lines, fenced = [], False
+    lines, prose, fenced = [], [], False
     for line in text.splitlines():
         if path.suffix == ".md" and line.lstrip().startswith("```"):
             fenced = not fenced
@@ -38,26 +39,28 @@ def command_lines(path: Path) -> list[str]:
         stripped = line.strip().lstrip("#").strip()
         if fenced or stripped.startswith(("python ", "torchrun ", "srun ")):
             lines.append(stripped)
+        elif path.suffix == ".md":
+            prose.append(line)
         elif path.suffix != ".py" or '"""' not in line:
             lines += re.findall(r"`+([^`]+)`+", line)
-    return lines
+    spans = re.findall(r"`+([^`]+)`+", "\n".join(prose))
+    return lines + [" ".join(span.split()) for span in spans]
 
 
 def program_and_args(line: str) -> tuple[str, list[str]] | None:
     """(``clap_lightning`` or a script's path, its arguments) of a command line; None for other programs."""
-    # shell variables: a number where the variable is the whole value (--trainer.num_nodes=$NODES), else its name
-    line = re.sub(r"(?<=[= ])\$\{?\w+\}?(?=\s|$)", "1", line)
-    line = re.sub(r"\$\{?(\w+)\}?", r"\1", line)
     # usage notation: [--samples 256] is an optional --samples 256
     line = re.sub(r"\[(--[^\]\[]+)\]", r"\1", line)
     try:
         tokens = shlex.split(line, comments=True)
     except ValueError:
         return None
+    tokens = without_shell_variables(tokens)
     for i, token in enumerate(tokens):
         if token == "-m" and i + 1 < len(tokens) and tokens[i + 1] == "clap_lightning":
             args = until_the_next_command(tokens[i + 2 :])
-            return ("clap_lightning" if len(args) > 1 else MENTION), args  # a bare command name is a mention
+            bare = len(args) == 1 and not args[0].startswith("-")
+            return (MENTION if bare else "clap_lightning"), args  # a bare command name is a mention
         if SCRIPT.match(token) and i > 0 and tokens[i - 1] == "python":
             return token, until_the_next_command(tokens[i + 1 :])
     if len(tokens) > 1 and tokens[0] in {**TRAINER_COMMANDS, **COMMANDS} and tokens[1].startswith("--"):
@@ -66,6 +69,20 @@ def program_and_args(line: str) -> tuple[str, list[str]] | None:
             tokens,
         )  # prose naming a command's options: `serve --checkpoint`, `evaluate --policy replay`
     return None
+
+
+def without_shell_variables(tokens: list[str]) -> list[str]:
+    """A shell variable as a number where it is an option's value (``--trainer.num_nodes=$NODES``), left out where
+    it stands for arguments (a sweep's ``${args}``), else its name (``results/pro_${SUITE}.json``)."""
+    out = []
+    for token in tokens:
+        if re.fullmatch(r"\$\{?\w+\}?", token):
+            if out and out[-1].startswith("--") and "=" not in out[-1]:
+                out.append("1")
+            continue
+        token = re.sub(r"(?<==)\$\{?\w+\}?$", "1", token)
+        out.append(re.sub(r"\$\{?(\w+)\}?", r"\1", token))
+    return out
 
 
 def until_the_next_command(tokens: list[str]) -> list[str]:
@@ -111,6 +128,9 @@ def parse_only(program: str, args: list[str]) -> None:
             function_parser(getattr(module, Path(program).stem), program).parse_args(args)
         return
     command, rest = args[0], args[1:]
+    if command.startswith("-"):  # the top level: --help
+        main(args)
+        return
     if command in COMMANDS:
         _, parser = command_parser(command)
         parser.parse_args(command_arguments(command, rest))
@@ -148,24 +168,26 @@ def test_a_shown_command_parses(where, program, args, capsys):
             parts = flag.split(".")
             prefixes = {".".join(parts[:i]) for i in range(1, len(parts) + 1)}
             assert prefixes & options, f"{where}: `{' '.join(args)}` names {flag}, not an option of {args[0]}"
-        args = without_placeholders(args)
+    shown, args = args, without_placeholders(args, mention=program == MENTION)
     try:
         parse_only("clap_lightning" if program == MENTION else program, args)
     except SystemExit as exit_:
         err = capsys.readouterr().err
-        # a mention may leave out what the command requires, or the value of the option it names
-        incomplete = program == MENTION and re.search(r"arguments are required|expected one argument", err)
+        # a mention, or a template (`--config ...`), may leave out what the command requires or an option's value
+        partial = program == MENTION or shown != args
+        incomplete = partial and re.search(r"arguments are required|expected one argument", err)
         assert exit_.code in (0, None) or incomplete, f"{where}: {program} {' '.join(args)}\n{err}"
     assert "deprecated" not in capsys.readouterr().err, (
         f"{where}: {' '.join(args)} uses a deprecated spelling"
     )
 
 
-def without_placeholders(args: list[str]) -> list[str]:
-    """A mention's arguments less the options whose value is a placeholder (``--demos …``, ``--port PORT``)."""
+def without_placeholders(args: list[str], mention: bool) -> list[str]:
+    """``args`` less the options whose value is a placeholder (``--demos …``; in a mention also ``--port PORT``)."""
+    placeholder = r"…|\.\.\.|[A-Z][A-Z_]*" if mention else r"…|\.\.\."
     out = []
     for arg in args:
-        if re.fullmatch(r"…|\.\.\.|[A-Z][A-Z_]*", arg) and out and out[-1].startswith("--"):
+        if re.fullmatch(placeholder, arg) and out and out[-1].startswith("--"):
             out.pop()
         else:
             out.append(arg)
