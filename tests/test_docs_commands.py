@@ -64,10 +64,8 @@ def program_and_args(line: str) -> tuple[str, list[str]] | None:
         if SCRIPT.match(token) and i > 0 and tokens[i - 1] == "python":
             return token, until_the_next_command(tokens[i + 1 :])
     if len(tokens) > 1 and tokens[0] in {**TRAINER_COMMANDS, **COMMANDS} and tokens[1].startswith("--"):
-        return (
-            MENTION,
-            tokens,
-        )  # prose naming a command's options: `serve --checkpoint`, `evaluate --policy replay`
+        # prose naming a command's options: `serve --checkpoint`, `evaluate --policy replay`
+        return MENTION, tokens
     return None
 
 
@@ -139,6 +137,18 @@ def parse_only(program: str, args: list[str]) -> None:
     main([command, *rest] if asks_help or "--print_config" in rest else [command, *rest, "--print_config"])
 
 
+def without_placeholders(args: list[str], mention: bool) -> list[str]:
+    """``args`` less the options whose value is a placeholder (``--demos …``; in a mention also ``--port PORT``)."""
+    placeholder = r"…|\.\.\.|[A-Z][A-Z_]*" if mention else r"…|\.\.\."
+    out = []
+    for arg in args:
+        if re.fullmatch(placeholder, arg) and out and out[-1].startswith("--"):
+            out.pop()
+        else:
+            out.append(arg)
+    return out
+
+
 def options_of(command: str, capsys) -> set[str]:
     """The options a command's ``--help`` lists."""
     with pytest.raises(SystemExit):
@@ -180,18 +190,6 @@ def test_a_shown_command_parses(where, program, args, capsys):
     assert "deprecated" not in capsys.readouterr().err, (
         f"{where}: {' '.join(args)} uses a deprecated spelling"
     )
-
-
-def without_placeholders(args: list[str], mention: bool) -> list[str]:
-    """``args`` less the options whose value is a placeholder (``--demos …``; in a mention also ``--port PORT``)."""
-    placeholder = r"…|\.\.\.|[A-Z][A-Z_]*" if mention else r"…|\.\.\."
-    out = []
-    for arg in args:
-        if re.fullmatch(placeholder, arg) and out and out[-1].startswith("--"):
-            out.pop()
-        else:
-            out.append(arg)
-    return out
 
 
 def github_anchor(heading: str) -> str:
