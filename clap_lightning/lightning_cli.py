@@ -32,6 +32,11 @@ class ClapLightningCLI(LightningCLI):
     def subcommands() -> dict[str, set[str]]:
         return {name: skip for name, skip in LightningCLI.subcommands().items() if name in TRAINER_COMMANDS}
 
+    def _add_subcommands(self, parser, **kwargs) -> None:
+        super()._add_subcommands(parser, **kwargs)
+        for name, subcommand_parser in self._subcommand_parsers.items():
+            subcommand_parser.prog = f"{PROG} {name}"  # what users type, not "... [options] fit"
+
     def parse_arguments(self, parser, args) -> None:
         if args is not None and not isinstance(args, list):
             return super().parse_arguments(parser, args)  # a dict or Namespace, from Python

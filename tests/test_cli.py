@@ -162,7 +162,7 @@ def test_top_level_help_lists_every_command_with_one_line(argv, capsys):
     assert "  show-data        training samples as the model sees them (HTML)" in lines
 
 
-def test_a_misspelt_key_is_one_line_naming_the_key_meant(capsys):
+def test_a_misspelt_key_is_one_line_naming_the_key_meant(capsys, tmp_path):
     from clap_lightning.cli import console_main
 
     with pytest.raises(SystemExit) as exit_:
@@ -172,6 +172,17 @@ def test_a_misspelt_key_is_one_line_naming_the_key_meant(capsys):
         "python -m clap_lightning fit: error: unrecognized arguments: --data.batchsize=8; did you mean "
         "--data.batch_size? (python -m clap_lightning fit --help lists the options)\n"
     )
+    config = tmp_path / "misspelt.yaml"
+    config.write_text("data:\n  batchsize: 2\n")
+    with pytest.raises(SystemExit):
+        console_main(["fit", "--config", str(config)])
+    assert capsys.readouterr().err == (
+        "python -m clap_lightning fit: error: Subcommand 'fit' does not accept option 'data.batchsize'; did you "
+        "mean --data.batch_size? (python -m clap_lightning fit --help lists the options)\n"
+    )
+    with pytest.raises(SystemExit):
+        console_main(["fit", "--help"])
+    assert capsys.readouterr().out.startswith("usage: python -m clap_lightning fit [-c CONFIG]")
     with pytest.raises(SystemExit):
         console_main(["evaluate", "--episodes_per_taks", "3"])
     err = capsys.readouterr().err
