@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import importlib
 import inspect
 import os
@@ -67,8 +68,9 @@ def usage() -> str:
     return "\n".join(lines)
 
 
+@functools.cache
 def _parser_class():
-    from jsonargparse import ArgumentParser
+    from jsonargparse import ArgumentParser  # imported on first use: the top-level --help stays instant
 
     return type("CommandParser", (OneLineErrors, ArgumentParser), {})
 
