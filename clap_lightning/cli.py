@@ -13,6 +13,7 @@ from clap_lightning.cli_parser import (
     PROG,
     TRAINER_COMMANDS,
     OneLineErrors,
+    check_before_print_config,
     checkpoint_spelling,
     close_match,
     is_user_error,
@@ -134,7 +135,9 @@ def _as_list(value: str) -> list[str]:
 
 def run_command(command: str, args: list[str]):
     function, parser = command_parser(command)
-    config = parser.parse_args(command_arguments(command, args))
+    args = command_arguments(command, args)
+    check_before_print_config(parser, args)
+    config = parser.parse_args(args)
     init = parser.instantiate_classes(config)
     if "config" not in inspect.signature(function).parameters:
         init.pop("config", None)

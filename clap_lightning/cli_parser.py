@@ -29,6 +29,13 @@ def checkpoint_spelling(args: list[str], canonical: str) -> list[str]:
     return out
 
 
+def check_before_print_config(parser, argv: list[str]) -> None:
+    """``--print_config`` prints before jsonargparse checks the config: with it, parse ``argv`` without it first,
+    so that a config missing required keys fails as the command itself would."""
+    if any(a.split("=")[0] == "--print_config" for a in argv):
+        parser.parse_args([a for a in argv if a.split("=")[0] != "--print_config"])
+
+
 def close_match(word: str, options) -> str | None:
     """The option nearest to a misspelt ``word`` (``--data.batchsize`` → ``--data.batch_size``), if any is near."""
     matches = difflib.get_close_matches(word, list(options), n=1, cutoff=0.75)

@@ -7,7 +7,13 @@ import sys
 
 from lightning.pytorch.cli import LightningArgumentParser, LightningCLI, SaveConfigCallback
 
-from clap_lightning.cli_parser import PROG, TRAINER_COMMANDS, OneLineErrors, checkpoint_spelling
+from clap_lightning.cli_parser import (
+    PROG,
+    TRAINER_COMMANDS,
+    OneLineErrors,
+    check_before_print_config,
+    checkpoint_spelling,
+)
 from clap_lightning.data.datamodule import ActionChunkDataModule
 from clap_lightning.module import VLAModule
 
@@ -41,9 +47,7 @@ class ClapLightningCLI(LightningCLI):
         if args is not None and not isinstance(args, list):
             return super().parse_arguments(parser, args)  # a dict or Namespace, from Python
         argv = checkpoint_spelling(sys.argv[1:] if args is None else args, "--ckpt_path")
-        if any(a.split("=")[0] == "--print_config" for a in argv):
-            # --print_config prints before jsonargparse checks the config: check it first, as fit would
-            parser.parse_args([a for a in argv if a.split("=")[0] != "--print_config"])
+        check_before_print_config(parser, argv)
         self.config = parser.parse_args(argv)
 
     def add_arguments_to_parser(self, parser) -> None:

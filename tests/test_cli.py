@@ -228,6 +228,10 @@ def test_print_config_fails_on_missing_required_keys_as_fit_would(capsys, tmp_pa
         "the following arguments are required: fit.model.backbone, fit.model.representation, fit.data.source"
         in (printed.err)
     )
+    with pytest.raises(SystemExit) as exit_:
+        console_main(["serve", "--print_config"])  # the plain commands alike
+    assert exit_.value.code == 2
+    assert "the following arguments are required: checkpoint" in capsys.readouterr().err
     config = write_config(tmp_path, str(tmp_path / "demos"))
     with pytest.raises(SystemExit) as exit_:
         console_main(["fit", "--config", str(config), "--print_config"])
