@@ -39,16 +39,16 @@ class LiberoRolloutCallback(Callback):
         task_ids: task indices in every suite; None takes all.
         episodes_per_task: episodes per task, from init states ``0 .. n - 1``; None: 2, or ``init_states``.
         init_states: the init states of every task instead, a list (``[30, 31]``) or a range ``"30:50"``
-            (30 .. 49); episode ``i`` starts from init state ``i`` and the ``i``-th placement of the seeded
-            stream, as in ``evaluate``.
+            (30 .. 49; quoted in YAML, which reads a bare 30:50 as the number 1850); episode ``i`` starts from
+            init state ``i`` and the ``i``-th placement of the seeded stream, as in ``evaluate``.
         every_n_epochs: roll out after every n-th train epoch.
         num_workers: simulator worker processes per rank (≈ 2 GB RAM each); 0 runs in the trainer process.
         record_video: record and log videos of up to ``max_videos`` episodes (renders every step: slow).
         max_videos: videos logged per rollout (rank 0's first episodes of distinct tasks).
         protocol: how episodes are run (``RolloutProtocol``, the one ``evaluate`` takes: seed, step limits,
             camera size, hard reset, ...); None is the standard protocol. For a cheaper training-time signal set
-            ``hard_reset: false`` (≈ 0.3 s instead of ≈ 5.5 s per reset: same placements and first frames,
-            physics equal up to the contact solver's last bits) and a smaller ``camera_size`` the data was
+            ``hard_reset: false`` (cheaper per reset, timed in docs/performance.md: same placements and first
+            frames, physics equal up to the contact solver's last bits) and a smaller ``camera_size`` the data was
             recorded at. It is settled with the policy as ``evaluate`` settles it (``settle_protocol``): its
             instruction convention, when not given, is the one the training data declares.
         worker_timeout_s: a worker silent this long while working is killed and its episode retried once.
@@ -63,7 +63,7 @@ class LiberoRolloutCallback(Callback):
         suites: list[str] = ["libero_spatial"],  # noqa: B006 (jsonargparse shows list defaults)
         task_ids: list[int] | None = None,
         episodes_per_task: int | None = None,
-        init_states: list[int] | str | None = None,
+        init_states: list[int] | str | int | None = None,
         every_n_epochs: int = 1,
         num_workers: int = 1,
         record_video: bool = False,

@@ -3,9 +3,17 @@
 from __future__ import annotations
 
 import os
+import sys
 
-from lightning.pytorch.cli import LightningCLI, SaveConfigCallback
+from lightning.pytorch.cli import LightningArgumentParser, LightningCLI, SaveConfigCallback
 
+from clap_lightning.cli_parser import (
+    PROG,
+    TRAINER_COMMANDS,
+    OneLineErrors,
+    check_before_print_config,
+    checkpoint_spelling,
+)
 from clap_lightning.data.datamodule import ActionChunkDataModule
 from clap_lightning.module import VLAModule
 
@@ -18,8 +26,29 @@ class LoggedConfigCallback(SaveConfigCallback):
             trainer.logger.log_hyperparams(self.config.as_dict())
 
 
+class ClapArgumentParser(OneLineErrors, LightningArgumentParser):
+    """Lightning's parser, its errors in one line with the option meant (``cli_parser.OneLineErrors``)."""
+
+
 class ClapLightningCLI(LightningCLI):
-    """LightningCLI with this project's defaults (seeded, config saved beside the logs)."""
+    """LightningCLI with this project's defaults (seeded, config saved beside the logs), offering only the
+    trainer commands the module implements (``cli_parser.TRAINER_COMMANDS``)."""
+
+    @staticmethod
+    def subcommands() -> dict[str, set[str]]:
+        return {name: skip for name, skip in LightningCLI.subcommands().items() if name in TRAINER_COMMANDS}
+
+    def _add_subcommands(self, parser, **kwargs) -> None:
+        super()._add_subcommands(parser, **kwargs)
+        for name, subcommand_parser in self._subcommand_parsers.items():
+            subcommand_parser.prog = f"{PROG} {name}"  # what users type, not "... [options] fit"
+
+    def parse_arguments(self, parser, args) -> None:
+        if args is not None and not isinstance(args, list):
+            return super().parse_arguments(parser, args)  # a dict or Namespace, from Python
+        argv = checkpoint_spelling(sys.argv[1:] if args is None else args, "--ckpt_path")
+        check_before_print_config(parser, argv)
+        self.config = parser.parse_args(argv)
 
     def add_arguments_to_parser(self, parser) -> None:
         parser.set_defaults({"trainer.log_every_n_steps": 10})
@@ -88,6 +117,8 @@ def build_cli(args: list[str] | None = None, run: bool = True) -> ClapLightningC
         seed_everything_default=0,
         save_config_callback=LoggedConfigCallback,
         save_config_kwargs={"overwrite": True},
+        parser_class=ClapArgumentParser,
+        parser_kwargs={"prog": PROG},
         args=args,
         run=run,
         auto_configure_optimizers=False,

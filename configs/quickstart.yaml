@@ -7,7 +7,7 @@
 # queried with), with the robot state in the prompt (data.state; not in the paper's recipe, which sees images
 # only). The demos are recorded with their actions on the policy's 1000-bin grid (replay_bins), so a model
 # that writes them exactly retraces them. val/vision_gap is measured on the held-out demo (≈ 0: three demos
-# teach no generalisation to an unseen init state). See the README for what it achieves.
+# teach no generalisation to an unseen init state). What it achieves: docs/learning.md, "The quickstart".
 seed_everything: 0
 model:
   backbone:
@@ -24,13 +24,12 @@ model:
     init_args:
       lr: 0.003
       weight_decay: 1.0e-10
-  # One cycle over the run's 600 steps (60 epochs of 10 batches): warm-up, then annealing to ≈ 0, which
-  # takes the training token accuracy to 1.0.
+  # One cycle over the whole run (total_steps left out: the trainer's optimizer steps, 60 epochs of 10 batches
+  # on the default demos): warm-up, then annealing to ≈ 0, which takes the training token accuracy to 1.0.
   lr_scheduler:
     class_path: torch.optim.lr_scheduler.OneCycleLR
     init_args:
       max_lr: 0.003
-      total_steps: 600
       pct_start: 0.1
   val_generate_batches: 1
 data:
@@ -46,7 +45,7 @@ data:
         camera_size: 128
         # Re-record each demo by executing its actions as the 1000-bin representation writes them: without it
         # the binned chunks leave the robot a fraction of a millimetre off the demo, where the memorised model
-        # has never been (README, "What the quickstart learns").
+        # has never been (docs/learning.md, "Why a memorised policy needs binned replays").
         replay_bins: 1000
         # two processes render the replays (rendering dominates recording)
         num_workers: 2

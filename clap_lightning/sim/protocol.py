@@ -45,10 +45,11 @@ class RolloutProtocol:
             between −1 and +1 where they disagree) is snapped to +1 (close) when positive, else −1 (open), as
             VLA-0's LIBERO evaluation does after averaging; without ``ensemble`` it changes nothing.
         camera_size: square resolution of both camera frames.
-        hard_reset: rebuild the MuJoCo model on every reset (LIBERO's default and the standard scripts', ≈ 5.5 s)
-            instead of reusing it (≈ 0.3 s). The fast reset gives the same placements and first frames, but the
-            contact solver's warm start differs in its last bits on some tasks (libero_object task 5: qpos 2e-16
-            apart after the wait steps), so it is not the protocol default.
+        hard_reset: a new simulation on every reset (LIBERO's default and the standard scripts') instead of
+            reusing it (the fast reset, cheaper; both timed in docs/performance.md, "Targets"). The fast reset
+            gives the same placements and first frames, but the contact solver's warm start differs in its last
+            bits on some tasks (libero_object task 5: qpos 2e-16 apart after the wait steps), so it is not the
+            protocol default.
         perturbation_seed: the seed of the generated LIBERO-PRO suites (``<suite>_env``, ``<suite>+env+swap``, ...):
             every random choice of the package's perturbators and each generated init state follow from it
             (``clap_lightning.sim.generated``); 28 is the seed the package's ``create_env`` documents. The
@@ -149,14 +150,15 @@ def settle_protocol(protocol: RolloutProtocol, policy: Any = None) -> RolloutPro
 
 
 def select_init_states(
-    init_states: list[int] | str | None = None, episodes_per_task: int | None = None, default: int = 50
+    init_states: list[int] | str | int | None = None, episodes_per_task: int | None = None, default: int = 50
 ) -> list[int]:
     """The init states a selection runs in every task: ``init_states`` (a list, or a range ``"start:stop"``:
     ``"30:50"`` is 30 .. 49), else ``0 .. episodes_per_task - 1``, else ``0 .. default - 1``. Episode ``i``
     starts from init state ``i`` (and the ``i``-th placement of the seeded stream), whichever others run.
 
     Raises:
-        ValueError: both given, a malformed range, an empty list, duplicates, or fewer than one episode.
+        ValueError: both given, a malformed range, an empty list, duplicates, fewer than one episode, or one
+            number (what YAML makes of an unquoted ``30:50``).
     """
     if init_states is not None and episodes_per_task is not None:
         raise ValueError(
@@ -167,6 +169,11 @@ def select_init_states(
         if count < 1:
             raise ValueError(f"episodes_per_task must be >= 1 (init states 0 .. n - 1), got {count}")
         return list(range(count))
+    if isinstance(init_states, int):  # the union admits int only to say this
+        raise ValueError(
+            f"init_states {init_states} is one number, not a range or a list: YAML reads an unquoted 30:50 as the "
+            f"base-60 number 1850; quote the range (init_states: '30:50') or write a list ([{init_states}])"
+        )
     if isinstance(init_states, str):
         start, colon, stop = init_states.partition(":")
         try:
