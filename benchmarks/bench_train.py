@@ -18,7 +18,7 @@ first when absent). Prints:
 
 ::
 
-    python benchmarks/bench_train.py [--data data/simulator_demos] [--batch_sizes '[4, 8, 16, 32]'] [--compile true]
+    python benchmarks/bench_train.py --data data/simulator_demos --batch_sizes '[4, 8, 16, 32]' --compile true
 """
 
 from __future__ import annotations
