@@ -1,6 +1,7 @@
 # Qwen3.5-0.8B, CLAP with action masking (p_max 0.4, 40 % unmasked), the paper's recipe: full fine-tune, AdamW lr 5e-6 constant,
 # weight decay 1e-10, batch 16 per GPU (8 GPUs with DDP = 128), 17,000 steps (one epoch of the four
-# LIBERO suites), bf16, on ALL demonstrations (validation off: give data.val_source for a separate set).
+# LIBERO suites), bf16, on all demonstrations but the last 2 of each task, which validate (data.val_episodes: 0
+# trains on all of them, as the paper did; data.val_source takes a separate set).
 # Data: LIBERO HDF5 folders (see README: "Data"); prompts follow LIBERO's task.language (instruction:
 # task_language), as the standard evaluation does. At the epoch end a LIBERO rollout of a few tasks runs;
 # the comparable 4-suite × 50-episode run is `evaluate` (README: "Comparable numbers").
@@ -36,7 +37,9 @@ data:
         - data/libero/libero_goal
         - data/libero/libero_10
       instruction: task_language
-  val_episodes: 0
+  # the last 2 demonstrations of every task validate: val/loss, val/action_l1, val/vision_gap, ...
+  val_episodes: 2
+  val_per_task: true
   batch_size: 16
   num_workers: 8
   val_max_samples: 256

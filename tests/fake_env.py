@@ -17,6 +17,7 @@ import numpy as np
 
 from clap_lightning.observation import Observation
 from clap_lightning.sim.protocol import RolloutProtocol
+from clap_lightning.sim.rollout import EnvLike
 from clap_lightning.sim.suites import Suite
 
 
@@ -141,6 +142,12 @@ def _wait_at_barrier(folder: str, count: int, timeout_s: float = 60.0) -> None:
 def make_fake_env(suite: str, task_id: int, protocol: RolloutProtocol, **kwargs) -> FakeLiberoEnv:
     """Env factory with the signature the rollout code expects; bind ``kwargs`` with `fake_env_factory`."""
     return FakeLiberoEnv(suite, task_id, camera_size=protocol.camera_size, seed=protocol.seed, **kwargs)
+
+
+def fake_libero_env(suite: str, task_id: int, protocol: RolloutProtocol) -> EnvLike:
+    """`make_fake_env` typed as the callback's ``env_factory``, so a config can name it:
+    ``env_factory: tests.fake_env.fake_libero_env``."""
+    return make_fake_env(suite, task_id, protocol)
 
 
 def fake_env_factory(**kwargs) -> functools.partial:

@@ -125,6 +125,26 @@ def test_datamodule_splits_stats_cache_and_samples(libero_file, tmp_path):
         ActionChunkDataModule(LiberoHdf5Source([libero_file])).metadata()
 
 
+def test_val_per_task_holds_out_the_last_episodes_of_every_task(tmp_path):
+    """Two tasks (files) of 3 and 4 episodes: the last 2 of each validate, the rest trains."""
+    spatial = write_libero_hdf5(
+        tmp_path / "KITCHEN_SCENE1_put_the_bowl_demo.hdf5", [random_episode(9, s) for s in range(3)]
+    )
+    goal = write_libero_hdf5(
+        tmp_path / "KITCHEN_SCENE2_open_the_drawer_demo.hdf5", [random_episode(9, s) for s in range(4)]
+    )
+    source = LiberoHdf5Source([spatial, goal])
+    assert [e.instruction for e in source.episodes()] == ["put the bowl"] * 3 + ["open the drawer"] * 4
+    data = ActionChunkDataModule(source, val_episodes=2, val_per_task=True, horizon=8)
+    assert data.splits() == ([0, 3, 4], [1, 2, 5, 6])
+    assert ActionChunkDataModule(source, val_episodes=2, horizon=8).splits() == ([0, 1, 2, 3, 4], [5, 6])
+    with pytest.raises(
+        ValueError,
+        match="data.val_episodes=3 with data.val_per_task leaves no training episode of the task 'put the bowl' \\(it has 3",
+    ):
+        ActionChunkDataModule(source, val_episodes=3, val_per_task=True, horizon=8).splits()
+
+
 def test_missing_file_and_folder_are_named(tmp_path):
     with pytest.raises(FileNotFoundError, match="nope.hdf5"):
         LiberoHdf5Source([str(tmp_path / "nope.hdf5")]).episodes()

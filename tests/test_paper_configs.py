@@ -1,5 +1,5 @@
-"""The paper configs follow the standard protocol (all demonstrations, a rollout callback, task.language
-prompts) and a mistyped data folder fails before any backbone is built or downloaded."""
+"""The paper configs follow the standard protocol (a rollout callback, task.language prompts), validate on the
+last demonstrations of every task, and a mistyped data folder fails before any backbone is built or downloaded."""
 
 from __future__ import annotations
 
@@ -17,12 +17,40 @@ PAPER_CONFIGS = sorted(CONFIGS.glob("qwen3_5-*.yaml"))
 
 @pytest.fixture(scope="module")
 def data_dir(tmp_path_factory):
+    """Two tasks of three demonstrations each (LIBERO: one task per file)."""
     folder = tmp_path_factory.mktemp("libero")
-    write_libero_hdf5(
-        folder / "KITCHEN_SCENE1_put_the_black_bowl_on_the_plate_demo.hdf5",
-        [random_episode(6, s) for s in range(3)],
-    )
+    for seed, task in enumerate(("put_the_black_bowl_on_the_plate", "open_the_top_drawer")):
+        episodes = [random_episode(6, 3 * seed + s) for s in range(3)]
+        write_libero_hdf5(folder / f"KITCHEN_SCENE{seed + 1}_{task}_demo.hdf5", episodes, size=16, seed=seed)
     return folder
+
+
+def shrunk(tiny_model_dir: str, data_dir: Path, root: Path) -> list[str]:
+    """A paper config's overrides for a few CPU steps of the tiny model, its rollout in the fake env."""
+    return [
+        f"--model.backbone.init_args.model_name_or_path={tiny_model_dir}",
+        "--model.representation.init_args.max_think_tokens=8",
+        f"--data.source.init_args.files=[{data_dir}]",
+        "--data.batch_size=2",
+        "--data.num_workers=0",
+        "--data.image.image_size=32",
+        "--trainer.accelerator=cpu",
+        "--trainer.precision=32-true",
+        "--trainer.max_steps=2",
+        "--trainer.val_check_interval=2",
+        "--trainer.num_sanity_val_steps=0",
+        "--trainer.enable_progress_bar=false",
+        "--trainer.enable_model_summary=false",
+        f"--trainer.default_root_dir={root}",
+        # the last callback of the list is the rollout: one short episode in the fake env, in this process
+        "--trainer.callbacks.init_args.env_factory=tests.fake_env.fake_libero_env",
+        "--trainer.callbacks.init_args.suites=[libero_spatial]",
+        "--trainer.callbacks.init_args.task_ids=[0]",
+        "--trainer.callbacks.init_args.episodes_per_task=1",
+        "--trainer.callbacks.init_args.num_workers=0",
+        "--trainer.callbacks.init_args.protocol.camera_size=16",
+        "--trainer.callbacks.init_args.protocol.max_steps=8",
+    ]
 
 
 def test_there_are_nine_paper_configs():
@@ -44,8 +72,8 @@ def test_paper_configs_train_on_all_demos_and_roll_out_at_epoch_ends(
         run=False,
     )
     data = cli.datamodule
-    assert data.val_episodes == 0 and data.val_source is None
-    assert data.splits() == ([0, 1, 2], [])  # every demonstration trains
+    assert (data.val_episodes, data.val_per_task, data.val_source) == (2, True, None)
+    assert data.splits() == ([0, 3], [1, 2, 4, 5])  # the last 2 demonstrations of each task validate
     assert data.metadata().instruction == "task_language"
     (rollout,) = [c for c in cli.trainer.callbacks if type(c).__name__ == "LiberoRolloutCallback"]
     assert rollout.suites == ["libero_spatial", "libero_object", "libero_goal", "libero_10"]
@@ -57,8 +85,50 @@ def test_paper_configs_train_on_all_demos_and_roll_out_at_epoch_ends(
 def test_every_paper_config_declares_the_protocol_fields():
     for config in PAPER_CONFIGS:
         text = config.read_text()
-        assert "val_episodes: 0" in text and "callbacks.LiberoRolloutCallback" in text, config.name
+        assert "val_episodes: 2\n  val_per_task: true" in text, config.name
+        assert "callbacks.LiberoRolloutCallback" in text, config.name
         assert "instruction: task_language" in text, config.name
+
+
+def test_fit_then_validate_as_the_readme_says_reports_the_validation_metrics(
+    tiny_model_dir, data_dir, tmp_path, monkeypatch
+):
+    """README: ``fit --config configs/qwen3_5-0.8b-clap.yaml``, then ``validate`` the same config with
+    ``--ckpt_path .../last.ckpt``: both see the held-out demonstrations, ``validate`` reports their metrics."""
+    import sys
+
+    monkeypatch.setattr(sys, "argv", ["clap_lightning"])
+    config = ["--config", str(CONFIGS / "qwen3_5-0.8b-clap.yaml")]
+    fit = build_cli(["fit", *config, *shrunk(tiny_model_dir, data_dir, tmp_path)])
+    assert fit.trainer.global_step == 2
+    assert {"val/loss", "val/action_l1", "rollout/success"} <= set(fit.trainer.callback_metrics)
+    (last,) = tmp_path.glob("lightning_logs/version_0/checkpoints/last.ckpt")
+    validate = build_cli(
+        ["validate", *config, *shrunk(tiny_model_dir, data_dir, tmp_path), f"--ckpt_path={last}"]
+    )
+    metrics = validate.trainer.callback_metrics
+    assert {"val/loss", "val/action_token_acc", "val/action_l1", "val/parse_failure_rate"} <= set(metrics)
+    assert float(metrics["val/loss"]) == pytest.approx(float(fit.trainer.callback_metrics["val/loss"]))
+
+
+def test_validate_without_validation_data_says_so(tiny_model_dir, data_dir, tmp_path, monkeypatch):
+    import sys
+
+    monkeypatch.setattr(sys, "argv", ["clap_lightning"])
+    args = [
+        "validate",
+        "--config",
+        str(CONFIGS / "qwen3_5-0.8b-clap.yaml"),
+        *shrunk(tiny_model_dir, data_dir, tmp_path),
+    ]
+    with pytest.raises(
+        ValueError, match=r"validate: the validation set is empty \(data.val_episodes=0 holds out no "
+    ):
+        build_cli([*args, "--data.val_episodes=0"])
+    with pytest.warns(
+        UserWarning, match=r"no validation data \(data.val_episodes=0 .*\): no val/\* metric is logged"
+    ):
+        build_cli(["fit", *args[1:], "--data.val_episodes=0", "--trainer.max_steps=1"])
 
 
 @pytest.fixture()

@@ -30,7 +30,11 @@ class ActionChunkDataModule(L.LightningDataModule):
         source: the training episodes (e.g. ``clap_lightning.data.LiberoHdf5Source``).
         val_source: separate validation episodes; when None, the last ``val_episodes`` episodes of ``source``
             are held out.
-        val_episodes: episodes of ``source`` held out for validation when ``val_source`` is None.
+        val_episodes: episodes of ``source`` held out for validation when ``val_source`` is None (0 with no
+            ``val_source``: no validation, and no ``val/*`` metric; ``validate`` then refuses to run).
+        val_per_task: ``val_episodes`` counts per task (the episodes sharing an instruction): the last
+            ``val_episodes`` episodes of every task are held out, so each task is validated (LIBERO: one task per
+            file, the paper configs hold out 2 of its 50 demonstrations).
         horizon: actions per chunk; None (the default) takes the model's representation's, which owns the
             action format. Given, it must equal the representation's.
         image: the image preprocessing shared by training, rollouts and the server.
@@ -60,6 +64,7 @@ class ActionChunkDataModule(L.LightningDataModule):
         source: EpisodeSource,
         val_source: EpisodeSource | None = None,
         val_episodes: int = 0,
+        val_per_task: bool = False,
         horizon: int | None = None,
         image: ImagePreprocessing = ImagePreprocessing(),  # noqa: B008 - a config value, shown by --help
         batch_size: int = 16,
@@ -83,6 +88,7 @@ class ActionChunkDataModule(L.LightningDataModule):
         if val_episodes < 0:
             raise ValueError(f"data.val_episodes must be >= 0, got {val_episodes}")
         self.source, self.val_source, self.val_episodes = source, val_source, val_episodes
+        self.val_per_task = val_per_task
         self.horizon, self.image, self.batch_size, self.num_workers = horizon, image, batch_size, num_workers
         self.stats_file, self.cache_stats, self.val_max_samples = stats_file, cache_stats, val_max_samples
         if state_noise < 0 or (state_noise > 0 and not state):
@@ -195,10 +201,24 @@ class ActionChunkDataModule(L.LightningDataModule):
         return resolved[0].parent / "action_stats.json" if resolved else None
 
     def splits(self) -> tuple[list[int], list[int]]:
+        """The training and the held-out episode indices of ``source``."""
         if self._splits is None:
-            count = len(self.source.episodes())
+            episodes = self.source.episodes()
+            count = len(episodes)
             if self.val_source is not None:
                 self._splits = (list(range(count)), [])
+            elif self.val_per_task:
+                tasks: dict[str, list[int]] = {}
+                for index, episode in enumerate(episodes):
+                    tasks.setdefault(episode.instruction, []).append(index)
+                for task, ids in tasks.items():
+                    if self.val_episodes >= len(ids):
+                        raise ValueError(
+                            f"data.val_episodes={self.val_episodes} with data.val_per_task leaves no training "
+                            f"episode of the task {task!r} (it has {len(ids)}, e.g. {episodes[ids[0]].name})"
+                        )
+                held = {i for ids in tasks.values() for i in ids[len(ids) - self.val_episodes :]}
+                self._splits = ([i for i in range(count) if i not in held], sorted(held))
             else:
                 if self.val_episodes >= count:
                     raise ValueError(
@@ -264,7 +284,7 @@ class ActionChunkDataModule(L.LightningDataModule):
     def val_dataloader(self) -> DataLoader | list:
         dataset = self._dataset(train=False)
         if len(dataset) == 0:
-            return []
+            return self._no_validation()
         from torch.utils.data import Subset
 
         picks = list(range(len(dataset)))
@@ -281,6 +301,23 @@ class ActionChunkDataModule(L.LightningDataModule):
             num_workers=self.num_workers,
             collate_fn=self._collate("val"),
         )
+
+    def _no_validation(self) -> list:
+        """No validation data: ``validate`` fails, ``fit`` says once that no ``val/*`` metric will be logged."""
+        why = (
+            "data.val_source has no episodes"
+            if self.val_source is not None
+            else f"data.val_episodes={self.val_episodes} holds out no episode of data.source"
+        )
+        hint = "set data.val_episodes (with data.val_per_task: true, per task) or data.val_source"
+        trainer = self.trainer
+        if trainer is not None and trainer.state.fn == "validate":
+            raise ValueError(f"validate: the validation set is empty ({why}); {hint}")
+        if trainer is not None and trainer.limit_val_batches != 0:
+            from lightning.pytorch.utilities import rank_zero_warn
+
+            rank_zero_warn(f"no validation data ({why}): no val/* metric is logged; {hint}")
+        return []
 
 
 def interleave_episodes(
