@@ -84,6 +84,34 @@ def random_episode(steps: int, seed: int) -> np.ndarray:
     return actions
 
 
+def tiny_paper_config(tiny_model_dir: str, data_dir: Path, root: Path) -> list[str]:
+    """Overrides that shrink a paper config (``configs/qwen3_5-*.yaml``) to two CPU steps of the tiny model on
+    ``data_dir``'s LIBERO files, validating at step 2, its epoch-end rollout one short episode in the fake env."""
+    return [
+        f"--model.backbone.init_args.model_name_or_path={tiny_model_dir}",
+        f"--data.source.init_args.files=[{data_dir}]",
+        "--data.batch_size=2",
+        "--data.num_workers=0",
+        "--data.image.image_size=32",
+        "--trainer.accelerator=cpu",
+        "--trainer.precision=32-true",
+        "--trainer.max_steps=2",
+        "--trainer.val_check_interval=2",
+        "--trainer.num_sanity_val_steps=0",
+        "--trainer.enable_progress_bar=false",
+        "--trainer.enable_model_summary=false",
+        f"--trainer.default_root_dir={root}",
+        # the last callback of the list is the rollout: one short episode in the fake env, in this process
+        "--trainer.callbacks.init_args.env_factory=tests.fake_env.fake_libero_env",
+        "--trainer.callbacks.init_args.suites=[libero_spatial]",
+        "--trainer.callbacks.init_args.task_ids=[0]",
+        "--trainer.callbacks.init_args.episodes_per_task=1",
+        "--trainer.callbacks.init_args.num_workers=0",
+        "--trainer.callbacks.init_args.protocol.camera_size=16",
+        "--trainer.callbacks.init_args.protocol.max_steps=8",
+    ]
+
+
 @pytest.fixture(scope="session")
 def tiny_model_dir() -> str:
     from clap_lightning.tiny import tiny_model_path

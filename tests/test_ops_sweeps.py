@@ -4,6 +4,7 @@ each parsed by the real CLI (tiny backbone substituted for hub ids)."""
 from __future__ import annotations
 
 import itertools
+import json
 import sys
 import time
 from pathlib import Path
@@ -12,7 +13,7 @@ import pytest
 import yaml
 
 from clap_lightning.lightning_cli import build_cli
-from tests.conftest import random_episode, write_libero_hdf5
+from tests.conftest import random_episode, tiny_paper_config, write_libero_hdf5
 from tests.test_ops_lerobot import write_lerobot
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
@@ -63,7 +64,7 @@ def command_args(sweep: dict, rendered: list[str]) -> list[str]:
 def test_sweep_runs_parse_through_the_cli(sweep_file, tiny_model_dir, data_dir, tmp_path, monkeypatch):
     monkeypatch.setenv("WANDB_MODE", "disabled")
     sweep = yaml.safe_load(sweep_file.read_text())
-    assert sweep["metric"]["name"] in {"val/action_l1", "val/loss", "val/action_token_acc"}
+    assert sweep["metric"] == {"name": "rollout/success", "goal": "maximize"}
     for rendered in agent_runs(sweep):
         args = [
             *command_args(sweep, rendered),
@@ -87,6 +88,87 @@ def test_sweep_runs_parse_through_the_cli(sweep_file, tiny_model_dir, data_dir, 
         if "model.backbone.init_args.size" in swept:
             assert model.backbone.init_args["size"] == swept["model.backbone.init_args.size"]
         assert type(cli.trainer.logger).__name__ == "WandbLogger"
+
+
+def agent_command(sweep: dict, values: dict, before_args: list[str]) -> list[str]:
+    """The command line ``wandb agent`` runs for a draw of ``values``, rendered by wandb's own code (its sweep
+    utilities, as ``wandb_agent.Agent._command_run`` uses them), with ``before_args`` placed before ``${args}``."""
+    from wandb.sdk.launch.sweeps.utils import create_sweep_command, create_sweep_command_args
+
+    variables = create_sweep_command_args({"args": {key: {"value": v} for key, v in values.items()}})
+    variables |= {"env": ["/usr/bin/env"], "interpreter": ["python"], "program": [sweep["program"]]}
+    command = []
+    for chunk in create_sweep_command(list(sweep["command"])):
+        if chunk == "${args}":
+            command += before_args
+        command += variables[chunk[2:-1]] if chunk.startswith("${") else [chunk]
+    return command
+
+
+def offline_history(run: Path, until: str, timeout_s: float = 60.0) -> list[dict]:
+    """The history rows of an offline W&B run (its ``run-*.wandb`` file: wandb's record log, 32 KiB blocks of
+    ``(crc32, length, kind)``-framed protobuf records), read again until a row holds ``until``: wandb's service
+    process may still be writing it after ``wandb.finish()``."""
+    import struct
+
+    from wandb.proto import wandb_internal_pb2
+
+    (file,) = run.glob("run-*.wandb")
+    deadline = time.monotonic() + timeout_s
+    while True:
+        data, rows, position, pieces = file.read_bytes(), [], 7, b""
+        assert data[:4] == b":W&B", data[:7]
+        while position + 7 <= len(data):
+            if (left := 32768 - position % 32768) < 7:  # a block's tail too short for a header is padding
+                position += left
+                continue
+            _, length, kind = struct.unpack("<IHB", data[position : position + 7])
+            pieces += data[position + 7 : position + 7 + length]
+            position += 7 + length
+            if kind in (1, 4):  # a whole record, or the last piece of one
+                record = wandb_internal_pb2.Record()
+                record.ParseFromString(pieces)
+                pieces = b""
+                if record.WhichOneof("record_type") == "history":
+                    items = record.history.item  # a key with "/" is stored split, in nested_key
+                    rows.append(
+                        {item.key or "/".join(item.nested_key): json.loads(item.value_json) for item in items}
+                    )
+        if any(until in row for row in rows) or time.monotonic() > deadline:
+            return rows
+        time.sleep(0.5)
+
+
+@pytest.mark.parametrize("sweep_file", SWEEPS, ids=lambda p: p.stem)
+def test_a_sweep_run_logs_the_sweep_metric_to_its_wandb_run(
+    sweep_file, tiny_model_dir, data_dir, tmp_path, monkeypatch
+):
+    """One run of each sweep as its agent would start it (each parameter's last value or its range's top),
+    shrunk to two steps of the tiny model: its offline W&B run holds the metric the sweep optimises."""
+    from clap_lightning.cli import main
+
+    monkeypatch.setenv("WANDB_MODE", "offline")
+    monkeypatch.setenv("WANDB_DIR", str(tmp_path))
+    monkeypatch.chdir(tmp_path)  # configs/loggers/wandb.yaml writes under ./runs
+    sweep = yaml.safe_load(sweep_file.read_text())
+    values = {
+        key: spec["values"][-1] if "values" in spec else spec["max"]
+        for key, spec in sweep["parameters"].items()
+    }
+    command = agent_command(sweep, values, tiny_paper_config(tiny_model_dir, data_dir, tmp_path))
+    assert command[:5] == ["/usr/bin/env", "python", "-m", "clap_lightning", "fit"]
+    rendered = [f"--{key}={value}" for key, value in values.items()]
+    assert command[-len(rendered) :] == rendered  # --key=value, last: they override everything before
+    main([str(CONFIGS.parent / a) if a.startswith("configs/") else a for a in command[4:]])
+    import wandb
+
+    wandb.finish()
+    wandb.teardown()  # the next run in this process reads its environment (WANDB_DIR) afresh
+    (run,) = (tmp_path / "runs" / "wandb").glob("offline-run-*")
+    metric = sweep["metric"]["name"]
+    history = offline_history(run, until=metric)
+    assert [row[metric] for row in history if metric in row] == [0]  # two steps: the fake env's episode fails
+    assert any("val/action_l1" in row for row in history), history
 
 
 @pytest.mark.parametrize("logger", ["wandb", "csv", "tensorboard"])

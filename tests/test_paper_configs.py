@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from clap_lightning.lightning_cli import build_cli
-from tests.conftest import random_episode, write_libero_hdf5
+from tests.conftest import random_episode, tiny_paper_config, write_libero_hdf5
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 PAPER_CONFIGS = sorted(CONFIGS.glob("qwen3_5-*.yaml"))
@@ -23,34 +23,6 @@ def data_dir(tmp_path_factory):
         episodes = [random_episode(6, 3 * seed + s) for s in range(3)]
         write_libero_hdf5(folder / f"KITCHEN_SCENE{seed + 1}_{task}_demo.hdf5", episodes, size=16, seed=seed)
     return folder
-
-
-def shrunk(tiny_model_dir: str, data_dir: Path, root: Path) -> list[str]:
-    """A paper config's overrides for a few CPU steps of the tiny model, its rollout in the fake env."""
-    return [
-        f"--model.backbone.init_args.model_name_or_path={tiny_model_dir}",
-        "--model.representation.init_args.max_think_tokens=8",
-        f"--data.source.init_args.files=[{data_dir}]",
-        "--data.batch_size=2",
-        "--data.num_workers=0",
-        "--data.image.image_size=32",
-        "--trainer.accelerator=cpu",
-        "--trainer.precision=32-true",
-        "--trainer.max_steps=2",
-        "--trainer.val_check_interval=2",
-        "--trainer.num_sanity_val_steps=0",
-        "--trainer.enable_progress_bar=false",
-        "--trainer.enable_model_summary=false",
-        f"--trainer.default_root_dir={root}",
-        # the last callback of the list is the rollout: one short episode in the fake env, in this process
-        "--trainer.callbacks.init_args.env_factory=tests.fake_env.fake_libero_env",
-        "--trainer.callbacks.init_args.suites=[libero_spatial]",
-        "--trainer.callbacks.init_args.task_ids=[0]",
-        "--trainer.callbacks.init_args.episodes_per_task=1",
-        "--trainer.callbacks.init_args.num_workers=0",
-        "--trainer.callbacks.init_args.protocol.camera_size=16",
-        "--trainer.callbacks.init_args.protocol.max_steps=8",
-    ]
 
 
 def test_there_are_nine_paper_configs():
@@ -99,12 +71,12 @@ def test_fit_then_validate_as_the_readme_says_reports_the_validation_metrics(
 
     monkeypatch.setattr(sys, "argv", ["clap_lightning"])
     config = ["--config", str(CONFIGS / "qwen3_5-0.8b-clap.yaml")]
-    fit = build_cli(["fit", *config, *shrunk(tiny_model_dir, data_dir, tmp_path)])
+    fit = build_cli(["fit", *config, *tiny_paper_config(tiny_model_dir, data_dir, tmp_path)])
     assert fit.trainer.global_step == 2
     assert {"val/loss", "val/action_l1", "rollout/success"} <= set(fit.trainer.callback_metrics)
     (last,) = tmp_path.glob("lightning_logs/version_0/checkpoints/last.ckpt")
     validate = build_cli(
-        ["validate", *config, *shrunk(tiny_model_dir, data_dir, tmp_path), f"--ckpt_path={last}"]
+        ["validate", *config, *tiny_paper_config(tiny_model_dir, data_dir, tmp_path), f"--ckpt_path={last}"]
     )
     metrics = validate.trainer.callback_metrics
     assert {"val/loss", "val/action_token_acc", "val/action_l1", "val/parse_failure_rate"} <= set(metrics)
@@ -119,7 +91,7 @@ def test_validate_without_validation_data_says_so(tiny_model_dir, data_dir, tmp_
         "validate",
         "--config",
         str(CONFIGS / "qwen3_5-0.8b-clap.yaml"),
-        *shrunk(tiny_model_dir, data_dir, tmp_path),
+        *tiny_paper_config(tiny_model_dir, data_dir, tmp_path),
     ]
     with pytest.raises(
         ValueError, match=r"validate: the validation set is empty \(data.val_episodes=0 holds out no "

@@ -4,9 +4,11 @@
 program: clap_lightning
 project: clap_lightning
 method: random
+# The closed-loop success of the paper config's rollout at the run's end (callbacks.LiberoRolloutCallback);
+# val/action_l1, val/loss (the held-out demos) are logged beside it.
 metric:
-  name: val/action_l1
-  goal: minimize
+  name: rollout/success
+  goal: maximize
 run_cap: 12
 parameters:
   model.backbone.init_args.size:

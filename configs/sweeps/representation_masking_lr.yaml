@@ -5,9 +5,11 @@
 program: clap_lightning
 project: clap_lightning
 method: grid
+# The closed-loop success of the paper config's rollout at the run's end (callbacks.LiberoRolloutCallback);
+# val/action_l1, val/loss (the held-out demos) are logged beside it.
 metric:
-  name: val/action_l1
-  goal: minimize
+  name: rollout/success
+  goal: maximize
 parameters:
   model.representation:
     values:
