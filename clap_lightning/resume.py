@@ -238,10 +238,22 @@ def _set_random_states(states: dict[str, Any] | None) -> None:
 
 
 _CKPT_ALIASES = ("last", "best", "hpc")
+# What marks a folder as one checkpoint: Lightning's FSDP / model-parallel sharded checkpoints keep their
+# non-sharded state in meta.pt, torch.distributed.checkpoint writes .metadata, DeepSpeed a "latest" tag file.
+_FOLDER_CHECKPOINT_MARKS = ("meta.pt", ".metadata", "latest")
+
+
+def is_folder_checkpoint(path) -> bool:
+    """Whether ``path`` is a checkpoint saved as a folder (sharded FSDP, distributed or DeepSpeed)."""
+    from pathlib import Path
+
+    path = Path(path)
+    return path.is_dir() and any((path / mark).is_file() for mark in _FOLDER_CHECKPOINT_MARKS)
 
 
 def check_ckpt_path(ckpt_path: str | None, trainer=None) -> None:
-    """Fail before any model loading when ``--ckpt_path`` names a local file that does not exist.
+    """Fail before any model loading when ``--ckpt_path`` names no checkpoint: a missing path, or a folder that
+    is not a folder checkpoint (``is_folder_checkpoint``), naming the checkpoints found near it.
 
     ``last`` without a checkpoint stays Lightning's warning (the same command starts and resumes a job);
     remote URLs and registry names are left to Lightning.
@@ -256,17 +268,27 @@ def check_ckpt_path(ckpt_path: str | None, trainer=None) -> None:
     from pathlib import Path
 
     path = Path(ckpt_path).expanduser()
-    if path.is_file():
+    if path.is_file() or is_folder_checkpoint(path):
         return
-    folders = {path.parent}
+    folders = {path} if path.is_dir() else {path.parent}
     for callback in getattr(trainer, "checkpoint_callbacks", []) or []:
         if getattr(callback, "dirpath", None):
             folders.add(Path(callback.dirpath))
-    found = sorted(str(p) for folder in folders if folder.is_dir() for p in folder.glob("*.ckpt"))
+    found = sorted(
+        str(p)
+        for folder in folders
+        if folder.is_dir()
+        for p in folder.glob("*.ckpt")
+        if p.is_file() or is_folder_checkpoint(p)
+    )
     hint = (
         f"; checkpoints found: {', '.join(found[:10])}"
         if found
-        else "; no *.ckpt files in " + ", ".join(sorted(str(f) for f in folders))
+        else "; no checkpoint in " + ", ".join(sorted(str(f) for f in folders))
     )
-    what = "is a folder, not a checkpoint file" if path.is_dir() else "does not exist"
+    what = (
+        f"is a folder but no checkpoint (none of {', '.join(_FOLDER_CHECKPOINT_MARKS)} in it)"
+        if path.is_dir()
+        else "does not exist"
+    )
     raise SystemExit(f"--ckpt_path {str(ckpt_path)!r} {what}{hint} (or pass --ckpt_path last)")

@@ -1,22 +1,29 @@
-"""Exact resume: a run interrupted mid-epoch and resumed from ``last.ckpt`` equals an uninterrupted one."""
+"""Exact resume: a run interrupted mid-epoch and resumed (``--ckpt_path last``, a checkpoint file, or a checkpoint
+folder as FSDP writes them) equals an uninterrupted one; ``--ckpt_path`` is checked before the model is built."""
 
 from __future__ import annotations
 
 import sys
+from pathlib import Path
 
 import pytest
 import torch
 from lightning.pytorch.callbacks import Callback
+from lightning.pytorch.strategies import SingleDeviceStrategy
 
 from clap_lightning.lightning_cli import build_cli
+from clap_lightning.resume import check_ckpt_path
 from tests.conftest import random_episode, write_libero_hdf5
 
 
 class LossTrace(Callback):
-    """Records each optimizer step's loss."""
+    """Records each optimizer step's loss; given on a command line, the test reads it from ``LossTrace.last``."""
+
+    last: LossTrace | None = None
 
     def __init__(self) -> None:
         self.losses: dict[int, float] = {}
+        LossTrace.last = self
 
     def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
         self.losses[trainer.global_step] = float(outputs["loss"])
@@ -35,6 +42,33 @@ class InterruptAt(Callback):
 
 class _Interrupted(Exception):
     pass
+
+
+class FolderCheckpointStrategy(SingleDeviceStrategy):
+    """One CPU device saving checkpoints as ``FSDPStrategy(state_dict_type="sharded")`` does on GPUs (which FSDP
+    needs): a folder ``<name>.ckpt/`` of torch.distributed.checkpoint shards of the weights, the rest in
+    ``meta.pt``; it loads them back the same way."""
+
+    def __init__(self) -> None:
+        super().__init__(device="cpu")
+
+    def save_checkpoint(self, checkpoint: dict, filepath, storage_options=None) -> None:
+        import torch.distributed.checkpoint as dcp
+
+        path = Path(filepath)
+        path.mkdir(parents=True, exist_ok=True)
+        checkpoint = dict(checkpoint)
+        dcp.save({"model": checkpoint.pop("state_dict")}, checkpoint_id=path)
+        torch.save(checkpoint, path / "meta.pt")
+
+    def load_checkpoint(self, checkpoint_path, weights_only=None) -> dict:
+        import torch.distributed.checkpoint as dcp
+
+        path = Path(checkpoint_path)
+        assert path.is_dir(), path
+        weights = {k: v.clone() for k, v in self.lightning_module.state_dict().items()}
+        dcp.load({"model": weights}, checkpoint_id=path)
+        return {**torch.load(path / "meta.pt", weights_only=False), "state_dict": weights}
 
 
 def _args(data: str, root: str, steps: int, num_workers: int) -> list[str]:
@@ -107,3 +141,63 @@ def test_interrupted_run_resumes_mid_epoch_exactly(tmp_path, monkeypatch, num_wo
     assert reference.trainer.lr_scheduler_configs[0].scheduler.get_last_lr() == (
         resumed.trainer.lr_scheduler_configs[0].scheduler.get_last_lr()
     )
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("layout", ["file", "folder"])
+def test_fit_killed_mid_epoch_resumes_with_the_readme_command(layout, tmp_path, monkeypatch):
+    """``fit`` dies after step 3 of 6 (mid-epoch); the README's resume (``--ckpt_path last``, or for FSDP's
+    checkpoint folders ``--ckpt_path <folder>``) continues with step 4 and ends where an uninterrupted run ends."""
+    monkeypatch.setattr(sys, "argv", ["clap_lightning"])
+    data = write_libero_hdf5(tmp_path / "demo.hdf5", [random_episode(5, seed=s) for s in range(2)], size=16)
+    total, cut = 6, 3
+    folders = '--trainer.strategy={"class_path": "tests.test_ops_resume.FolderCheckpointStrategy"}'
+    strategy = [folders] if layout == "folder" else []
+
+    def fit(root: Path, *extra: str):
+        args = ["fit", *_args(data, str(root), total, 0), *strategy]
+        return build_cli([*args, "--trainer.callbacks+=tests.test_ops_resume.LossTrace", *extra])
+
+    reference, full = fit(tmp_path / "full"), LossTrace.last.losses
+    with pytest.raises(_Interrupted):
+        fit(
+            tmp_path / "cut",
+            "--trainer.callbacks+=tests.test_ops_resume.InterruptAt",
+            f"--trainer.callbacks.step={cut}",
+        )
+    first = LossTrace.last.losses
+    last = tmp_path / "cut" / "checkpoints" / "last.ckpt"
+    assert last.is_dir() == (layout == "folder") and (last / "meta.pt").is_file() == (layout == "folder")
+    resumed = fit(tmp_path / "cut", f"--ckpt_path={last if layout == 'folder' else 'last'}")
+    second = LossTrace.last.losses
+
+    assert sorted(first) == list(range(1, cut + 1)) and sorted(second) == list(range(cut + 1, total + 1))
+    assert {**first, **second} == full
+    for (name, a), (_, b) in zip(
+        reference.model.state_dict().items(), resumed.model.state_dict().items(), strict=True
+    ):
+        assert torch.equal(a, b), name
+
+
+def test_ckpt_path_is_checked_before_the_model_is_built(tmp_path):
+    """A file or a checkpoint folder passes; a folder that holds checkpoints, or a missing path, names them."""
+    (tmp_path / "step=3.ckpt").write_bytes(b"")
+    sharded = tmp_path / "last.ckpt"
+    sharded.mkdir()
+    (sharded / "meta.pt").write_bytes(b"")
+    check_ckpt_path(str(tmp_path / "step=3.ckpt"))
+    check_ckpt_path(str(sharded))  # FSDP's sharded layout (Lightning's meta.pt beside the shards)
+    with pytest.raises(SystemExit) as folder:
+        check_ckpt_path(str(tmp_path))
+    assert str(folder.value) == (
+        f"--ckpt_path {str(tmp_path)!r} is a folder but no checkpoint (none of meta.pt, .metadata, latest in it); "
+        f"checkpoints found: {sharded}, {tmp_path / 'step=3.ckpt'} (or pass --ckpt_path last)"
+    )
+    with pytest.raises(
+        SystemExit, match=r"'.*step=4.ckpt' does not exist; checkpoints found: .*last.ckpt, .*step=3.ckpt"
+    ):
+        check_ckpt_path(str(tmp_path / "step=4.ckpt"))
+    empty = tmp_path / "empty.ckpt"
+    empty.mkdir()
+    with pytest.raises(SystemExit, match=r"is a folder but no checkpoint .*; no checkpoint in .*empty.ckpt"):
+        check_ckpt_path(str(empty))
