@@ -13,7 +13,9 @@ from lightning.pytorch.strategies import SingleDeviceStrategy
 
 from clap_lightning.lightning_cli import build_cli
 from clap_lightning.resume import check_ckpt_path
-from tests.conftest import random_episode, write_libero_hdf5
+from tests.conftest import random_episode, tiny_paper_config, write_libero_hdf5
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 
 
 class LossTrace(Callback):
@@ -177,6 +179,52 @@ def test_fit_killed_mid_epoch_resumes_with_the_readme_command(layout, tmp_path, 
         reference.model.state_dict().items(), resumed.model.state_dict().items(), strict=True
     ):
         assert torch.equal(a, b), name
+
+
+@pytest.mark.slow
+def test_resumable_fit_on_a_paper_config_keeps_its_callbacks_and_resumes(
+    tiny_model_dir, tmp_path, monkeypatch
+):
+    """README: ``fit --config configs/qwen3_5-0.8b-clap.yaml --config configs/examples/resumable_fit.yaml --ckpt_path
+    last``, killed after step 2 of 4 and run again: it continues with step 3 and still runs the paper config's
+    rollout, its checkpoints where the overlay's dirpath says (here set per job, as its comment advises)."""
+    monkeypatch.setattr(sys, "argv", ["clap_lightning"])
+    data = tmp_path / "libero"
+    data.mkdir()
+    write_libero_hdf5(
+        data / "KITCHEN_SCENE1_put_the_bowl_demo.hdf5", [random_episode(6, s) for s in range(4)], size=16
+    )
+    job = tmp_path / "job" / "resumable"
+    command = [
+        "fit",
+        *("--config", str(CONFIGS / "qwen3_5-0.8b-clap.yaml")),
+        *tiny_paper_config(tiny_model_dir, data, tmp_path),  # a small test config over the paper config
+        "--trainer.max_steps=4",
+        *("--config", str(CONFIGS / "examples" / "resumable_fit.yaml")),
+        f"--trainer.callbacks.init_args.dirpath={job}",
+        "--trainer.callbacks.init_args.every_n_train_steps=1",
+        "--ckpt_path=last",
+    ]
+    trace = "--trainer.callbacks+=tests.test_ops_resume.LossTrace"
+    with pytest.raises(_Interrupted):
+        build_cli(
+            [
+                *command,
+                trace,
+                "--trainer.callbacks+=tests.test_ops_resume.InterruptAt",
+                "--trainer.callbacks.step=2",
+            ]
+        )
+    assert sorted(LossTrace.last.losses) == [1, 2]
+    assert sorted(p.name for p in job.iterdir()) == ["last.ckpt", "step=1.ckpt", "step=2.ckpt"]
+    cli = build_cli([*command, trace])
+    assert sorted(LossTrace.last.losses) == [3, 4] and cli.trainer.global_step == 4
+    names = [type(c).__name__ for c in cli.trainer.callbacks]
+    assert {"LearningRateMonitor", "LiberoRolloutCallback"} <= set(names) and names.count(
+        "ModelCheckpoint"
+    ) == 2
+    assert "rollout/success" in cli.trainer.callback_metrics  # the base's rollout ran at the end
+    assert sorted(p.name for p in job.iterdir()) == ["last.ckpt", "step=2.ckpt", "step=3.ckpt", "step=4.ckpt"]
 
 
 def test_ckpt_path_is_checked_before_the_model_is_built(tmp_path):

@@ -285,5 +285,11 @@ def test_example_configs_instantiate(tiny_model_dir, tmp_path):
         ],
         run=False,
     )
-    checkpoint = cli.trainer.checkpoint_callback
-    assert checkpoint.save_last and checkpoint._every_n_train_steps == 200
+    # the base's callbacks stay; the overlay's ModelCheckpoint comes after them, in the folder its comment states
+    names = [type(c).__name__ for c in cli.trainer.callbacks]
+    assert {"LearningRateMonitor", "LiberoRolloutCallback"} <= set(names)
+    assert names.count("ModelCheckpoint") == 2
+    base, resumable = cli.trainer.checkpoint_callbacks
+    assert base._every_n_train_steps == 1000 and base.dirpath is None
+    assert resumable.save_last and resumable._every_n_train_steps == 200
+    assert Path(resumable.dirpath) == Path("runs/resumable/checkpoints").resolve()

@@ -1,11 +1,15 @@
-# Preemptible jobs: checkpoint every 200 steps (last.ckpt always current) and run the same command to start
-# and to resume. `--ckpt_path last` starts from scratch when no checkpoint exists yet, and otherwise
-# continues mid-epoch exactly (model, optimizer, scheduler, random states and data position):
+# Preemptible jobs: the same command starts and resumes. `--ckpt_path last` starts from scratch when no checkpoint
+# exists yet, and otherwise continues mid-epoch exactly (model, optimizer, scheduler, random states and data
+# position):
 #   python -m clap_lightning fit --config configs/qwen3_5-0.8b-clap.yaml \
 #       --config configs/examples/resumable_fit.yaml --ckpt_path last
-# Keep data.seed, data.batch_size and the number of GPUs unchanged between the runs.
+# It appends (`callbacks+:`) one ModelCheckpoint to the base config's callbacks, which all stay (its checkpoints,
+# its rollout, ...): every 200 steps into runs/resumable/checkpoints, last.ckpt always current, the 3 latest kept.
+# Give each job its own folder with an option after this file (a trainer.callbacks option sets the last callback,
+# this one): --trainer.callbacks.init_args.dirpath=runs/<job>/resumable. Keep data.seed, data.batch_size and the
+# number of GPUs unchanged between the runs.
 trainer:
-  callbacks:
+  callbacks+:
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint
       init_args:
         dirpath: runs/resumable/checkpoints
@@ -15,7 +19,3 @@ trainer:
         save_top_k: 3
         monitor: step
         mode: max
-    - class_path: lightning.pytorch.callbacks.LearningRateMonitor
-      init_args:
-        logging_interval: step
-    - class_path: lightning.pytorch.callbacks.RichProgressBar
