@@ -69,33 +69,48 @@ def samples_as_the_model_sees_them(module, data, samples: int, split: str, seed:
     return out
 
 
+# One sample per row: the frame at a fixed, enlarged width beside a text column that takes the rest of the page
+# (about 110 characters a line at 1400 px, so a target of 56 integers wraps into a few lines); long file names break
+# anywhere inside the frame's column instead of widening it.
+FRAME_WIDTH = 512
+_STYLE = (
+    "body{font-family:sans-serif;margin:20px;max-width:1800px}"
+    f".sample{{display:grid;grid-template-columns:min({FRAME_WIDTH}px,40vw) minmax(0,1fr);gap:20px;"
+    "padding:12px 0;border-top:1px solid #ccc}"
+    ".frame img{width:100%;height:auto;image-rendering:pixelated;display:block}"
+    ".name{font-size:13px;overflow-wrap:anywhere;margin:0 0 6px}.size{color:#666;font-size:12px}"
+    ".text>b{display:block;margin:10px 0 2px;font-size:14px}.text>b:first-child{margin-top:0}"
+    "pre{white-space:pre-wrap;overflow-wrap:anywhere;font-size:12px;line-height:1.35;margin:0;max-width:120ch}"
+    ".text>p{font-size:14px;margin:10px 0 0}.masked{background:#fde2e2}"
+)
+
+
 def render_page(rows: list[dict], title: str) -> str:
+    """One HTML page (images embedded) showing each row's frame beside its prompt, target and model input."""
     parts = [
         "<!doctype html><meta charset='utf-8'>",
         f"<title>{html.escape(title)}</title>",
-        "<style>body{font-family:sans-serif;margin:20px}td{vertical-align:top;padding:8px;border-top:1px solid #ccc}"
-        "pre{white-space:pre-wrap;font-size:12px;margin:0;max-width:720px}img{image-rendering:pixelated}"
-        ".masked{background:#fde2e2}</style>",
+        f"<style>{_STYLE}</style>",
         f"<h2>{html.escape(title)}</h2>",
-        "<table><tr><th>image the processor receives</th><th>prompt / target (loss) / model input</th></tr>",
     ]
     for row in rows:
         image = row["image"]
-        width = int(image.shape[-1])
+        height, width = int(image.shape[-2]), int(image.shape[-1])
         masked = row["input"] != row["target"]
         input_html = html.escape(row["input"]).replace("?", "<b class='masked'>?</b>")
         parts.append(
-            "<tr><td>"
-            f"<b>{html.escape(row['name'])}</b><br><img width='{2 * width}' src='data:image/png;base64,{_png(image)}'>"
-            "</td><td>"
+            "<section class='sample'><div class='frame'>"
+            f"<p class='name'><b>{html.escape(row['name'])}</b></p>"
+            f"<img alt='the image the processor receives' src='data:image/png;base64,{_png(image)}'>"
+            f"<span class='size'>the image the processor receives, {width}×{height} px, shown enlarged</span>"
+            "</div><div class='text'>"
             f"<b>prompt</b><pre>{html.escape(row['prompt'])}</pre>"
-            f"<b>target (the loss is on these tokens)</b><pre>{html.escape(row['target'])}</pre>"
+            f"<b>target (the loss is on these tokens)</b><pre class='target'>{html.escape(row['target'])}</pre>"
             + (
                 f"<b>model input for the target (masked)</b><pre>{input_html}</pre>"
                 if masked
-                else "<i>model input = target (no masking in this sample)</i>"
+                else "<p><i>model input = target (no masking in this sample)</i></p>"
             )
-            + "</td></tr>"
+            + "</div></section>"
         )
-    parts.append("</table>")
     return "\n".join(parts)
