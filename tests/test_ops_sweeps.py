@@ -139,25 +139,34 @@ def offline_history(run: Path, until: str, timeout_s: float = 60.0) -> list[dict
         time.sleep(0.5)
 
 
+# each parameter's last value or its range's top, by name as W&B's sweep engine hands them to the agent
+AGENT_ARGS = {
+    "backbone_size": ["--model.backbone.init_args.size=4B", "--model.optimizer.init_args.lr=2e-05"],
+    "representation_masking_lr": [
+        "--model.optimizer.init_args.lr=1e-05",
+        "--model.representation=clap_lightning.representations.Vla0Representation",
+        "--model.representation.init_args.mask_p_max=0.4",
+    ],
+}
+
+
 @pytest.mark.parametrize("sweep_file", SWEEPS, ids=lambda p: p.stem)
 def test_a_sweep_run_logs_the_sweep_metric_to_its_wandb_run(
     sweep_file, tiny_model_dir, data_dir, tmp_path, monkeypatch
 ):
-    """One run of each sweep as its agent would start it (each parameter's last value or its range's top),
-    shrunk to two steps of the tiny model: its offline W&B run holds the metric the sweep optimises."""
+    """One run of each sweep as its agent would start it, shrunk to two steps of the tiny model: its offline W&B
+    run holds the metric the sweep optimises."""
     from clap_lightning.cli import main
 
     monkeypatch.setenv("WANDB_MODE", "offline")
     monkeypatch.setenv("WANDB_DIR", str(tmp_path))
     monkeypatch.chdir(tmp_path)  # configs/loggers/wandb.yaml writes under ./runs
     sweep = yaml.safe_load(sweep_file.read_text())
-    values = {
-        key: spec["values"][-1] if "values" in spec else spec["max"]
-        for key, spec in sweep["parameters"].items()
-    }
+    parameters = sorted(sweep["parameters"].items())
+    values = {key: spec["values"][-1] if "values" in spec else spec["max"] for key, spec in parameters}
     command = agent_command(sweep, values, tiny_paper_config(tiny_model_dir, data_dir, tmp_path))
     assert command[:5] == ["/usr/bin/env", "python", "-m", "clap_lightning", "fit"]
-    rendered = [f"--{key}={value}" for key, value in values.items()]
+    rendered = AGENT_ARGS[sweep_file.stem]
     assert command[-len(rendered) :] == rendered  # --key=value, last: they override everything before
     main([str(CONFIGS.parent / a) if a.startswith("configs/") else a for a in command[4:]])
     import wandb
