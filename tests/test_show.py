@@ -1,5 +1,5 @@
-"""show-data's page as a browser lays it out: headless Chromium at 1400 px measures it and takes a screenshot
-(skipped where no Chromium is installed; Debian: ``apt-get install chromium``, which scripts/install.sh does)."""
+"""show-data's page as a browser lays it out: the README's command writes it, headless Chromium at 1400 px measures
+it and takes a screenshot (skipped without Chromium; Debian: ``apt-get install chromium``, as scripts/install.sh)."""
 
 from __future__ import annotations
 
@@ -10,11 +10,10 @@ import shutil
 import subprocess
 from pathlib import Path
 
-import numpy as np
 import pytest
-import torch
 
-from clap_lightning.data.show import FRAME_WIDTH, render_page
+from clap_lightning.data.show import FRAME_WIDTH
+from tests.conftest import random_episode, write_libero_hdf5
 
 CHROMIUM = next(
     (path for name in ("chromium", "chromium-browser", "google-chrome") if (path := shutil.which(name))), None
@@ -23,7 +22,6 @@ pytestmark = pytest.mark.skipif(
     CHROMIUM is None, reason="needs a headless Chromium (apt-get install chromium)"
 )
 WINDOW = (1400, 1000)
-QUADRANTS = {(0, 0): (220, 30, 30), (0, 1): (30, 160, 40), (1, 0): (30, 60, 220), (1, 1): (240, 200, 20)}
 
 # Appended to a copy of the page: the boxes the browser gave each part, as JSON in a <pre id=layout>.
 MEASURE = """<script>
@@ -39,26 +37,23 @@ document.body.appendChild(out);
 </script>"""
 
 
-def _frame() -> torch.Tensor:
-    """A 224×224 frame of four coloured quadrants (C×H×W uint8, as the processor receives it)."""
-    image = np.zeros((224, 224, 3), np.uint8)
-    for (row, column), colour in QUADRANTS.items():
-        image[row * 112 : (row + 1) * 112, column * 112 : (column + 1) * 112] = colour
-    return torch.from_numpy(image).permute(2, 0, 1)
+def _show_data(tmp_path: Path, tiny_model_dir: str) -> Path:
+    """README: ``show-data --configs '[configs/qwen3_5-0.8b-vla0.yaml]'``, on the tiny model and a LIBERO task file
+    with the long name LIBERO gives it; the held-out split, whose frames are not augmented."""
+    from clap_lightning.commands.show_data import show_data
 
-
-def _rows() -> list[dict]:
-    name = (
-        "data/libero/libero_spatial/pick_up_the_black_bowl_between_the_plate_and_the_ramekin_and_place_it_on_the_"
-        "plate_demo.hdf5:demo_12:40"
-    )
-    target = " ".join(str(100 + (37 * i) % 900) for i in range(56)) + "<|im_end|>"  # VLA-0: 56 integers
-    prompt = "<|im_start|>system\nAnalyze the input image and predict robot actions." + " More words." * 30
-    masked = re.sub(r"\b(\d)\d*\b", "?", target, count=9)
-    return [
-        {"name": name, "image": _frame(), "prompt": prompt, "target": target, "input": i}
-        for i in (masked, target)
+    data = tmp_path / "data" / "libero" / "libero_spatial"
+    data.mkdir(parents=True)
+    task = "pick_up_the_black_bowl_between_the_plate_and_the_ramekin_and_place_it_on_the_plate"
+    write_libero_hdf5(data / f"{task}_demo.hdf5", [random_episode(12, s) for s in range(4)], size=128)
+    overrides = [
+        f"--model.backbone.init_args.model_name_or_path={tiny_model_dir}",
+        f"--data.source.init_args.files=[{data}]",
     ]
+    config = str(Path(__file__).resolve().parents[1] / "configs" / "qwen3_5-0.8b-vla0.yaml")
+    return Path(
+        show_data([config], str(tmp_path / "show_data.html"), samples=2, split="val", overrides=overrides)
+    )
 
 
 def _chromium(page: Path, *options: str) -> str:
@@ -72,12 +67,16 @@ def _chromium(page: Path, *options: str) -> str:
     return subprocess.run(command, capture_output=True, text=True, timeout=120, check=True).stdout
 
 
-def test_show_data_page_puts_an_enlarged_frame_beside_readable_text(tmp_path):
+def test_show_data_page_puts_an_enlarged_frame_beside_readable_text(tmp_path, tiny_model_dir):
+    import base64
+    import io
+
     from PIL import Image
 
-    page = render_page(_rows(), "2 train samples of configs/qwen3_5-0.8b-vla0.yaml")
-    (tmp_path / "measured.html").write_text(page + MEASURE)
-    dom = _chromium(tmp_path / "measured.html", "--dump-dom", "--virtual-time-budget=5000")
+    page = _show_data(tmp_path, tiny_model_dir)
+    measured = page.with_name("measured.html")
+    measured.write_text(page.read_text() + MEASURE)
+    dom = _chromium(measured, "--dump-dom", "--virtual-time-budget=5000")
     layout = json.loads(html.unescape(re.search(r"<pre id=\"layout\">(.*?)</pre>", dom, re.S).group(1)))
     assert len(layout["samples"]) == 2 and layout["scroll_width"] <= WINDOW[0]  # no sideways scrolling
     for sample in layout["samples"]:
@@ -89,11 +88,19 @@ def test_show_data_page_puts_an_enlarged_frame_beside_readable_text(tmp_path):
         assert text["left"] >= frame["right"] + 20 and text["top"] == frame["top"]  # side by side
         assert text["width"] > 800 and round(target["height"] / sample["line"]) <= 3  # 56 integers: 3 lines
     screenshot = tmp_path / "show_data.png"
-    _chromium(tmp_path / "measured.html", f"--screenshot={screenshot}")
-    img = layout["samples"][0]["img"]
-    with Image.open(screenshot) as shot:
-        assert shot.size == WINDOW
-        for (row, column), colour in QUADRANTS.items():  # the frame is drawn where the browser placed it
-            x = img["left"] + (column + 0.5) * img["width"] / 2
-            y = img["top"] + (row + 0.5) * img["height"] / 2
-            assert shot.convert("RGB").getpixel((int(x), int(y))) == colour
+    _chromium(page, f"--screenshot={screenshot}")
+    box = layout["samples"][0]["img"]
+    first = re.search(r"base64,([A-Za-z0-9+/=]+)'", page.read_text()).group(1)
+    with Image.open(io.BytesIO(base64.b64decode(first))) as frame, Image.open(screenshot) as shot:
+        assert shot.size == WINDOW and frame.size == (224, 224)
+        frame, shot = frame.convert("RGB"), shot.convert("RGB")
+        for x, y in [
+            (0, 0),
+            (37, 150),
+            (111, 111),
+            (200, 20),
+            (223, 223),
+        ]:  # drawn where the browser placed it
+            scale = box["width"] / frame.width
+            at = (int(box["left"] + (x + 0.5) * scale), int(box["top"] + (y + 0.5) * scale))
+            assert shot.getpixel(at) == frame.getpixel((x, y)), (x, y)
