@@ -3,6 +3,9 @@ folder as FSDP writes them) equals an uninterrupted one; ``--ckpt_path`` is chec
 
 from __future__ import annotations
 
+import os
+import signal
+import subprocess
 import sys
 from pathlib import Path
 
@@ -40,6 +43,17 @@ class InterruptAt(Callback):
     def on_train_batch_start(self, trainer, pl_module, batch, batch_idx) -> None:
         if trainer.global_step == self.step:
             raise _Interrupted()
+
+
+class KillAt(Callback):
+    """SIGKILLs its own process before step ``step + 1`` starts: no exception handler, no teardown runs."""
+
+    def __init__(self, step: int) -> None:
+        self.step = step
+
+    def on_train_batch_start(self, trainer, pl_module, batch, batch_idx) -> None:
+        if trainer.global_step == self.step:
+            os.kill(os.getpid(), signal.SIGKILL)
 
 
 class _Interrupted(Exception):
@@ -146,18 +160,16 @@ def test_interrupted_run_resumes_mid_epoch_exactly(tmp_path, monkeypatch, num_wo
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("layout", ["file", "folder"])
-def test_fit_killed_mid_epoch_resumes_with_the_readme_command(layout, tmp_path, monkeypatch):
-    """``fit`` dies after step 3 of 6 (mid-epoch); the README's resume (``--ckpt_path last``, or for FSDP's
-    checkpoint folders ``--ckpt_path <folder>``) continues with step 4 and ends where an uninterrupted run ends."""
+def test_fit_interrupted_resumes_from_an_fsdp_shaped_checkpoint_folder(tmp_path, monkeypatch):
+    """``fit`` dies after step 3 of 6 (mid-epoch) with its checkpoints saved as FSDP saves them, folders; the
+    README's ``--ckpt_path <folder>`` continues with step 4 and ends where an uninterrupted run ends."""
     monkeypatch.setattr(sys, "argv", ["clap_lightning"])
     data = write_libero_hdf5(tmp_path / "demo.hdf5", [random_episode(5, seed=s) for s in range(2)], size=16)
     total, cut = 6, 3
     folders = '--trainer.strategy={"class_path": "tests.test_ops_resume.FolderCheckpointStrategy"}'
-    strategy = [folders] if layout == "folder" else []
 
     def fit(root: Path, *extra: str):
-        args = ["fit", *_args(data, str(root), total, 0), *strategy]
+        args = ["fit", *_args(data, str(root), total, 0), folders]
         return build_cli([*args, "--trainer.callbacks+=tests.test_ops_resume.LossTrace", *extra])
 
     reference, full = fit(tmp_path / "full"), LossTrace.last.losses
@@ -169,12 +181,37 @@ def test_fit_killed_mid_epoch_resumes_with_the_readme_command(layout, tmp_path, 
         )
     first = LossTrace.last.losses
     last = tmp_path / "cut" / "checkpoints" / "last.ckpt"
-    assert last.is_dir() == (layout == "folder") and (last / "meta.pt").is_file() == (layout == "folder")
-    resumed = fit(tmp_path / "cut", f"--ckpt_path={last if layout == 'folder' else 'last'}")
+    assert (last / "meta.pt").is_file() and (last / ".metadata").is_file()  # Lightning's and DCP's marks
+    resumed = fit(tmp_path / "cut", f"--ckpt_path={last}")
     second = LossTrace.last.losses
 
     assert sorted(first) == list(range(1, cut + 1)) and sorted(second) == list(range(cut + 1, total + 1))
     assert {**first, **second} == full
+    for (name, a), (_, b) in zip(
+        reference.model.state_dict().items(), resumed.model.state_dict().items(), strict=True
+    ):
+        assert torch.equal(a, b), name
+
+
+@pytest.mark.slow
+def test_fit_sigkilled_mid_epoch_resumes_with_the_same_command(tmp_path, monkeypatch):
+    """``python -m clap_lightning fit ...`` SIGKILLed after step 3 of 6, then the same command with ``--ckpt_path
+    last``: steps 4 to 6 follow, and the weights end as an uninterrupted run's."""
+    monkeypatch.setattr(sys, "argv", ["clap_lightning"])
+    data = write_libero_hdf5(tmp_path / "demo.hdf5", [random_episode(5, seed=s) for s in range(2)], size=16)
+    total, cut = 6, 3
+    reference = build_cli(["fit", *_args(data, str(tmp_path / "full"), total, 0)])
+    command = [sys.executable, "-m", "clap_lightning", "fit", *_args(data, str(tmp_path / "cut"), total, 0)]
+    kill = ["--trainer.callbacks+=tests.test_ops_resume.KillAt", f"--trainer.callbacks.step={cut}"]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}  # the in-process runs use one thread (conftest)
+    killed = subprocess.run([*command, *kill], cwd=CONFIGS.parent, env=env, capture_output=True, timeout=300)
+    assert killed.returncode == -signal.SIGKILL, killed.stderr.decode()[-2000:]
+    checkpoints = sorted(p.name for p in (tmp_path / "cut" / "checkpoints").iterdir())
+    assert checkpoints == [f"epoch=0-step={cut}.ckpt", "last.ckpt"]
+    resumed = build_cli(
+        [*command[3:], "--trainer.callbacks+=tests.test_ops_resume.LossTrace", "--ckpt_path=last"]
+    )
+    assert sorted(LossTrace.last.losses) == list(range(cut + 1, total + 1))
     for (name, a), (_, b) in zip(
         reference.model.state_dict().items(), resumed.model.state_dict().items(), strict=True
     ):
