@@ -348,7 +348,7 @@ def step_actor(env: EnvLike, step_policy: StepPolicy) -> Callable[[Query], np.nd
 
 
 # Returns an EnvLike; typed Any because jsonargparse refuses a function's import path (``env_factory:
-# tests.fake_env.fake_libero_env`` in a config) whose declared return is a Protocol.
+# my_package.make_env`` in a config) whose declared return is a Protocol.
 EnvFactory = Callable[[str, int, RolloutProtocol], Any]
 StepPolicyFactory = Callable[[], StepPolicy]
 
