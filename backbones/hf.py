@@ -9,6 +9,7 @@ import torch
 from torch import nn
 
 from backbones.base import Backbone
+from backbones.patch_embed import linear_patch_embeds
 from clap_lightning.plugins import records_init_args
 
 log = logging.getLogger(__name__)
@@ -94,6 +95,7 @@ class HFBackbone(Backbone):
             model = AutoModelForImageTextToText.from_config(
                 config, **kwargs, trust_remote_code=trust_remote_code
             )
+        linear_patch_embeds(model)
         if freeze_vision:
             vision = _vision_tower(model)
             if vision is None:
