@@ -120,7 +120,9 @@ def bench_layouts(
     checked = split["validation"] + split["test"]
     expert_file = out / "expert" / f"{suite}_task{task_id}_camera{camera_size}.json"
     earlier = (
-        json.loads(expert_file.read_text())["fingerprint"]["init_states"] if expert_file.is_file() else []
+        json.loads(expert_file.read_text())["fingerprint"]["selection"]["init_states"]
+        if expert_file.is_file()
+        else []
     )
     expert = evaluate(
         policy="expert", output=str(expert_file),

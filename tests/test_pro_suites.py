@@ -203,8 +203,9 @@ def test_the_perturbation_seed_is_in_the_fingerprint_only_with_generated_suites(
     from clap_lightning.sim.results import protocol_fingerprint
 
     protocol = RolloutProtocol(perturbation_seed=3)
-    plain = protocol_fingerprint(protocol, ["libero_goal"], "egl", [0])
+    plain = protocol_fingerprint(protocol, "egl", [("libero_goal", 0, 0)])
     assert "perturbation_seed" not in plain["protocol"] and "generated" not in plain
     spec = {"libero_goal_env": {"seed": 3}}
-    generated = protocol_fingerprint(protocol, ["libero_goal", "libero_goal_env"], "egl", [0], spec)
+    keys = [("libero_goal", 0, 0), ("libero_goal_env", 0, 0)]
+    generated = protocol_fingerprint(protocol, "egl", keys, spec)
     assert generated["protocol"]["perturbation_seed"] == 3 and generated["generated"] == spec

@@ -6,6 +6,7 @@ from __future__ import annotations
 import functools
 import json
 import os
+import re
 import time
 from pathlib import Path
 
@@ -529,7 +530,7 @@ def test_evaluate_on_chosen_init_states_keys_results_and_resume_on_them(tmp_path
     data = evaluate(init_states="31:33", **common)
     # episode i is init state i: the fake goal depends on it (0.5 + 0.05 * (i % 5)), so the step counts do too
     assert [(e["episode"], e["steps"]) for e in data["episodes"]] == [(31, 10 + 11), (32, 10 + 12)]
-    assert data["fingerprint"]["init_states"] == [31, 32] and data["complete"]
+    assert data["fingerprint"]["selection"]["init_states"] == [31, 32] and data["complete"]
     with pytest.raises(
         ValueError, match=r"init states \[31, 32\] that this run does not select \(init states 0..1\)"
     ):
@@ -549,6 +550,43 @@ def test_evaluate_on_chosen_init_states_keys_results_and_resume_on_them(tmp_path
             episodes_per_task=2,
             env_factory=_never_built,
         )
+
+
+def test_a_results_file_resumes_only_under_a_selection_naming_all_its_episodes(tmp_path):
+    output = tmp_path / "results.json"
+    common = dict(
+        num_workers=0, progress=False, output=str(output), env_factory=fake_env_factory(),
+        policy_factory=FakeChunkPolicy,
+    )  # fmt: skip
+    data = evaluate(suites=["libero_goal"], task_ids=[0, 1], episodes_per_task=2, **common)
+    assert data["fingerprint"]["selection"] == {
+        "suites": ["libero_goal"],
+        "task_ids": {"libero_goal": [0, 1]},
+        "init_states": [0, 1],
+        "episodes_per_task": 2,
+    }
+    written = output.read_text()
+    file = re.escape(str(output))
+    refused = [  # each selection misses episodes of the file; the error names the file and the key
+        (dict(task_ids=[0], episodes_per_task=2), r"task ids \[1\] of libero_goal .* \(--task_ids \[0\]\)"),
+        (dict(task_ids=[0, 1], episodes_per_task=1), r"init states \[1\] .* \(init states 0\)"),
+    ]
+    for selection, message in refused:
+        with pytest.raises(ValueError, match=f"{file} holds episodes from {message}"):
+            evaluate(suites=["libero_goal"], **selection, **common)
+        assert output.read_text() == written  # refused before anything is rewritten
+    with pytest.raises(ValueError, match=r"suites \['libero_goal'\] .* \(--suites \['libero_spatial'\]\)"):
+        evaluate(suites=["libero_spatial"], task_ids=[0, 1], episodes_per_task=2, **common)
+    # a selection naming every episode of the file resumes it: only task 2 runs, and the summary is the selection's
+    data = evaluate(suites=["libero_goal"], task_ids=[0, 1, 2], episodes_per_task=2, **common)
+    assert [t["task_id"] for t in data["tasks"]] == [0, 1, 2] and data["overall"]["episodes"] == 6
+    assert data["complete"] and data["fingerprint"]["selection"]["task_ids"] == {"libero_goal": [0, 1, 2]}
+    assert data["episodes"][:4] == json.loads(written)["episodes"]  # the file's episodes, not run again
+    # the same selection resumes with nothing to run
+    assert (
+        evaluate(suites=["libero_goal"], task_ids=[0, 1, 2], episodes_per_task=2, **common)["episodes"]
+        == data["episodes"]
+    )
 
 
 def test_evaluate_refuses_a_checkpoint_trained_on_another_instruction_convention(tmp_path):

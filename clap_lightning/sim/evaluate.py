@@ -123,15 +123,13 @@ def run_evaluation(
         env_factory = libero_env
     else:
         renderer = getattr(env_factory, "renderer", "custom")
-    suites = list(dict.fromkeys(key[0] for key in keys))
-    init_states = sorted({key[2] for key in keys})
     generated = {}
     if env_factory is libero_env:  # generated LIBERO-PRO suites: built and checked once, before any worker
         from clap_lightning.sim.validity import prepare_suites
 
         generated = prepare_suites(keys, protocol, progress=progress)
     specs = {suite: entry["spec"] for suite, entry in generated.items()}
-    fingerprint = protocol_fingerprint(protocol, suites, renderer, init_states, specs)
+    fingerprint = protocol_fingerprint(protocol, renderer, keys, specs)
     header = {"policy": policy.record, "fingerprint": fingerprint}
     if generated:
         # task ids as strings, as the JSON file holds them

@@ -16,26 +16,60 @@ from clap_lightning.sim.summary import summarize
 RESULTS_VERSION = 1
 
 
+def selection_of(keys: list[tuple[str, int, int]]) -> dict:
+    """The selection a list of ``(suite, task_id, init state)`` keys makes: ``suites`` (in run order),
+    ``task_ids`` per suite, the ``init_states`` and ``episodes_per_task`` (how many init states each task runs).
+
+    Args:
+        keys: the episodes (``protocol.episode_keys``: every task of a suite runs the same init states).
+    """
+    suites = list(dict.fromkeys(key[0] for key in keys))
+    init_states = sorted({key[2] for key in keys})
+    return {
+        "suites": suites,
+        "task_ids": {suite: sorted({k[1] for k in keys if k[0] == suite}) for suite in suites},
+        "init_states": init_states,
+        "episodes_per_task": len(init_states),
+    }
+
+
+def selected_keys(selection: dict) -> set[tuple[str, int, int]]:
+    """Every ``(suite, task_id, init state)`` a fingerprint's ``selection`` (``selection_of``) names."""
+    return {
+        (suite, task_id, state)
+        for suite in selection["suites"]
+        for task_id in selection["task_ids"][suite]
+        for state in selection["init_states"]
+    }
+
+
 def protocol_fingerprint(
     protocol: RolloutProtocol,
-    suites: list[str],
     renderer: str | None,
-    init_states: list[int],
+    keys: list[tuple[str, int, int]],
     generated: dict[str, dict] | None = None,
 ) -> dict:
-    """Everything that must match for two results to be comparable (and for a file to be resumed); the init
-    states are the selection run (a file is resumed only by a selection that holds all of its episodes);
-    ``generated``: each generated LIBERO-PRO suite's spec (``GeneratedSuite.spec``), recorded whole; without
-    one the protocol's ``perturbation_seed`` is left out (it changes nothing then)."""
+    """Everything that must match for two results to be comparable (and for a file to be resumed).
+
+    Args:
+        protocol: the settled protocol; every field is recorded.
+        renderer: the MuJoCo renderer (or the test env factory's name).
+        keys: the episodes run; their ``selection`` (suites, task ids, init states, episodes per task) is
+            recorded, and a file is resumed only by a selection that names every episode in it.
+        generated: each generated LIBERO-PRO suite's spec (``GeneratedSuite.spec``), recorded whole; without one
+            the protocol's ``perturbation_seed`` is left out (it changes nothing then).
+    """
     from clap_lightning.sim.env import package_versions
 
     recorded = protocol.to_dict()
     if not generated:  # the seed of generated suites changes nothing else: files without them stay comparable
         recorded.pop("perturbation_seed")
     extra = {"generated": generated} if generated else {}
+    selection = selection_of(keys)
+    suites = selection["suites"]
     return extra | {
         "protocol": recorded,
-        "init_states": sorted(init_states),
+        "selection": selection,
         "step_limits": {suite: protocol.step_limit(suite) for suite in suites},
         "versions": package_versions(),
         "renderer": renderer,
@@ -119,15 +153,38 @@ class ResultsFile:
                     "use another --output or pass --overwrite true"
                 )
         episodes = data.get("episodes", [])
-        selected = current_fp.get("init_states")
-        outside = sorted({r["episode"] for r in episodes} - set(selected)) if selected is not None else []
-        if outside:  # the file's summary would mix them into this selection's
-            raise ValueError(
-                f"{self.path} holds episodes from init states {outside} that this run does not select "
-                f"(init states {_ranges(selected)}); select them too, use another --output or pass --overwrite true"
-            )
+        self._check_selection(episodes, current_fp["selection"])
         for record in episodes:
             self.episodes[(record["suite"], record["task_id"], record["episode"])] = record
+
+    def _check_selection(self, episodes: list[dict], selection: dict) -> None:
+        """Refuse a file holding an episode this run's ``selection`` does not name: its summary would count it
+        in this selection's (and call the file complete). The error names the file and the first key that
+        differs: ``suites``, ``task_ids`` of a suite, then ``init_states``."""
+        keys = selected_keys(selection)
+        outside = [r for r in episodes if (r["suite"], r["task_id"], r["episode"]) not in keys]
+        if not outside:
+            return
+        suites = sorted({r["suite"] for r in outside} - set(selection["suites"]))
+        if suites:
+            held = f"suites {suites}"
+            selected = f"--suites {selection['suites']}"
+        else:
+            tasks = {
+                suite: sorted({r["task_id"] for r in outside if r["suite"] == suite} - set(chosen))
+                for suite, chosen in selection["task_ids"].items()
+            }
+            suite = next((suite for suite, ids in tasks.items() if ids), None)
+            if suite is not None:
+                held = f"task ids {tasks[suite]} of {suite}"
+                selected = f"--task_ids {selection['task_ids'][suite]}"
+            else:
+                held = f"init states {sorted({r['episode'] for r in outside})}"
+                selected = f"init states {_ranges(selection['init_states'])}"
+        raise ValueError(
+            f"{self.path} holds episodes from {held} that this run does not select ({selected}); its summary "
+            "would count them in this selection's: select them too, use another --output or pass --overwrite true"
+        )
 
     def add(self, result: EpisodeResult) -> None:
         self.episodes[result.key] = result.record()
