@@ -14,13 +14,13 @@ from clap_lightning.sim.protocol import RolloutProtocol
 from tests.fake_env import FakeChunkPolicy, fake_env_factory
 
 
-def _run(path, speed: float, episodes: int, max_steps: int) -> str:
+def _run(path, speed: float, episodes: int, max_steps: int, seed: int = 7) -> str:
     evaluate(
         output=str(path),
         suites=["libero_goal"],
         task_ids=[0],
         episodes_per_task=episodes,
-        protocol=RolloutProtocol(max_steps=max_steps),
+        protocol=RolloutProtocol(max_steps=max_steps, seed=seed),
         num_workers=0,
         progress=False,
         env_factory=fake_env_factory(),
@@ -88,3 +88,9 @@ def test_compare_names_the_bad_file(tmp_path):
     )
     with pytest.raises(ValueError, match="share no episode"):
         compare_results(good, str(other))
+    # another seed places episode i's fixtures elsewhere: the same key, another episode
+    reseeded = _run(tmp_path / "reseeded.json", 1.0, 2, 20, seed=8)
+    with pytest.raises(
+        ValueError, match=r"share no episode .*; libero_goal starts differently \(protocol.seed\)"
+    ):
+        compare_results(good, reseeded)

@@ -140,20 +140,27 @@ def test_pro_table_cells_carry_intervals_and_the_expert_validity():
     assert table_columns(table) == ["original", "swap", "env", "env+swap"]
 
 
-def test_compare_pairs_the_pro_table(tmp_path):
+def test_compare_pairs_the_pro_table_only_where_the_generated_scenes_agree(tmp_path):
     from clap_lightning.sim.compare import compare_results, print_comparison
 
-    paths = []
-    for name, outcomes in (("a", [True, True]), ("b", [False, True])):
+    def write(name, outcomes, seed):
         episodes = _records("libero_goal", 0, outcomes) + _records("libero_goal+env+swap", 0, outcomes)
         path = tmp_path / f"{name}.json"
-        spec = {"libero_goal+env+swap": {"seed": 28 if name == "a" else 3}}
+        spec = {"libero_goal+env+swap": {"seed": seed}}
         path.write_text(json.dumps({"episodes": episodes, "fingerprint": {"generated": spec}}))
-        paths.append(str(path))
-    comparison = compare_results(*paths)
+        return str(path)
+
+    a, b = write("a", [True, True], 28), write("b", [False, True], 28)
+    comparison = compare_results(a, b)
     cell = comparison["pro_table"]["libero_goal"]["env+swap"]
     assert (cell["pairs"], cell["a_only"], cell["b_only"], cell["difference"]) == (2, 1, 0, 0.5)
+    assert comparison["protocol_differences"] == [] and comparison["different_starts"] == {}
+    # other generated scenes under the same suite name: its episode i is another episode, never paired
+    comparison = compare_results(a, write("c", [False, True], 3))
     assert comparison["protocol_differences"] == ["generated.libero_goal+env+swap"]
+    assert comparison["different_starts"] == {"libero_goal+env+swap": ["generated.libero_goal+env+swap"]}
+    assert list(comparison["pro_table"]["libero_goal"]) == ["original"]
+    assert comparison["unpaired"] == {"a": 2, "b": 2} and comparison["overall"]["pairs"] == 2
     print_comparison(comparison)
 
 

@@ -1,7 +1,8 @@
 """Paired comparison of two ``evaluate`` results files (the ``compare`` command: ``compare --a A.json --b B.json``).
 
-Episode ``i`` of a task starts from the same init state and fixture placement in every run of the protocol,
-so two policies' episodes pair up by ``(suite, task_id, episode)``. Only the discordant pairs (one succeeds,
+Episode ``i`` of a task starts from the same init state and fixture placement in every run of the protocol
+with the same seed (and, for a generated suite, the same generated scenes), so two policies' episodes pair up by
+``(suite, task_id, episode)`` where both files' ``START_KEYS`` agree. Only the discordant pairs (one succeeds,
 the other fails) carry information about the difference: McNemar's exact test on them, and the paired
 difference in success rate with the Agresti–Min interval.
 """
@@ -14,6 +15,19 @@ from pathlib import Path
 
 PROTOCOL_KEYS = ("protocol", "step_limits", "renderer", "instruction", "versions", "generated")
 """Fingerprint entries that must agree for two results files to be compared without a warning."""
+
+START_KEYS = ("protocol.seed", "episode_placement", "generated")
+"""Fingerprint entries that decide where episode ``i`` of a suite starts (the seed moves the fixtures of the
+``i``-th reset; a generated suite's spec is its scenes): episodes pair up only where these agree."""
+
+
+def _start(fingerprint: dict, suite: str) -> dict:
+    """What decides where the episodes of ``suite`` start, read from a results file's fingerprint."""
+    return {
+        "protocol.seed": (fingerprint.get("protocol") or {}).get("seed"),
+        "episode_placement": fingerprint.get("episode_placement"),
+        "generated": (fingerprint.get("generated") or {}).get(suite),
+    }
 
 
 def mcnemar_exact(a_only: int, b_only: int) -> float:
@@ -92,10 +106,11 @@ def _row(pairs: list[tuple[bool, bool]]) -> dict:
 
 
 def compare_results(a_path: str, b_path: str) -> dict:
-    """Pair the episodes of two results files by ``(suite, task_id, episode)`` and compare them per suite.
+    """Pair the episodes of two results files by ``(suite, task_id, episode)`` and compare them per suite; a
+    suite whose episodes start differently in the two files (``START_KEYS``) pairs none of them.
 
-    Returns ``{"a", "b", "protocol_differences", "unpaired", "suites": {suite: row}, "pro_table": {base:
-    {column: row}}, "overall": row}``; a row has the pair count, both success rates, the discordant counts
+    Returns ``{"a", "b", "protocol_differences", "unpaired", "different_starts": {suite: [keys]}, "suites":
+    {suite: row}, "pro_table": {base: {column: row}}, "overall": row}``; a row has the pair count, both success rates, the discordant counts
     ``a_only`` / ``b_only``, the difference ``rate(A) − rate(B)`` with its 95 % interval and McNemar's exact
     p-value; the LIBERO-PRO table holds the suites' rows under their base suite and column.
     """
@@ -104,10 +119,18 @@ def compare_results(a_path: str, b_path: str) -> dict:
     a, b = _load(a_path, "first"), _load(b_path, "second")
     episodes_a = {(r["suite"], r["task_id"], r["episode"]): bool(r["success"]) for r in a["episodes"]}
     episodes_b = {(r["suite"], r["task_id"], r["episode"]): bool(r["success"]) for r in b["episodes"]}
-    shared = sorted(set(episodes_a) & set(episodes_b))
+    starts = {}  # per suite of both files: the start keys that differ (its episodes are not the same episodes)
+    for suite in sorted({k[0] for k in episodes_a} & {k[0] for k in episodes_b}):
+        start_a, start_b = _start(a.get("fingerprint", {}), suite), _start(b.get("fingerprint", {}), suite)
+        differ = [key for key in START_KEYS if start_a[key] != start_b[key]]
+        if differ:
+            starts[suite] = [f"{key}.{suite}" if key == "generated" else key for key in differ]
+    shared = sorted(k for k in set(episodes_a) & set(episodes_b) if k[0] not in starts)
     if not shared:
+        why = "".join(f"; {suite} starts differently ({', '.join(keys)})" for suite, keys in starts.items())
         raise ValueError(
-            f"compare: {a_path!r} and {b_path!r} share no episode (paired by suite, task_id and episode)"
+            f"compare: {a_path!r} and {b_path!r} share no episode (paired by suite, task_id and episode "
+            f"where {', '.join(START_KEYS)} agree){why}"
         )
     suites = {}
     for suite in sorted({key[0] for key in shared}):
@@ -121,6 +144,7 @@ def compare_results(a_path: str, b_path: str) -> dict:
         "b": str(b_path),
         "protocol_differences": protocol_differences(a, b),
         "unpaired": {"a": len(set(episodes_a) - set(shared)), "b": len(set(episodes_b) - set(shared))},
+        "different_starts": starts,
         "suites": suites,
         "pro_table": pro_table,
         "overall": _row([(episodes_a[k], episodes_b[k]) for k in shared]),
@@ -143,6 +167,8 @@ def print_comparison(comparison: dict) -> None:
     unpaired = comparison["unpaired"]
     if unpaired["a"] or unpaired["b"]:
         console.print(f"episodes without a partner (left out): A {unpaired['a']}, B {unpaired['b']}")
+    for suite, keys in comparison.get("different_starts", {}).items():
+        console.print(f"{suite}: not paired, its episodes start differently ({', '.join(keys)})")
     table = Table(title=f"A = {comparison['a']}  vs  B = {comparison['b']} (paired episodes)")
     for column in ("suite", "pairs", "A %", "B %", "A only", "B only", "A − B %", "95 % CI", "McNemar p"):
         table.add_column(column, justify="left" if column == "suite" else "right", no_wrap=True)
