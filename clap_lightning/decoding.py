@@ -76,6 +76,63 @@ def compiled_forward(model: torch.nn.Module) -> Callable:
     return forward
 
 
+GREEDY = {
+    "strategy": "greedy under the representation's action grammar (the most likely allowed token)",
+    "sampling": False,
+    "beams": 1,
+    "penalties": None,
+    "checkpoint_generation_config": (
+        "not applied: no repetition penalty, suppressed or banned tokens, minimum length or sampling it ships"
+    ),
+}
+"""How both decoding paths choose tokens, whatever the checkpoint's ``generation_config`` holds (the model card
+and the server's ``/info`` state it)."""
+
+
+def greedy_generate(
+    backbone,
+    inputs: dict,
+    logits_processor,
+    max_new_tokens: int,
+    eos_token_id: int,
+    pad_token_id: int,
+    min_new_tokens: int | None = None,
+) -> torch.Tensor:
+    """``generate`` decoding as ``GREEDY`` says, the reference the fast decoder is token-identical to.
+
+    transformers fills every field a call leaves unset from the model's own ``generation_config`` (Qwen2.5-VL's
+    ships ``repetition_penalty: 1.05``), and some fields (suppressed, banned or forced tokens) have no neutral
+    value to set, so the call runs with a bare ``GenerationConfig`` in the model's place, restored after it.
+
+    Args:
+        backbone: the backbone (``generate`` runs on its transformers model).
+        inputs: the model inputs (prompt ids, attention mask, images).
+        logits_processor: the grammar (a ``LogitsProcessorList``).
+        max_new_tokens: cap on generated tokens per row.
+        eos_token_id: the end-of-turn id.
+        pad_token_id: the padding id of finished rows.
+        min_new_tokens: a minimum length (benchmarks that compare equal lengths), None for none.
+    """
+    from transformers import GenerationConfig
+
+    config = GenerationConfig(
+        do_sample=False,
+        num_beams=1,
+        max_new_tokens=max_new_tokens,
+        min_new_tokens=min_new_tokens,
+        eos_token_id=eos_token_id,
+        pad_token_id=pad_token_id,
+    )
+    model = backbone.model
+    # a peft wrapper's generate runs on the model it wraps, which reads its own generation_config
+    model = model.get_base_model() if hasattr(model, "get_base_model") else model
+    shipped, model.generation_config = model.generation_config, GenerationConfig()
+    try:
+        return backbone.generate(**inputs, generation_config=config, logits_processor=logits_processor)
+    finally:
+        model.generation_config = shipped
+
+
 @dataclass
 class DecodeStats:
     """Counts of one decoding call (summed over the batch where it says tokens)."""

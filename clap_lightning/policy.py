@@ -13,7 +13,7 @@ from transformers import LogitsProcessorList
 from backbones.base import Backbone
 from clap_lightning.actions import Discretizer
 from clap_lightning.collate import PromptBuilder, pad_rows
-from clap_lightning.decoding import ConstrainedDecoder, DecodeStats
+from clap_lightning.decoding import GREEDY, ConstrainedDecoder, DecodeStats, greedy_generate
 from clap_lightning.observation import Observation
 from clap_lightning.representations.base import ParsedChunk, Representation, TokenIds
 from clap_lightning.representations.grammar import ActionGrammar, bind_segments
@@ -217,13 +217,13 @@ class Policy:
             self.last_stats = decoder.stats
         else:
             start = time.perf_counter()
-            output = self.backbone.generate(
-                **inputs,
-                logits_processor=LogitsProcessorList([self.grammar()]),
-                max_new_tokens=self.max_new_tokens,
-                do_sample=False,
-                eos_token_id=self.ids.eos,
-                pad_token_id=self.pad_id,
+            output = greedy_generate(
+                self.backbone,
+                inputs,
+                LogitsProcessorList([self.grammar()]),
+                self.max_new_tokens,
+                self.ids.eos,
+                self.pad_id,
             )
             generated = [self._trim(row) for row in output[:, inputs["input_ids"].shape[1] :].tolist()]
             count = sum(len(row) for row in generated)
@@ -246,6 +246,12 @@ class Policy:
     @property
     def max_new_tokens(self) -> int:
         return ActionGrammar(self._segments, self.ids).max_tokens()
+
+    def decoding(self) -> dict:
+        """How this policy decodes (``decoding.GREEDY``, the path and its token cap): what the model card and the
+        server's ``/info`` state."""
+        path = "fast (draft and verify, token-identical to generate)" if self.fast_decoding else "generate"
+        return {**GREEDY, "path": path, "max_new_tokens": self.max_new_tokens}
 
     def decode(self, tokens: list[int]) -> str:
         """Generated ids → text, stopping at end of turn and dropping padding."""

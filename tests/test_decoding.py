@@ -67,6 +67,24 @@ def test_other_architecture_families_decode_through_the_backbone_contract(archit
     assert chunks.shape == (2, 8, 7) and all(p.status == "ok" for p in parsed)
 
 
+def test_both_paths_decode_greedily_whatever_generation_config_the_checkpoint_ships():
+    """The slow path's ``generate`` would apply a shipped repetition penalty and suppressed tokens (Qwen2.5-VL
+    ships ``repetition_penalty: 1.05``); the fast decoder never does. Both write the clean greedy tokens."""
+    policy = _policy("vla0", "qwen2_5_vl")
+    inputs = policy.prompt_inputs(_observations(2, seed=5))
+    clean = policy.generate_tokens(inputs, fast=False)
+    shipped = policy.backbone.model.generation_config
+    shipped.repetition_penalty = 1.05
+    shipped.suppress_tokens = [clean[0][0]]  # the first token the policy writes
+    assert policy.generate_tokens(inputs, fast=False) == clean
+    assert policy.generate_tokens(inputs, fast=True) == clean
+    assert (shipped.repetition_penalty, shipped.suppress_tokens) == (1.05, [clean[0][0]])  # left as shipped
+    decoding = policy.decoding()
+    assert (decoding["sampling"], decoding["penalties"], decoding["beams"]) == (False, None, 1)
+    assert decoding["path"].startswith("fast") and decoding["max_new_tokens"] == policy.max_new_tokens
+    assert decoding["checkpoint_generation_config"].startswith("not applied")
+
+
 def _check_token_identity(policy):
     observations = _observations(3)
     for rows in ([observations[0]], observations):

@@ -40,6 +40,8 @@ def test_health_is_open_and_info_needs_the_token(server):
     assert (
         info["horizon"] == 8 and len(info["metadata"]["stats"]["min"]) == 7 and info["fingerprint"] == "test"
     )
+    assert info["decoding"]["sampling"] is False and info["decoding"]["penalties"] is None
+    assert info["decoding"]["checkpoint_generation_config"].startswith("not applied")
 
 
 def test_act_round_trip_png_and_arrays(server):

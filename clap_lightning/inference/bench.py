@@ -66,6 +66,8 @@ def bench_policy(
     """
     from transformers import LogitsProcessorList
 
+    from clap_lightning.decoding import greedy_generate
+
     device = str(next(policy.backbone.model.parameters()).device)
     count = warmup + queries
     if stride < 1:
@@ -83,15 +85,15 @@ def bench_policy(
 
     def plain_generate(x, processor, query):
         model_inputs = _to_device(policy, x)
-        output = policy.backbone.generate(
-            **model_inputs,
-            logits_processor=LogitsProcessorList([processor]),
-            max_new_tokens=policy.max_new_tokens,
+        output = greedy_generate(
+            policy.backbone,
+            model_inputs,
+            LogitsProcessorList([processor]),
+            policy.max_new_tokens,
+            ids.eos,
+            policy.pad_id,
             # random weights end a digits-only text anywhere: write as many tokens as the reference did
             min_new_tokens=reference_lengths[query] if equal_lengths else None,
-            do_sample=False,
-            eos_token_id=ids.eos,
-            pad_token_id=policy.pad_id,
         )
         rows = [policy._trim(r) for r in output[:, x["input_ids"].shape[1] :].tolist()]
         return rows, max(len(r) for r in rows)

@@ -26,6 +26,7 @@ def policy_info(policy, fingerprint: str) -> dict:
         "horizon": policy.horizon,
         "action_dim": policy.representation.action_dim,
         "fast_decoding": policy.fast_decoding,
+        "decoding": policy.decoding(),
         "fingerprint": fingerprint,
     }
 
