@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -72,7 +73,16 @@ def test_export_writes_a_model_card_with_statistics_training_and_the_evaluation_
         policy_factory=lambda: FakeChunkPolicy(),
     )
     config = tmp_path / "config.yaml"
-    config.write_text("seed_everything: 0\nmodel:\n  optimizer: AdamW\n")
+    local = tmp_path / "run"  # LightningCLI's config.yaml holds every path the run used
+    config.write_text(
+        "seed_everything: 0\nmodel:\n  optimizer: AdamW\n"
+        f"trainer:\n  default_root_dir: {local}/runs/quickstart/\n  logger:\n    init_args:\n"
+        f"      save_dir: '{local}/my logs'\n"
+        f"data:\n  sources: [{local}/data/libero_spatial, {local}/data/libero_goal]\n"
+        f'  stats_file: "{local}/stats/action_stats.json"\n  cache: ~/.cache/clap\n'
+        "  windows: C:\\data\\demos.hdf5\n  relative: data/demos\n"
+        "  hub: https://huggingface.co/Qwen/Qwen3.5-0.8B\n"
+    )
     folder = tmp_path / "my-policy"
     export(checkpoint, str(folder), results=str(results), training_config=str(config))
     card = (folder / "README.md").read_text()
@@ -81,13 +91,30 @@ def test_export_writes_a_model_card_with_statistics_training_and_the_evaluation_
     stats = json.loads((folder / "action_config.json").read_text())["metadata"]["stats"]
     assert f"| x | {stats['min'][0]:.6g} | {stats['max'][0]:.6g} |" in card and "| gripper |" in card
     assert "seed_everything: 0\nmodel:\n  optimizer: AdamW" in card
+    assert (
+        "trainer:\n  default_root_dir: quickstart\n  logger:\n    init_args:\n      save_dir: 'my logs'\n"
+        'data:\n  sources: [libero_spatial, libero_goal]\n  stats_file: "action_stats.json"\n  cache: clap\n'
+        "  windows: demos.hdf5\n  relative: data/demos\n  hub: https://huggingface.co/Qwen/Qwen3.5-0.8B\n"
+    ) in card
+    # no absolute path anywhere in the card: POSIX, home or Windows, after any separator
+    assert str(tmp_path) not in card and "~/" not in card and ":\\" not in card
+    assert re.search(r"(^|[\s`'\"=\[(,:])/[\w.-]", card, re.MULTILINE) is None
     assert "no training counters" in card  # this fixture's checkpoint is not one of Lightning's fit
     lightning = {"global_step": 600, "epoch": 59, "pytorch-lightning_version": "2.6.6"}
     lightning["optimizer_states"] = [
         {"param_groups": [{"initial_lr": 1.2e-4, "max_lr": 3e-3, "weight_decay": 0.0}]}
     ]
     lightning["lr_schedulers"] = [{"total_steps": 600}]
-    from clap_lightning.inference.model_card import _training
+    from clap_lightning.inference.model_card import _args, _training
+
+    assert _args({"model_name_or_path": "/models/Qwen3.5-0.8B", "lora_r": 8}) == (
+        "`model_name_or_path=Qwen3.5-0.8B`, `lora_r=8`"
+    )
+    assert (
+        "- decoding: greedy under the representation's action grammar (the most likely allowed token), at"
+        in card
+    )
+    assert "generation_config is not applied: no repetition penalty" in card
 
     assert _training(lightning) == [
         "- steps: 600, epochs: 60",

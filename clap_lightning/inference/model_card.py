@@ -4,9 +4,28 @@ and how, and, given a results file, how it scored under which protocol."""
 from __future__ import annotations
 
 import json
-from pathlib import Path
+import re
+from pathlib import Path, PureWindowsPath
 
 DIMENSIONS = ("x", "y", "z", "roll", "pitch", "yaw", "gripper")
+
+# an absolute path: POSIX (not the path part of a URL), home-relative or Windows; quoted (may hold spaces) or bare
+_ROOT = r"(?:/|~/|[A-Za-z]:[\\/])"
+_QUOTED_PATH = re.compile(rf"""(?P<quote>['"])(?P<path>{_ROOT}[^'"\n]*)(?P=quote)""")
+_BARE_PATH = re.compile(rf"""(?<![\w/.:~\\-])(?P<path>{_ROOT}[^\s'",\]\}}\)`]+)""")
+
+
+def _name(path: str) -> str:
+    """A local path's last part (its file or folder name): what a reader of the card can use of it."""
+    name = PureWindowsPath(path).name if re.match(r"[A-Za-z]:", path) else Path(path.rstrip("/")).name
+    return name or "."
+
+
+def publishable(text: str) -> str:
+    """``text`` with every absolute path (``/home/me/runs/x.ckpt``, ``~/data``, ``C:\\data``) replaced by its file
+    name: a published card says what a run used, not where it lay on one machine."""
+    text = _QUOTED_PATH.sub(lambda m: m["quote"] + _name(m["path"]) + m["quote"], text)
+    return _BARE_PATH.sub(lambda m: _name(m["path"]), text)
 
 
 def _fmt(value) -> str:
@@ -14,7 +33,18 @@ def _fmt(value) -> str:
 
 
 def _args(init_args: dict) -> str:
-    return ", ".join(f"`{k}={_fmt(v)}`" for k, v in init_args.items() if v is not None) or "defaults"
+    return (
+        ", ".join(f"`{k}={publishable(_fmt(v))}`" for k, v in init_args.items() if v is not None)
+        or "defaults"
+    )
+
+
+def _decoding(decoding: dict) -> str:
+    """``Policy.decoding()`` in one line of the card."""
+    return (
+        f"{decoding['strategy']}, at most {decoding['max_new_tokens']} tokens; the model's generation_config is "
+        f"{decoding['checkpoint_generation_config']}"
+    )
 
 
 def _training(checkpoint: dict) -> list[str]:
@@ -69,7 +99,8 @@ def model_card(
 ) -> str:
     """The card's Markdown. ``checkpoint`` is the loaded Lightning checkpoint (its training counters), ``name``
     the exported folder's, ``source`` the checkpoint file (the card names it, not its local path), ``results`` an
-    ``evaluate`` results file, ``training_config`` the fit's ``config.yaml``."""
+    ``evaluate`` results file, ``training_config`` the fit's ``config.yaml`` (quoted with every absolute path cut
+    to its file name, as in the components' arguments: ``publishable``)."""
     from clap_lightning.plugins import spec
     from clap_lightning.spec import checkpoint_digest
 
@@ -99,6 +130,7 @@ def model_card(
         f"- inputs: two upright camera images tiled into {metadata.image.image_size} px "
         f"({metadata.image.tiling}), the instruction ({metadata.instruction or 'undeclared'} convention)"
         + (", and the robot state" if metadata.state_stats is not None else ""),
+        f"- decoding: {_decoding(policy.decoding())}",
         "",
         "## Action statistics (the de-normalisation of the bins)",
         "",
@@ -124,10 +156,10 @@ def model_card(
     if training_config is not None:
         lines += [
             "",
-            "The fit's configuration:",
+            "The fit's configuration (local paths cut to their file names):",
             "",
             "```yaml",
-            Path(training_config).read_text().rstrip(),
+            publishable(Path(training_config).read_text().rstrip()),
             "```",
         ]
     lines += ["", "## Evaluation", ""]
