@@ -13,6 +13,8 @@ import json
 import math
 from pathlib import Path
 
+from clap_lightning.sim.generated import same_generation
+
 PROTOCOL_KEYS = ("protocol", "step_limits", "renderer", "instruction", "versions", "generated")
 """Fingerprint entries that must agree for two results files to be compared without a warning."""
 
@@ -77,7 +79,10 @@ def protocol_differences(a: dict, b: dict) -> list[str]:
         va, vb = fa.get(key), fb.get(key)
         if key == "protocol" and isinstance(va, dict) and isinstance(vb, dict):
             differences += [f"protocol.{k}" for k in sorted(set(va) | set(vb)) if va.get(k) != vb.get(k)]
-        elif key in ("step_limits", "generated") and isinstance(va, dict) and isinstance(vb, dict):
+        elif key == "generated" and isinstance(va, dict) and isinstance(vb, dict):
+            shared = set(va) & set(vb)
+            differences += [f"{key}.{k}" for k in sorted(shared) if not same_generation(va[k], vb[k])]
+        elif key == "step_limits" and isinstance(va, dict) and isinstance(vb, dict):
             shared = set(va) & set(vb)
             differences += [f"{key}.{k}" for k in sorted(shared) if va[k] != vb[k]]
         elif va != vb:
@@ -122,7 +127,9 @@ def compare_results(a_path: str, b_path: str) -> dict:
     starts = {}  # per suite of both files: the start keys that differ (its episodes are not the same episodes)
     for suite in sorted({k[0] for k in episodes_a} & {k[0] for k in episodes_b}):
         start_a, start_b = _start(a.get("fingerprint", {}), suite), _start(b.get("fingerprint", {}), suite)
-        differ = [key for key in START_KEYS if start_a[key] != start_b[key]]
+        differ = [key for key in START_KEYS[:2] if start_a[key] != start_b[key]]
+        if not same_generation(start_a["generated"], start_b["generated"]):
+            differ.append("generated")
         if differ:
             starts[suite] = [f"{key}.{suite}" if key == "generated" else key for key in differ]
     shared = sorted(k for k in set(episodes_a) & set(episodes_b) if k[0] not in starts)

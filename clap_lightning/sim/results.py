@@ -9,6 +9,7 @@ import tempfile
 from datetime import datetime, timezone
 from pathlib import Path
 
+from clap_lightning.sim.generated import same_generation
 from clap_lightning.sim.protocol import RolloutProtocol
 from clap_lightning.sim.rollout import EpisodeResult
 from clap_lightning.sim.summary import summarize
@@ -142,10 +143,14 @@ class ResultsFile:
         checks["step_limits"] = tuple(
             {s: fp.get("step_limits", {})[s] for s in shared} for fp in (stored_fp, current_fp)
         )
-        checks["generated"] = tuple(
+        stored_specs, current_specs = (
             {s: spec for s, spec in (fp.get("generated") or {}).items() if s in shared}
             for fp in (stored_fp, current_fp)
         )
+        if set(stored_specs) != set(current_specs) or not all(
+            same_generation(stored_specs[s], current_specs[s]) for s in stored_specs
+        ):  # more init states generated since is the same suite; other scenes are not
+            checks["generated"] = (stored_specs, current_specs)
         for name, (stored, current) in checks.items():
             if stored != current:
                 raise ValueError(
