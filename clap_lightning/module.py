@@ -101,8 +101,9 @@ class VLAModule(L.LightningModule):
         self.train_token_acc = MeanMetric()
         self.val_loss, self.val_token_acc = MeanMetric(), MeanMetric()
         self.val_l1, self.val_parse_failure = MeanMetric(), MeanMetric()
-        self.val_vision_gap = MeanMetric()
-        self._gap_batches, self._gap_skipped = 0, []
+        # val/vision_gap's weighted sum and weight on this rank, summed over the ranks at the epoch's end
+        self._gap_sum, self._gap_weight, self._gap_skipped = 0.0, 0, []
+        self.vision_gap: float | None = None  # the latest epoch's val/vision_gap (None: not computed)
 
     # -- data wiring ---------------------------------------------------------------------------------
     def setup(self, stage: str) -> None:
@@ -235,7 +236,9 @@ class VLAModule(L.LightningModule):
         About 0 means the model ignores what it sees: it writes the same actions whatever the cameras show,
         which teacher-forced token accuracy does not reveal but a closed-loop rollout does. Rows exchange images
         only with rows whose pictures differ (the validation loader mixes episodes in each batch); a batch where
-        that is impossible is left out, and an epoch with no usable batch warns instead of logging.
+        that is impossible is left out, and an epoch with no usable batch warns instead of logging. The value
+        is logged once per epoch on every rank (``on_validation_epoch_end``), so a rank without a usable batch
+        takes part in the synchronisation with weight 0.
         """
         rows = self.backbone.image_rows(self.backbone.model_inputs(batch)) if size > 1 else None
         order = None if rows is None else derangement_between_different(rows)
@@ -250,15 +253,21 @@ class VLAModule(L.LightningModule):
             )
             return
         shuffled = self.forward_loss(batch, image_order=order)
-        self._gap_batches += 1
-        self.val_vision_gap.update(shuffled[0] - loss, weight=size)
-        self.log("val/vision_gap", self.val_vision_gap, prog_bar=True, batch_size=size)
+        self._gap_sum += float(shuffled[0] - loss) * size
+        self._gap_weight += size
 
     def on_validation_epoch_start(self) -> None:
-        self._gap_batches, self._gap_skipped = 0, []
+        self._gap_sum, self._gap_weight, self._gap_skipped = 0.0, 0, []
 
     def on_validation_epoch_end(self) -> None:
-        if self._gap_batches == 0 and self._gap_skipped:
+        totals = torch.tensor([self._gap_sum, float(self._gap_weight)])
+        if self._trainer is not None:  # every rank sums, those without a usable batch too (weight 0)
+            totals = self.trainer.strategy.reduce(totals.to(self.device), reduce_op="sum").cpu()
+        gap_sum, weight = totals.tolist()
+        self.vision_gap = gap_sum / weight if weight > 0 else None
+        if self.vision_gap is not None:  # the same value on every rank (sync_dist averages equal values)
+            self.log("val/vision_gap", self.vision_gap, prog_bar=True, sync_dist=True)
+        elif self._gap_skipped:
             warnings.warn(
                 f"val/vision_gap was not computed: no validation batch could swap images between rows, "
                 f"only {sorted(set(self._gap_skipped))}; validate on several episodes with a batch size of 2 or "

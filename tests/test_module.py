@@ -145,13 +145,12 @@ def test_the_small_tiny_model_tells_apart_samples_that_differ_only_in_their_imag
 def validation_gap(module, batch) -> float | None:
     """``val/vision_gap`` of one validation epoch over ``batch`` through ``validation_step`` (no decoding)."""
     module.eval()
-    module.val_vision_gap.reset()
     module.on_validation_epoch_start()
     with torch.no_grad(), warnings.catch_warnings():
         warnings.filterwarnings("ignore", "You are trying to `self.log()`")  # no Trainer here
         module.validation_step(batch, batch_idx=module.val_generate_batches)
-    module.on_validation_epoch_end()
-    return module.val_vision_gap.compute().item() if module._gap_batches else None
+        module.on_validation_epoch_end()  # logs the gap, or warns that none was computed
+    return module.vision_gap
 
 
 def test_vision_gap_swaps_only_between_different_pictures_and_batches_mix_episodes():
@@ -171,6 +170,26 @@ def test_vision_gap_swaps_only_between_different_pictures_and_batches_mix_episod
     keys = [(0, 0), (0, 8), (1, 0), (1, 8), (2, 0), (2, 8), (3, 0), (3, 8)]
     files = {0: "base.hdf5", 1: "base.hdf5", 2: "swap.hdf5", 3: "swap.hdf5"}
     assert interleave_episodes(keys, list(range(8)), files) == [0, 4, 2, 6, 1, 5, 3, 7]
+
+
+def test_validation_ranks_take_whole_batches_of_the_mixing_order():
+    from torch.utils.data.distributed import DistributedSampler
+
+    from clap_lightning.data.val_sampler import WholeBatchSampler
+
+    rows = list(range(8))
+    order = [0, 4, 2, 6, 1, 5, 3, 7]  # rows 0-3 from one layout, 4-7 from another, interleaved
+    ranks = [list(WholeBatchSampler(rows, order, 2, num_replicas=2, rank=r)) for r in (0, 1)]
+    assert ranks == [[0, 4, 1, 5], [2, 6, 3, 7]]  # batches [0 4] [1 5] | [2 6] [3 7]: each mixes both layouts
+    dealt = [
+        [order[i] for i in DistributedSampler(rows, num_replicas=2, rank=r, shuffle=False)] for r in (0, 1)
+    ]
+    assert dealt == [[0, 2, 1, 3], [4, 6, 5, 7]]  # every 2nd row: one layout per rank
+    assert [len(WholeBatchSampler(rows, order[:5], 2, num_replicas=2, rank=r)) for r in (0, 1)] == [3, 2]
+    # fewer batches than ranks: a rank without one runs batch r mod B again
+    few = [list(WholeBatchSampler(rows, [0, 1, 2], 2, num_replicas=4, rank=r)) for r in range(4)]
+    assert few == [[0, 1], [2], [0, 1], [2]]
+    assert list(WholeBatchSampler(rows, order, 3)) == order  # one process: the order itself
 
 
 def test_loss_uses_only_supervised_positions_and_matches_full_logits():

@@ -265,19 +265,29 @@ class ActionChunkDataModule(L.LightningDataModule):
         dataset = self._dataset(train=False)
         if len(dataset) == 0:
             return []
-        from torch.utils.data import Subset
+        from clap_lightning.data.val_sampler import WholeBatchSampler
 
         picks = list(range(len(dataset)))
         if self.val_max_samples is not None and len(dataset) > self.val_max_samples:
             spread = np.linspace(0, len(dataset) - 1, self.val_max_samples).round().astype(int)
             picks = sorted(set(spread.tolist()))
         # Episodes in turn, and files in turn among them, so that each batch mixes episodes and, with several
-        # files (tasks, layouts), files (``val/vision_gap`` swaps images between its rows)
+        # files (tasks, layouts), files (``val/vision_gap`` swaps images between its rows); under DDP each rank
+        # takes whole batches of that order
         files = {e: name.rsplit(":", 1)[0] for e, name in dataset.names.items()}
+        order = interleave_episodes([dataset.index[i] for i in picks], picks, files)
+        trainer = self.trainer
+        sampler = WholeBatchSampler(
+            dataset,
+            order,
+            self.batch_size,
+            num_replicas=trainer.world_size if trainer is not None else 1,
+            rank=trainer.global_rank if trainer is not None else 0,
+        )
         return DataLoader(
-            Subset(dataset, interleave_episodes([dataset.index[i] for i in picks], picks, files)),
+            dataset,
             batch_size=self.batch_size,
-            shuffle=False,
+            sampler=sampler,
             num_workers=self.num_workers,
             collate_fn=self._collate("val"),
         )
