@@ -79,7 +79,7 @@ def test_seeded_fit_logs_exact_losses_and_its_checkpoint_acts(tmp_path, capfd, r
     assert len(losses) == 3
     np.testing.assert_allclose(losses, EXPECTED_LOSSES, rtol=1e-4)
     assert any(r.get("val/action_l1") for r in rows) and any(r.get("val/parse_failure_rate") for r in rows)
-    assert any(r.get("val/vision_gap") for r in rows)  # logged through validation_step, epoch end
+    assert any(r.get("val/vision_gap") for r in rows)  # logged at the validation epoch's end
     (checkpoint,) = tmp_path.rglob("*.ckpt")
     # `validate` on the checkpoint through the same CLI (statistics come back from the checkpoint).
     main(["validate", "--config", str(config), f"--ckpt_path={checkpoint}"])
