@@ -120,7 +120,7 @@ def bench_layouts(
     checked = split["validation"] + split["test"]
     expert_file = out / "expert" / f"{suite}_task{task_id}_camera{camera_size}.json"
     earlier = (
-        json.loads(expert_file.read_text())["fingerprint"]["selection"]["init_states"]
+        [e["episode"] for e in json.loads(expert_file.read_text())["episodes"]]
         if expert_file.is_file()
         else []
     )

@@ -127,9 +127,15 @@ def compare_results(a_path: str, b_path: str) -> dict:
     starts = {}  # per suite of both files: the start keys that differ (its episodes are not the same episodes)
     for suite in sorted({k[0] for k in episodes_a} & {k[0] for k in episodes_b}):
         start_a, start_b = _start(a.get("fingerprint", {}), suite), _start(b.get("fingerprint", {}), suite)
-        differ = [key for key in START_KEYS[:2] if start_a[key] != start_b[key]]
-        if not same_generation(start_a["generated"], start_b["generated"]):
-            differ.append("generated")
+        differ = [
+            key
+            for key in START_KEYS
+            if (
+                not same_generation(start_a[key], start_b[key])
+                if key == "generated"
+                else start_a[key] != start_b[key]
+            )
+        ]
         if differ:
             starts[suite] = [f"{key}.{suite}" if key == "generated" else key for key in differ]
     shared = sorted(k for k in set(episodes_a) & set(episodes_b) if k[0] not in starts)

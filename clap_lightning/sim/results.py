@@ -104,7 +104,8 @@ class ResultsFile:
     Args:
         path: the file.
         header: ``{"policy": ..., "fingerprint": ...}`` and, with generated suites, their per-task ``validity``
-            (``validity.prepare_suites``); an existing file is resumed only under the same policy and fingerprint.
+            (``validity.prepare_suites``); an existing file is resumed only under the same policy and fingerprint,
+            by a selection (``fingerprint["selection"]``) that names every episode in it.
         overwrite: discard an existing file instead of resuming it.
     """
 
