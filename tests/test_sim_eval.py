@@ -73,7 +73,8 @@ def test_still_policy_step_count_distinct_init_states_and_resume(tmp_path):
     data = evaluate(
         policy_factory=lambda: alone, init_states=[1], **{**common, "output": str(tmp_path / "alone.json")}
     )
-    assert [e["episode"] for e in data["episodes"]] == [1] and data["fingerprint"]["selection"]["init_states"] == [1]
+    assert [e["episode"] for e in data["episodes"]] == [1]
+    assert data["fingerprint"]["selection"]["init_states"] == [1]
     np.testing.assert_array_equal(alone.observations[0].agentview, first_frames[1])
 
 
