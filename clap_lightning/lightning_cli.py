@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import sys
 
 from lightning.pytorch.cli import LightningCLI, SaveConfigCallback
 
@@ -95,4 +96,19 @@ def build_cli(args: list[str] | None = None, run: bool = True) -> ClapLightningC
 
 
 def run_lightning_cli(args: list[str] | None) -> None:
-    build_cli(args)
+    """Run a trainer command; a job stopped by SIGTERM exits with 143 (128 + SIGTERM), not 0, so a scheduler sees
+    it was cut short. Lightning turns SIGTERM into a stop after the current batch (its SignalConnector), and a
+    ``ModelCheckpoint`` with ``save_on_exception: true`` (``configs/examples/resumable_fit.yaml``) saves then."""
+    import signal
+
+    from lightning.pytorch.utilities.exceptions import SIGTERMException
+
+    try:
+        build_cli(args)
+    except SIGTERMException:
+        print(
+            "clap_lightning: stopped by SIGTERM after the current batch; with save_on_exception: true on a "
+            "ModelCheckpoint its checkpoint is saved: run the same command with --ckpt_path last to resume",
+            file=sys.stderr,
+        )
+        raise SystemExit(128 + signal.SIGTERM) from None

@@ -3,6 +3,8 @@
 # continues mid-epoch exactly (model, optimizer, scheduler, random states and data position):
 #   python -m clap_lightning fit --config configs/qwen3_5-0.8b-clap.yaml \
 #       --config configs/examples/resumable_fit.yaml --ckpt_path last
+# SIGTERM (a preemption notice) stops the run after its current batch and saves a checkpoint (save_on_exception;
+# the exit code is 143); SIGKILL loses the steps since the last checkpoint (every_n_train_steps).
 # Keep data.seed, data.batch_size and the number of GPUs unchanged between the runs.
 trainer:
   callbacks:
@@ -15,6 +17,7 @@ trainer:
         save_top_k: 3
         monitor: step
         mode: max
+        save_on_exception: true
     - class_path: lightning.pytorch.callbacks.LearningRateMonitor
       init_args:
         logging_interval: step

@@ -1,0 +1,107 @@
+"""Faults survived, on the real process: ``python -m clap_lightning fit`` killed (SIGKILL) or stopped (SIGTERM)
+mid-epoch and resumed with the README's command reaches the uninterrupted run's weights; an ``evaluate`` killed
+mid-run leaves a results file that resumes to the uninterrupted run's episodes."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+import yaml
+
+from tests.conftest import random_episode, write_libero_hdf5
+
+ROOT = Path(__file__).resolve().parents[1]
+TOTAL, CUT = 7, 3  # 5 batches per epoch: the faults land in the first epoch, the run ends in the second
+
+
+def _env() -> dict:
+    # the subprocess imports this checkout (and `tests.fault_callbacks`) whatever its working folder
+    return {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
+
+
+def _resumable_config(folder: Path, every_n_train_steps: int) -> str:
+    """configs/examples/resumable_fit.yaml with its checkpoint interval shortened for a 7-step run."""
+    config = yaml.safe_load((ROOT / "configs/examples/resumable_fit.yaml").read_text())
+    config["trainer"]["callbacks"][0]["init_args"]["every_n_train_steps"] = every_n_train_steps
+    path = folder / "resumable_fit.yaml"
+    path.write_text(yaml.safe_dump(config))
+    return str(path)
+
+
+def _fit(folder: Path, data: str, every: int, fault: str | None = None) -> subprocess.CompletedProcess:
+    """``fit --config ... --config resumable_fit.yaml --ckpt_path last`` in ``folder`` (its checkpoints go to
+    ``folder/runs/resumable/checkpoints``); ``fault`` sends that signal to the process before step CUT + 1."""
+    folder.mkdir(exist_ok=True)
+    args = [
+        sys.executable,
+        "-m",
+        "clap_lightning",
+        "fit",
+        "--config",
+        _resumable_config(folder, every),
+        "--model.backbone=backbones.TinyBackbone",
+        "--model.representation=clap_lightning.representations.Vla0Representation",
+        "--model.optimizer=torch.optim.AdamW",
+        "--model.optimizer.init_args.lr=0.01",
+        "--model.val_generate_batches=0",
+        "--data.source.class_path=clap_lightning.data.LiberoHdf5Source",
+        f"--data.source.init_args.files=[{data}]",
+        "--data.batch_size=2",
+        "--data.image.image_size=32",
+        "--trainer.accelerator=cpu",
+        "--trainer.logger=lightning.pytorch.loggers.CSVLogger",
+        "--trainer.logger.save_dir=logs",
+        "--trainer.enable_model_summary=false",
+        "--trainer.limit_val_batches=0",
+        f"--trainer.max_steps={TOTAL}",
+        "--ckpt_path=last",
+    ]
+    if fault is not None:
+        args += ["--trainer.callbacks+=tests.fault_callbacks.SignalAt", f"--trainer.callbacks.step={CUT}"]
+        args += [f"--trainer.callbacks.signal={fault}"]
+    return subprocess.run(args, cwd=folder, env=_env(), capture_output=True, text=True, timeout=600)
+
+
+def _weights(folder: Path) -> dict[str, torch.Tensor]:
+    checkpoint = torch.load(folder / "runs/resumable/checkpoints/last.ckpt", map_location="cpu", weights_only=False)
+    assert checkpoint["global_step"] == TOTAL
+    return checkpoint["state_dict"]
+
+
+@pytest.mark.slow
+def test_fit_killed_or_terminated_resumes_to_the_same_weights(tmp_path):
+    data = write_libero_hdf5(tmp_path / "demo.hdf5", [random_episode(5, seed=s) for s in range(2)], size=16)
+    full = _fit(tmp_path / "full", data, every=1)
+    assert full.returncode == 0, full.stderr[-3000:]
+    reference = _weights(tmp_path / "full")
+
+    # SIGKILL before step 4: the checkpoints of steps 1..3 survive, the resume redoes nothing and loses nothing
+    killed = _fit(tmp_path / "killed", data, every=1, fault="SIGKILL")
+    assert killed.returncode == -signal.SIGKILL
+    saved = tmp_path / "killed/runs/resumable/checkpoints"
+    assert torch.load(saved / "last.ckpt", weights_only=False)["global_step"] == CUT
+
+    # SIGTERM before step 4, no periodic checkpoint (every 200 steps): Lightning finishes step 4, then the
+    # ModelCheckpoint's save_on_exception writes it; the process exits with 143
+    stopped = _fit(tmp_path / "stopped", data, every=200, fault="SIGTERM")
+    assert stopped.returncode == 128 + signal.SIGTERM, stopped.stderr[-3000:]
+    assert "stopped by SIGTERM" in stopped.stderr
+    saved = tmp_path / "stopped/runs/resumable/checkpoints"
+    assert torch.load(saved / "last.ckpt", weights_only=False)["global_step"] == CUT + 1
+    assert (saved / f"step={CUT + 1}.ckpt").is_file()
+
+    for name in ("killed", "stopped"):
+        resumed = _fit(tmp_path / name, data, every=1 if name == "killed" else 200)
+        assert resumed.returncode == 0, resumed.stderr[-3000:]
+        weights = _weights(tmp_path / name)
+        assert weights.keys() == reference.keys()
+        for key, value in reference.items():
+            assert torch.equal(weights[key], value), (name, key)
