@@ -71,7 +71,9 @@ def _fit(folder: Path, data: str, every: int, fault: str | None = None) -> subpr
 
 
 def _weights(folder: Path) -> dict[str, torch.Tensor]:
-    checkpoint = torch.load(folder / "runs/resumable/checkpoints/last.ckpt", map_location="cpu", weights_only=False)
+    checkpoint = torch.load(
+        folder / "runs/resumable/checkpoints/last.ckpt", map_location="cpu", weights_only=False
+    )
     assert checkpoint["global_step"] == TOTAL
     return checkpoint["state_dict"]
 
@@ -105,3 +107,79 @@ def test_fit_killed_or_terminated_resumes_to_the_same_weights(tmp_path):
         assert weights.keys() == reference.keys()
         for key, value in reference.items():
             assert torch.equal(weights[key], value), (name, key)
+
+
+EVALUATE = """
+import sys
+from tests.test_ops_faults import run_fake_evaluation
+
+run_fake_evaluation(sys.argv[1], num_workers=2, step_delay=float(sys.argv[2]))
+"""
+EPISODE_FIELDS = ("suite", "task_id", "episode", "success", "steps", "queries", "error")
+
+
+def run_fake_evaluation(output: str, num_workers: int, step_delay: float = 0.0) -> dict:
+    """``evaluate`` of 8 episodes (libero_goal tasks 0, 1; init states 0..3) with the fake env and chunk policy."""
+    from clap_lightning.commands.evaluate import evaluate
+    from tests.fake_env import FakeChunkPolicy, fake_env_factory
+
+    return evaluate(
+        output=output,
+        suites=["libero_goal"],
+        task_ids=[0, 1],
+        episodes_per_task=4,
+        num_workers=num_workers,
+        env_factory=fake_env_factory(step_delay=step_delay),
+        policy_factory=FakeChunkPolicy,
+        progress=False,
+    )
+
+
+@pytest.fixture(scope="module")
+def reference_episodes(tmp_path_factory) -> list[tuple]:
+    """The uninterrupted run's episodes (in this process: where it runs changes nothing)."""
+    path = tmp_path_factory.mktemp("reference") / "reference.json"
+    run_fake_evaluation(str(path), num_workers=0)
+    return _episodes(path)
+
+
+def _evaluate(output: Path, step_delay: float) -> subprocess.Popen:
+    """The evaluation library under ``evaluate`` with the fake env and 2 spawned workers, in its own process."""
+    command = [sys.executable, "-c", EVALUATE, str(output), str(step_delay)]
+    return subprocess.Popen(command, cwd=ROOT, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+
+
+def _episodes(path: Path) -> list[tuple]:
+    return [tuple(e[k] for k in EPISODE_FIELDS) for e in json.loads(path.read_text())["episodes"]]
+
+
+@pytest.mark.parametrize("fault", ["SIGKILL", pytest.param("SIGTERM", marks=pytest.mark.slow)])
+def test_evaluate_killed_mid_run_resumes_to_the_same_episodes(tmp_path, fault, reference_episodes):
+    import psutil
+
+    assert len(reference_episodes) == 8
+
+    output = tmp_path / "cut.json"
+    process = _evaluate(output, 0.1)  # about 1.4 s per episode: the signal lands with episodes running
+    deadline = time.monotonic() + 240
+    while not (output.is_file() and 2 <= len(json.loads(output.read_text())["episodes"]) < 8):
+        assert process.poll() is None and time.monotonic() < deadline, process.stderr.read().decode()[-3000:]
+        time.sleep(0.05)  # the file is replaced atomically: every read sees a whole one
+    workers = psutil.Process(process.pid).children(recursive=True)
+    assert len(workers) >= 2
+    process.send_signal(getattr(signal, fault))
+    assert process.wait(timeout=60) == -getattr(signal, fault)
+    _, alive = psutil.wait_procs(workers, timeout=30)  # orphaned workers notice their parent is gone
+    assert not alive
+
+    cut = json.loads(output.read_text())  # a whole JSON file, resumable
+    assert cut["complete"] is False and 2 <= len(cut["episodes"]) < 8
+    assert set(_episodes(output)) <= set(reference_episodes)
+    resumed = run_fake_evaluation(str(output), num_workers=0)
+    assert resumed["complete"] is True and _episodes(output) == reference_episodes
+    kept = {(e["task_id"], e["episode"]): e for e in cut["episodes"]}
+    assert all(
+        kept[(e["task_id"], e["episode"])] == e
+        for e in resumed["episodes"]
+        if (e["task_id"], e["episode"]) in kept
+    )  # not run again
