@@ -26,6 +26,18 @@ def _load(target: str):
 
 
 def main(argv: list[str] | None = None) -> None:
+    """Run one command; a truncated or corrupt input file (``UnreadableFileError``) ends it with one line naming
+    the file, not the reading library's traceback."""
+    from clap_lightning.unreadable import UnreadableFileError
+
+    try:
+        _main(argv)
+    except UnreadableFileError as error:
+        command = next(iter(sys.argv[1:2] if argv is None else argv[:1]), "")
+        raise SystemExit(f"clap_lightning {command}: error: {error}") from None
+
+
+def _main(argv: list[str] | None) -> None:
     from_command_line = argv is None
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv and argv[0] in COMMANDS:

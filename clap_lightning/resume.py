@@ -241,11 +241,21 @@ _CKPT_ALIASES = ("last", "best", "hpc")
 
 
 def check_ckpt_path(ckpt_path: str | None, trainer=None) -> None:
-    """Fail before any model loading when ``--ckpt_path`` names a local file that does not exist.
+    """Fail before any model loading when ``--ckpt_path`` names a local file that does not exist, or a file (or,
+    for ``last``, a ``last.ckpt``) that is truncated (``UnreadableFileError``).
 
     ``last`` without a checkpoint stays Lightning's warning (the same command starts and resumes a job);
     remote URLs and registry names are left to Lightning.
     """
+    from pathlib import Path
+
+    from clap_lightning.spec import check_checkpoint_file
+
+    if ckpt_path == "last":  # the file Lightning resumes from: a truncated one is named, not unzipped
+        for callback in getattr(trainer, "checkpoint_callbacks", []) or []:
+            last = Path(getattr(callback, "dirpath", None) or ".") / "last.ckpt"
+            if getattr(callback, "dirpath", None) and last.is_file():
+                check_checkpoint_file(last)
     if (
         ckpt_path is None
         or ckpt_path in _CKPT_ALIASES
@@ -253,10 +263,9 @@ def check_ckpt_path(ckpt_path: str | None, trainer=None) -> None:
         or str(ckpt_path).startswith("registry:")
     ):
         return
-    from pathlib import Path
-
     path = Path(ckpt_path).expanduser()
     if path.is_file():
+        check_checkpoint_file(path)
         return
     folders = {path.parent}
     for callback in getattr(trainer, "checkpoint_callbacks", []) or []:

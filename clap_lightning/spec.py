@@ -132,12 +132,10 @@ def spec_of_checkpoint(checkpoint: dict[str, Any], where: str) -> PolicySpec:
 
 def read_checkpoint(path: str | Path) -> tuple[PolicySpec, dict]:
     """(spec, the backbone's state dict) of a Lightning checkpoint written by ``fit``."""
-    import torch
-
     file = Path(path)
     if not file.is_file():
         raise FileNotFoundError(f"checkpoint {str(path)!r} does not exist")
-    checkpoint = torch.load(file, map_location="cpu", weights_only=False)
+    checkpoint = load_checkpoint_file(file)
     spec = spec_of_checkpoint(checkpoint, str(path))
     prefix = "backbone."
     state = {k[len(prefix) :]: v for k, v in checkpoint["state_dict"].items() if k.startswith(prefix)}
@@ -146,14 +144,46 @@ def read_checkpoint(path: str | Path) -> tuple[PolicySpec, dict]:
 
 def read_spec(path: str | Path) -> PolicySpec:
     """The spec of a checkpoint file or an export folder, without reading the weights."""
-    import torch
-
     if Path(path).is_dir():
         return read_export_config(path)[0]
     if not Path(path).is_file():
         raise FileNotFoundError(f"checkpoint {str(path)!r} does not exist")
-    checkpoint = torch.load(path, map_location="cpu", weights_only=False, mmap=True)
+    checkpoint = load_checkpoint_file(path, mmap=True)
     return spec_of_checkpoint(checkpoint, str(path))
+
+
+CHECKPOINT_REMEDY = "use another checkpoint (an earlier step's, or last.ckpt's predecessor in its folder)"
+
+
+def check_checkpoint_file(path: str | Path) -> None:
+    """Raise ``UnreadableFileError`` naming ``path`` when it is not a whole ``torch.save`` zip archive (a
+    truncated copy loses the zip's central directory at its end); reads only the archive's directory."""
+    import zipfile
+
+    from clap_lightning.unreadable import UnreadableFileError
+
+    try:
+        with zipfile.ZipFile(path) as archive:
+            archive.infolist()
+    except (zipfile.BadZipFile, OSError, EOFError) as error:
+        raise UnreadableFileError(path, "checkpoint", error, CHECKPOINT_REMEDY) from None
+
+
+def load_checkpoint_file(path: str | Path, mmap: bool = False) -> dict[str, Any]:
+    """``torch.load`` of a checkpoint file on the CPU; a truncated or corrupt file raises ``UnreadableFileError``
+    naming it instead of torch's zip-reader traceback."""
+    import pickle
+    import zipfile
+
+    import torch
+
+    from clap_lightning.unreadable import UnreadableFileError
+
+    check_checkpoint_file(path)
+    try:
+        return torch.load(path, map_location="cpu", weights_only=False, mmap=mmap)
+    except (RuntimeError, EOFError, pickle.UnpicklingError, zipfile.BadZipFile) as error:
+        raise UnreadableFileError(path, "checkpoint", error, CHECKPOINT_REMEDY) from None
 
 
 DIGEST_SPAN = 2**20

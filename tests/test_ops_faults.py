@@ -183,3 +183,71 @@ def test_evaluate_killed_mid_run_resumes_to_the_same_episodes(tmp_path, fault, r
         for e in resumed["episodes"]
         if (e["task_id"], e["episode"]) in kept
     )  # not run again
+
+
+def _truncate(path: Path, keep: float = 0.5) -> Path:
+    data = path.read_bytes()
+    path.write_bytes(data[: int(len(data) * keep)])
+    return path
+
+
+def _one_line_error(argv: list[str]) -> str:
+    from clap_lightning.cli import main
+
+    with pytest.raises(SystemExit) as exit_info:
+        main(argv)
+    message = str(exit_info.value.code)
+    assert "\n" not in message and "Traceback" not in message
+    return message
+
+
+def test_a_truncated_checkpoint_is_one_error_naming_it(tmp_path):
+    from clap_lightning.resume import check_ckpt_path
+    from clap_lightning.unreadable import UnreadableFileError
+
+    path = tmp_path / "cut.ckpt"
+    torch.save({"clap_lightning": "{}", "state_dict": {"w": torch.zeros(1000)}}, path)
+    _truncate(path)
+    message = _one_line_error(["evaluate", "--checkpoint", str(path), "--output", str(tmp_path / "r.json")])
+    assert message.startswith(
+        f"clap_lightning evaluate: error: checkpoint {str(path)!r} cannot be read, it is "
+    )
+    assert "truncated or corrupt" in message and "use another checkpoint" in message
+    with pytest.raises(UnreadableFileError, match="cut.ckpt"):  # fit / validate --ckpt_path, before any model
+        check_ckpt_path(str(path))
+
+
+def test_a_truncated_results_file_is_one_error_naming_it(tmp_path):
+    from clap_lightning.sim.results import ResultsFile
+    from clap_lightning.unreadable import UnreadableFileError
+
+    path = tmp_path / "run.json"
+    run_fake_evaluation(str(path), num_workers=0)
+    header = {key: json.loads(path.read_text())[key] for key in ("policy", "fingerprint")}
+    _truncate(path)
+    with pytest.raises(UnreadableFileError) as error:
+        ResultsFile(path, header)
+    assert str(error.value).startswith(
+        f"results file {str(path)!r} cannot be read, it is truncated or corrupt ("
+    )
+    assert str(error.value).endswith("pass --overwrite true to start over, or use another --output")
+    assert ResultsFile(path, header, overwrite=True).episodes == {}
+
+
+def test_a_corrupt_demo_file_is_one_error_naming_it(tmp_path):
+    data = write_libero_hdf5(tmp_path / "demo.hdf5", [random_episode(5, seed=0)], size=16)
+    _truncate(Path(data))
+    message = _one_line_error(
+        [
+            "fit",
+            "--model.backbone=backbones.TinyBackbone",
+            "--model.representation=clap_lightning.representations.Vla0Representation",
+            "--data.source.class_path=clap_lightning.data.LiberoHdf5Source",
+            f"--data.source.init_args.files=[{data}]",
+            "--trainer.logger=false",
+        ]
+    )
+    assert message.startswith(
+        f"clap_lightning fit: error: HDF5 demonstration file {data!r} cannot be read, it is "
+    )
+    assert message.endswith("record or copy it again, or leave it out of data.source.init_args.files")

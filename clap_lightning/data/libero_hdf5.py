@@ -13,7 +13,9 @@ from clap_lightning.observation import upright
 from clap_lightning.plugins import records_init_args
 from clap_lightning.sim.instruction import TASK_LANGUAGE, check_convention, task_instruction, task_language
 from clap_lightning.template import ActionUnits
+from clap_lightning.unreadable import UnreadableFileError
 
+_HDF5_REMEDY = "record or copy it again, or leave it out of data.source.init_args.files"
 _BDDL_LANGUAGE = re.compile(r"\(:language\s+([^)]*)\)")
 
 
@@ -99,7 +101,7 @@ class LiberoHdf5Source(EpisodeSource):
             try:
                 handle = h5py.File(path, "r")
             except OSError as error:
-                raise ValueError(f"{path}: not a readable HDF5 file ({error})") from error
+                raise UnreadableFileError(path, "HDF5 demonstration file", error, _HDF5_REMEDY) from None
             with handle:
                 if "data" not in handle:
                     raise ValueError(f"{path}: no 'data' group; expected LIBERO's data/demo_N/... layout")
@@ -120,7 +122,12 @@ class LiberoHdf5Source(EpisodeSource):
                     for key in ("actions", f"obs/{self.agentview_key}", f"obs/{self.wrist_key}"):
                         if key not in group:
                             raise ValueError(f"{name}: missing dataset {key!r}")
-                    episode_actions = np.asarray(group["actions"], dtype=np.float32)
+                    try:
+                        episode_actions = np.asarray(group["actions"], dtype=np.float32)
+                    except OSError as error:
+                        raise UnreadableFileError(
+                            name, "HDF5 demonstration file", error, _HDF5_REMEDY
+                        ) from None
                     if episode_actions.ndim != 2 or len(episode_actions) == 0:
                         raise ValueError(
                             f"{name}: 'actions' must be T×D with T > 0, got {episode_actions.shape}"
@@ -215,7 +222,11 @@ class LiberoHdf5Source(EpisodeSource):
                 handle = self._handles[path] = h5py.File(path, "r")
             obs = handle["data"][demo]["obs"]
             cameras = self._cameras[episode] = (obs[self.agentview_key], obs[self.wrist_key])
-        agentview, wrist = cameras[0][step], cameras[1][step]
+        try:
+            agentview, wrist = cameras[0][step], cameras[1][step]
+        except OSError as error:  # a damaged block inside a file whose index read fine
+            where = f"{path} ({demo}, step {step})"
+            raise UnreadableFileError(where, "HDF5 demonstration file", error, _HDF5_REMEDY) from None
         if self._flip[path]:
             return upright(agentview), upright(wrist)
         return agentview, wrist

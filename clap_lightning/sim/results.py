@@ -13,6 +13,7 @@ from clap_lightning.sim.generated import same_generation
 from clap_lightning.sim.protocol import RolloutProtocol
 from clap_lightning.sim.rollout import EpisodeResult
 from clap_lightning.sim.summary import summarize
+from clap_lightning.unreadable import UnreadableFileError
 
 RESULTS_VERSION = 1
 
@@ -119,10 +120,12 @@ class ResultsFile:
     def _load(self) -> None:
         try:
             data = json.loads(self.path.read_text())
-        except (OSError, json.JSONDecodeError) as error:
-            raise ValueError(
-                f"cannot resume from {self.path}: {error}; pass --overwrite true to start over"
-            ) from error
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
+            remedy = "pass --overwrite true to start over, or use another --output"
+            raise UnreadableFileError(self.path, "results file", error, remedy) from None
+        if not isinstance(data, dict) or not isinstance(data.get("episodes", []), list):
+            error = ValueError(f"a JSON {type(data).__name__} without an episode list")
+            raise UnreadableFileError(self.path, "results file", error, "pass --overwrite true to start over")
         stored_fp, current_fp = data.get("fingerprint", {}), self.header["fingerprint"]
         stored_policy, current_policy = data.get("policy") or {}, self.header["policy"]
         if (
