@@ -1,6 +1,7 @@
 """Recording without the simulator (the episode itself is faked): split between processes, each episode's DART
 noise comes from its own place in the init-state list, so a demo (and the file's order) does not depend on which
-process records it; a failed or crashed episode runs once more, and one that fails twice fails the recording."""
+process records it; a crashed episode runs once more (at most twice in all), one without success fails the
+recording at once (the seeded episode would repeat it)."""
 
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from clap_lightning.sim import record
+from clap_lightning.sim import record, workers
 from clap_lightning.sim.recording import DemoRecording
 from clap_lightning.sim.rollout import EpisodeResult
 
@@ -51,6 +52,12 @@ def _flaky_recording(monkeypatch, plan: dict[int, list[str]]):
     """``record_demos`` over fakes: init state ``i``'s tries go as ``plan[i]`` says (``fail``, ``crash``), then
     succeed. Returns the tries per init state and the init states of each written file."""
     tries, written = Counter(), {}
+    passes = []  # the pool options of each run_episodes pass
+    original = workers.run_episodes
+
+    def run_episodes(*args, **kwargs):
+        passes.append({k: kwargs[k] for k in ("num_workers", "max_attempts")})
+        return original(*args, **kwargs)
 
     def episode(env, policy, init_state, protocol, action_noise, rng, after_success, render, on_step):
         tries[init_state] += 1
@@ -74,23 +81,62 @@ def _flaky_recording(monkeypatch, plan: dict[int, list[str]]):
         written[path.rsplit("/", 1)[-1]] = [d["init_state"] for d in demos]
 
     monkeypatch.setattr(record, "write_demo_file", write)
-    return tries, written
+    monkeypatch.setattr(workers, "run_episodes", run_episodes)
+    return tries, written, passes
 
 
-def test_a_failed_or_crashed_episode_runs_once_more(monkeypatch, tmp_path):
-    tries, written = _flaky_recording(monkeypatch, {11: ["fail"], 13: ["crash"]})
+def test_a_crashed_episode_runs_once_more_in_a_new_pass(monkeypatch, tmp_path):
+    tries, written, passes = _flaky_recording(monkeypatch, {13: ["crash"]})
     recording = DemoRecording(init_states=[10, 11, 12, 13], camera_size=64)
     record.record_demos(str(tmp_path), recording, progress=False)
     assert written == {"task_a_demo.hdf5": [10, 11, 12, 13]}
-    assert tries == {10: 1, 11: 2, 12: 1, 13: 2}
+    assert tries == {10: 1, 11: 1, 12: 1, 13: 2}
+    # the pool retries nothing: with workers a crash costs one more run, in the second pass's new process
+    assert passes == [{"num_workers": 0, "max_attempts": 1}] * 2
 
 
-def test_an_episode_failing_twice_fails_the_recording_naming_suite_task_and_init_state(monkeypatch, tmp_path):
-    tries, written = _flaky_recording(monkeypatch, {12: ["fail", "fail"], 13: ["crash", "crash"]})
+def test_an_episode_without_success_fails_the_recording_at_once(monkeypatch, tmp_path):
+    tries, written, passes = _flaky_recording(monkeypatch, {12: ["fail"], 13: ["crash", "crash"]})
     recording = DemoRecording(init_states=[10, 12, 13], camera_size=64)
-    with pytest.raises(RuntimeError, match="2 episode.s. failed twice under the scripted expert") as error:
+    with pytest.raises(RuntimeError, match="2 episode.s. failed under the scripted expert") as error:
         record.record_demos(str(tmp_path), recording, progress=False)
     message = str(error.value)
+    assert "one without success repeats it, so it is not retried; a crash is, once" in message
     assert "'libero_spatial' task 0 (task_a), init state 12: no success in 3 steps" in message
-    assert "'libero_spatial' task 0 (task_a), init state 13: RuntimeError: injected" in message
-    assert written == {} and tries == {10: 1, 12: 2, 13: 2}  # never a file with fewer demos
+    assert "'libero_spatial' task 0 (task_a), init state 13: crashed once, RuntimeError: injected" in message
+    assert (
+        written == {} and tries == {10: 1, 12: 1, 13: 1} and len(passes) == 1
+    )  # never a file with fewer demos
+
+
+def test_an_episode_crashing_twice_fails_the_recording_naming_suite_task_and_init_state(
+    monkeypatch, tmp_path
+):
+    tries, written, passes = _flaky_recording(monkeypatch, {13: ["crash", "crash"]})
+    recording = DemoRecording(init_states=[10, 13], camera_size=64)
+    with pytest.raises(RuntimeError, match="1 episode.s. failed under the scripted expert") as error:
+        record.record_demos(str(tmp_path), recording, progress=False)
+    assert "'libero_spatial' task 0 (task_a), init state 13: crashed twice, RuntimeError: injected" in str(
+        error.value
+    )
+    assert written == {} and tries == {10: 1, 13: 2} and len(passes) == 2
+
+
+def test_a_pool_of_one_attempt_runs_a_killed_episode_once(tmp_path):
+    """What ``record`` asks of the pool: a worker killed mid-episode is replaced but its episode is not rerun."""
+    from clap_lightning.sim.protocol import RolloutProtocol
+    from tests.fake_env import FakeExpert, fake_env_factory
+
+    factory = fake_env_factory(faults={("libero_spatial", 0, 1): (2, "kill")})
+    keys = [("libero_spatial", 0, 0), ("libero_spatial", 0, 1), ("libero_spatial", 0, 2)]
+    results = workers.run_episodes(
+        keys,
+        RolloutProtocol(),
+        step_policy_factory=FakeExpert,
+        num_workers=1,
+        env_factory=factory,
+        max_attempts=1,
+    )
+    by_key = {r.key: r for r in results}
+    assert [by_key[k].success for k in keys] == [True, False, True]
+    assert by_key[keys[1]].attempts == 1 and by_key[keys[1]].error.startswith("worker died (exit code -9)")

@@ -33,8 +33,8 @@ def record_demos(
 
     Raises:
         ValueError: unknown suite, task id or init state (before any env is built).
-        RuntimeError: an episode failed twice (the expert, or a demo's binned replay), naming its suite, task
-            and init state: the files hold every demo asked for, or the recording fails.
+        RuntimeError: an episode did not succeed (the expert, or a demo's binned replay), or crashed twice,
+            naming its suite, task and init state: the files hold every demo asked for, or the recording fails.
     """
     recording = recording if recording is not None else DemoRecording()
     tasks = recording.check()
@@ -87,8 +87,11 @@ def _binned(recording: DemoRecording, demos: dict[int, list[dict]]) -> dict[tupl
 def _record(recording, files, positions, bar, replays) -> dict[int, list[dict]]:
     """One pass over the episodes ``positions`` (task id → positions in the init-state list) on the simulator
     workers: the expert's (rendered and written at once, or unrendered and kept for the replays), or the
-    ``replays``' (rendered and written). An episode that fails or crashes is run once more; one that fails
-    again fails the recording (a task never has fewer demos than asked). Returns task id → its demos, in the
+    ``replays``' (rendered and written). An episode is seeded whole (placement, init state, DART noise), so one
+    that ran to its end without success would fail again the same way: it fails the recording at once. One that
+    crashed (an exception, a worker that died or hung: ``result.error``) runs once more, after the pass, in a
+    fresh env and (with workers) a new process; the pool itself retries nothing (``max_attempts=1``), so an
+    episode runs at most twice. A task never has fewer demos than asked. Returns task id → its demos, in the
     init-state list's order."""
     from clap_lightning.sim.workers import run_episodes
 
@@ -122,7 +125,8 @@ def _record(recording, files, positions, bar, replays) -> dict[int, list[dict]]:
     for attempt in (1, 2):
         if attempt == 2:
             print(
-                f"[record] {recording.suite}: {len(keys)} episode(s) failed, each runs once more", flush=True
+                f"[record] {recording.suite}: {len(keys)} episode(s) crashed, each runs once more in a fresh env",
+                flush=True,
             )
             bar.extend(len(keys))
         run_episodes(
@@ -132,15 +136,19 @@ def _record(recording, files, positions, bar, replays) -> dict[int, list[dict]]:
             num_workers=num_workers,
             env_factory=LiberoEnv,
             on_result=on_result,
+            max_attempts=1,  # the retry is this loop's: one, after the pass, in a new pool
         )
-        keys = [key for key in keys if not outcomes[key[1:]].success]
+        failed = [outcomes[key[1:]] for key in keys if not outcomes[key[1:]].success]
+        keys = [(recording.suite, r.task_id, r.episode) for r in failed if r.error is not None]
+        if len(keys) < len(failed) or (attempt == 2 and keys):
+            raise RuntimeError(_failures(recording, files, failed, replays, attempt))
         if not keys:
             return demos
-    raise RuntimeError(_failures(recording, files, [outcomes[key[1:]] for key in keys], replays))
 
 
-def _failures(recording, files, failed: list[EpisodeResult], replays) -> str:
-    """What failed twice, one line per episode: suite, task, init state and why."""
+def _failures(recording, files, failed: list[EpisodeResult], replays, attempt: int) -> str:
+    """What failed (no success: the seeded episode would repeat it) or crashed twice, one line per episode: suite,
+    task, init state and why."""
     if replays is None:
         what = f"the scripted expert (within {recording.max_steps} steps)"
         remedy = "raise --recording.max_steps or leave the init state out of --recording.init_states"
@@ -151,11 +159,17 @@ def _failures(recording, files, failed: list[EpisodeResult], replays) -> str:
         )
     lines = [
         f"- {recording.suite!r} task {r.task_id} ({files[r.task_id].task_name}), init state "
-        f"{recording.init_states[r.episode]}: " + (r.error or f"no success in {r.queries} steps")
+        f"{recording.init_states[r.episode]}: "
+        + (
+            f"crashed {'twice' if attempt == 2 else 'once'}, {r.error}"
+            if r.error
+            else f"no success in {r.queries} steps"
+        )
         for r in failed
     ]
     return (
-        f"{len(failed)} episode(s) failed twice under {what}, so the recording would hold fewer demos than asked; "
+        f"{len(failed)} episode(s) failed under {what}, so the recording would hold fewer demos than asked (an "
+        f"episode is seeded: one without success repeats it, so it is not retried; a crash is, once); "
         f"{remedy}:\n" + "\n".join(lines)
     )
 

@@ -20,9 +20,10 @@ class DemoRecording:
     """Demonstrations of the scripted expert in LIBERO: one LIBERO-format HDF5 file per task.
 
     Each episode follows the evaluation protocol (reset, set init state, the unrecorded wait steps, then the
-    expert, one action per step; ``protocol()``) with LIBERO's fast reset. Every init state listed gives a demo:
-    an episode that fails or crashes runs once more, and one that fails again fails the recording, naming its
-    suite, task and init state (a file never holds fewer demos than asked).
+    expert, one action per step; ``protocol()``) with LIBERO's fast reset. Every init state listed gives a demo,
+    or the recording fails naming its suite, task and init state (a file never holds fewer demos than asked): an
+    episode is seeded whole, so one that ends without success fails at once (it would repeat itself), and one
+    that crashes (an exception, a dead or hung worker) runs once more in a fresh env: at most twice.
 
     Args:
         suite: LIBERO / LIBERO-PRO suite (e.g. libero_spatial, libero_object, libero_spatial_swap).
@@ -43,7 +44,7 @@ class DemoRecording:
             on the grid a policy trained on exactly these files (representation ``num_bins`` K) decodes to,
             and the stored observations are the ones that policy meets when it reproduces them. A replay that
             has not succeeded by the end of its actions holds the last one (as a chunk padded with it does),
-            within ``max_steps``; a demo whose binned replay fails (twice) fails the recording.
+            within ``max_steps``; a demo whose binned replay does not succeed fails the recording.
         num_workers: processes that record the episodes (the expert passes and the replays), each in its own
             env; 1 records in this process. Episode ``i`` keeps its own placement and its own noise whichever
             process records it, so the files do not depend on it. Rendering dominates recording, so 2 on a
