@@ -162,10 +162,16 @@ class Policy:
         return chunks, parsed, texts
 
     def prompt_inputs(self, observations: Sequence[Observation]) -> dict[str, torch.Tensor]:
-        """Left-padded model inputs for observations: the training preprocessing and chat template."""
-        agent = np.stack([np.asarray(o.agentview) for o in observations])
-        wrist = np.stack([np.asarray(o.wrist) for o in observations])
-        images = list(self.metadata.image.batch(agent, wrist, train=False))
+        """Left-padded model inputs for observations: the training preprocessing and chat template. Observations
+        whose frames differ in size (clients of one server batch) are preprocessed per size, each row alike."""
+        shapes = [(np.shape(o.agentview), np.shape(o.wrist)) for o in observations]
+        images: list = [None] * len(observations)
+        for shape in dict.fromkeys(shapes):
+            rows = [i for i, s in enumerate(shapes) if s == shape]
+            agent = np.stack([np.asarray(observations[i].agentview) for i in rows])
+            wrist = np.stack([np.asarray(observations[i].wrist) for i in rows])
+            for i, image in zip(rows, self.metadata.image.batch(agent, wrist, train=False), strict=True):
+                images[i] = image
         rows, vision = self.prompts.encode(
             images, [o.instruction for o in observations], [o.state for o in observations]
         )

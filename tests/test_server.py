@@ -145,3 +145,20 @@ def test_openapi_page_shows_the_act_schema_and_the_bearer_scheme(server):
     assert act["security"] == [{"HTTPBearer": []}]
     assert spec["components"]["securitySchemes"]["HTTPBearer"]["scheme"] == "bearer"
     assert httpx.get(f"{server}/docs").status_code == 200
+
+
+def test_a_batch_mixing_frame_sizes_is_preprocessed_per_size():
+    """Clients of one server send different camera sizes; one batch holds them all (it used to fail whole)."""
+    import torch
+
+    from clap_lightning.observation import Observation
+    from tests.test_decoding import _policy
+
+    policy = _policy("vla0")
+    small = Observation(_frame(0)[:16, :16], _frame(1)[:16, :16], "put the bowl on the plate")
+    large = Observation(_frame(2), _frame(3), "put the bowl on the plate")
+    mixed = policy.prompt_inputs([small, large, small])
+    alone = [policy.prompt_inputs([o]) for o in (small, large, small)]
+    assert mixed.keys() == alone[0].keys()
+    for key, value in mixed.items():
+        torch.testing.assert_close(value, torch.cat([a[key] for a in alone]), rtol=0, atol=0, msg=key)
