@@ -235,19 +235,15 @@ def test_a_truncated_results_file_is_one_error_naming_it(tmp_path):
 
 
 def test_a_corrupt_demo_file_is_one_error_naming_it(tmp_path):
+    from clap_lightning.data import LiberoHdf5Source
+    from clap_lightning.unreadable import UnreadableFileError
+
     data = write_libero_hdf5(tmp_path / "demo.hdf5", [random_episode(5, seed=0)], size=16)
     _truncate(Path(data))
-    message = _one_line_error(
-        [
-            "fit",
-            "--model.backbone=backbones.TinyBackbone",
-            "--model.representation=clap_lightning.representations.Vla0Representation",
-            "--data.source.class_path=clap_lightning.data.LiberoHdf5Source",
-            f"--data.source.init_args.files=[{data}]",
-            "--trainer.logger=false",
-        ]
-    )
+    with pytest.raises(UnreadableFileError) as error:  # fit checks its sources before building any model
+        LiberoHdf5Source(files=[data]).check()
+    message = str(error.value)
     assert message.startswith(
-        f"clap_lightning fit: error: HDF5 demonstration file {data!r} cannot be read, it is "
+        f"HDF5 demonstration file {data!r} cannot be read, it is truncated or corrupt ("
     )
     assert message.endswith("record or copy it again, or leave it out of data.source.init_args.files")

@@ -57,6 +57,7 @@ def create_app(
     from fastapi import Depends, FastAPI, Request
     from fastapi.responses import JSONResponse
     from fastapi.security import HTTPBearer
+    from starlette.requests import ClientDisconnect
 
     from clap_lightning.serving.batching import BatchingQueue
     from clap_lightning.serving.schema import ERRORS, ActRequest, ActResponse, Health
@@ -138,10 +139,14 @@ def create_app(
         if declared is not None and declared.isdigit() and int(declared) > limit:
             return refuse(413, f"request body of {int(declared)} bytes exceeds {limit} (serve --max_body_mb)")
         body = b""
-        async for piece in request.stream():
-            body += piece
-            if len(body) > limit:
-                return refuse(413, f"request body exceeds {limit} bytes (serve --max_body_mb)")
+        try:
+            async for piece in request.stream():
+                body += piece
+                if len(body) > limit:
+                    return refuse(413, f"request body exceeds {limit} bytes (serve --max_body_mb)")
+        except ClientDisconnect:  # hung up mid-body: nobody reads an answer, and it is no server error
+            log.info("a client hung up after %d bytes of its /act body", len(body))
+            return refuse(400, "the client disconnected before its body ended")
         try:
             payload = json.loads(body)
         except (json.JSONDecodeError, UnicodeDecodeError) as error:
