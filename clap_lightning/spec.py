@@ -152,7 +152,7 @@ def read_spec(path: str | Path) -> PolicySpec:
     return spec_of_checkpoint(checkpoint, str(path))
 
 
-CHECKPOINT_REMEDY = "use another checkpoint (an earlier step's, or last.ckpt's predecessor in its folder)"
+CHECKPOINT_REMEDY = "use another checkpoint, e.g. an earlier step's in its folder"
 
 
 def check_checkpoint_file(path: str | Path) -> None:
