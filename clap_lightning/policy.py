@@ -13,7 +13,7 @@ from transformers import LogitsProcessorList
 from backbones.base import Backbone
 from clap_lightning.actions import Discretizer
 from clap_lightning.collate import PromptBuilder, pad_rows
-from clap_lightning.decoding import ConstrainedDecoder, DecodeStats
+from clap_lightning.decoding import GREEDY, ConstrainedDecoder, DecodeStats, greedy_generate
 from clap_lightning.observation import Observation
 from clap_lightning.representations.base import ParsedChunk, Representation, TokenIds
 from clap_lightning.representations.grammar import ActionGrammar, bind_segments
@@ -172,10 +172,16 @@ class Policy:
         return chunks, parsed, texts
 
     def prompt_inputs(self, observations: Sequence[Observation]) -> dict[str, torch.Tensor]:
-        """Left-padded model inputs for observations: the training preprocessing and chat template."""
-        agent = np.stack([np.asarray(o.agentview) for o in observations])
-        wrist = np.stack([np.asarray(o.wrist) for o in observations])
-        images = list(self.metadata.image.batch(agent, wrist, train=False))
+        """Left-padded model inputs for observations: the training preprocessing and chat template. Observations
+        whose frames differ in size (clients of one server batch) are preprocessed per size, each row alike."""
+        shapes = [(np.shape(o.agentview), np.shape(o.wrist)) for o in observations]
+        images: list = [None] * len(observations)
+        for shape in dict.fromkeys(shapes):
+            rows = [i for i, s in enumerate(shapes) if s == shape]
+            agent = np.stack([np.asarray(observations[i].agentview) for i in rows])
+            wrist = np.stack([np.asarray(observations[i].wrist) for i in rows])
+            for i, image in zip(rows, self.metadata.image.batch(agent, wrist, train=False), strict=True):
+                images[i] = image
         rows, vision = self.prompts.encode(
             images, [o.instruction for o in observations], [o.state for o in observations]
         )
@@ -227,13 +233,13 @@ class Policy:
             self.last_stats = decoder.stats
         else:
             start = time.perf_counter()
-            output = self.backbone.generate(
-                **inputs,
-                logits_processor=LogitsProcessorList([self.grammar()]),
-                max_new_tokens=self.max_new_tokens,
-                do_sample=False,
-                eos_token_id=self.ids.eos,
-                pad_token_id=self.pad_id,
+            output = greedy_generate(
+                self.backbone,
+                inputs,
+                LogitsProcessorList([self.grammar()]),
+                self.max_new_tokens,
+                self.ids.eos,
+                self.pad_id,
             )
             generated = [self._trim(row) for row in output[:, inputs["input_ids"].shape[1] :].tolist()]
             count = sum(len(row) for row in generated)
@@ -256,6 +262,12 @@ class Policy:
     @property
     def max_new_tokens(self) -> int:
         return ActionGrammar(self._segments, self.ids).max_tokens()
+
+    def decoding(self) -> dict:
+        """How this policy decodes (``decoding.GREEDY``, the path and its token cap): what the model card and the
+        server's ``/info`` state."""
+        path = "fast (draft and verify, token-identical to generate)" if self.fast_decoding else "generate"
+        return {**GREEDY, "path": path, "max_new_tokens": self.max_new_tokens}
 
     def decode(self, tokens: list[int]) -> str:
         """Generated ids → text, stopping at end of turn and dropping padding."""
