@@ -266,7 +266,7 @@ def test_resumable_fit_on_a_paper_config_keeps_its_callbacks_and_resumes(
 
 def test_ckpt_path_is_checked_before_the_model_is_built(tmp_path):
     """A file or a checkpoint folder passes; a folder that holds checkpoints, or a missing path, names them."""
-    (tmp_path / "step=3.ckpt").write_bytes(b"")
+    torch.save({"state_dict": {}}, tmp_path / "step=3.ckpt")  # a readable file (a truncated one is refused)
     sharded = tmp_path / "last.ckpt"
     sharded.mkdir()
     (sharded / "meta.pt").write_bytes(b"")
