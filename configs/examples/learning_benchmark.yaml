@@ -20,11 +20,9 @@ model:
       system_message: false
   # the tiny vocabulary's logits fit in one piece: no chunks recomputed in the backward
   loss_chunk_size: null
+  # the quickstart's AdamW, its fused kernel
   optimizer:
-    class_path: torch.optim.AdamW
     init_args:
-      lr: 0.003
-      weight_decay: 1.0e-10
       fused: true
   # the quickstart's one cycle, over this run's steps (bench_learning.py sets both to its largest --steps)
   lr_scheduler:
