@@ -162,3 +162,41 @@ def test_a_batch_mixing_frame_sizes_is_preprocessed_per_size():
     assert mixed.keys() == alone[0].keys()
     for key, value in mixed.items():
         torch.testing.assert_close(value, torch.cat([a[key] for a in alone]), rtol=0, atol=0, msg=key)
+
+
+def test_a_request_whose_client_went_away_never_reaches_the_model():
+    """A cancelled ``submit`` (the HTTP client hung up before its answer) is dropped from the queue."""
+    import asyncio
+    import threading
+    from types import SimpleNamespace
+
+    from clap_lightning.serving.batching import BatchingQueue
+
+    release, batches = threading.Event(), []
+
+    class Blocking:
+        last_stats = None
+
+        def act_with_details(self, observations, streams):
+            batches.append(list(observations))
+            release.wait(timeout=30)
+            parsed = [SimpleNamespace(status="ok", problems=[]) for _ in observations]
+            return np.zeros((len(observations), 8, 7)), parsed, ["" for _ in observations]
+
+    async def scenario():
+        queue = BatchingQueue(Blocking(), max_batch=4)
+        queue.start()
+        first = asyncio.ensure_future(queue.submit("a", None))
+        while not batches:  # "a" is in the model
+            await asyncio.sleep(0.01)
+        gone = asyncio.ensure_future(queue.submit("b", None))
+        kept = asyncio.ensure_future(queue.submit("c", None))
+        await asyncio.sleep(0.05)
+        gone.cancel()
+        release.set()
+        answers = await asyncio.gather(first, kept)
+        queue.stop()
+        return answers
+
+    answers = asyncio.run(scenario())
+    assert batches == [["a"], ["c"]] and [a["timing"]["batch_size"] for a in answers] == [1, 1]

@@ -2,6 +2,7 @@
 
 One worker task takes everything queued (up to ``max_batch``), runs ``policy.act_with_details`` on a single
 thread off the event loop, and answers each waiting request; a failing batch fails its requests, not the worker.
+A request whose client has gone (its ``submit`` cancelled) is dropped before its batch runs: it costs no forward.
 """
 
 import asyncio
@@ -64,6 +65,9 @@ class BatchingQueue:
             jobs = [await self._queue.get()]
             while len(jobs) < self.max_batch and not self._queue.empty():
                 jobs.append(self._queue.get_nowait())
+            jobs = [job for job in jobs if not job.future.done()]  # cancelled: the client hung up
+            if not jobs:
+                continue
             started = time.perf_counter()
             try:
                 observations, streams = [j.observation for j in jobs], [j.stream for j in jobs]

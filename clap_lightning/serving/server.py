@@ -20,6 +20,25 @@ from clap_lightning.serving.requests import RequestError, parse_request
 log = logging.getLogger(__name__)
 
 
+class _Disconnected(Exception):
+    pass
+
+
+async def _unless_disconnected(request, work, poll_s: float = 0.25):
+    """Await ``work`` (a coroutine); when the client disconnects first, cancel it (a queued request then never
+    reaches the model) and raise ``_Disconnected``."""
+    import asyncio
+
+    task = asyncio.ensure_future(work)
+    while True:
+        done, _ = await asyncio.wait({task}, timeout=poll_s)
+        if done:
+            return task.result()
+        if await request.is_disconnected():
+            task.cancel()
+            raise _Disconnected()
+
+
 def policy_info(policy, fingerprint: str) -> dict:
     return {
         **policy.spec().to_dict(),
@@ -156,7 +175,10 @@ def create_app(
         except RequestError as error:
             return refuse(error.status, str(error))
         try:
-            result = await batches.submit(observation, stream)
+            result = await _unless_disconnected(request, batches.submit(observation, stream))
+        except _Disconnected:
+            log.info("a client hung up before its /act answer; its request is dropped from the queue")
+            return refuse(400, "the client disconnected before its answer")
         except Exception as error:  # noqa: BLE001
             return refuse(500, f"the policy failed: {type(error).__name__}: {error}")
         result["timing"]["total_s"] = time.perf_counter() - received
