@@ -122,7 +122,6 @@ def test_an_episode_crashing_twice_fails_the_recording_naming_suite_task_and_ini
     assert written == {} and tries == {10: 1, 13: 2} and len(passes) == 2
 
 
-@pytest.mark.slow
 def test_a_pool_of_one_attempt_runs_a_killed_episode_once(tmp_path):
     """What ``record`` asks of the pool: a worker killed mid-episode is replaced but its episode is not rerun."""
     from clap_lightning.sim.protocol import RolloutProtocol
