@@ -19,5 +19,5 @@ def test_a_short_soak_serves_every_client_and_refuses_every_malformed_request():
     assert report["http"]["served"] >= 2 and report["openpi"]["served"] >= 2
     assert report["server_served"] >= report["http"]["served"] + report["openpi"]["served"]
     every = [name for name, _ in malformed_cases("http://127.0.0.1:1", 1, 1)]
-    assert len(every) == 19 and report["malformed"]["kinds"] == sorted(every)  # each refused at least once
+    assert len(every) == 21 and report["malformed"]["kinds"] == sorted(every)  # each refused at least once
     assert report["rss_growth_mib"] < 64

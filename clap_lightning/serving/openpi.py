@@ -176,8 +176,32 @@ def authorized(header: str | None, token: str | None) -> bool:
     return hmac.compare_digest(value.strip().encode(), token.encode())
 
 
-async def serve_websocket(submit, metadata: dict, keys: OpenpiKeys, state_dim, token, host: str, port: int):
+async def _unless_closed(connection, work):
+    """Await ``work``; None (and ``work`` cancelled) when the connection closes first."""
+    import asyncio
+
+    task, closed = asyncio.ensure_future(work), asyncio.ensure_future(connection.wait_closed())
+    done, _ = await asyncio.wait({task, closed}, return_when=asyncio.FIRST_COMPLETED)
+    if task in done:
+        closed.cancel()
+        return task.result()
+    task.cancel()
+    return None
+
+
+async def serve_websocket(
+    submit,
+    metadata: dict,
+    keys: OpenpiKeys,
+    state_dim,
+    token,
+    host: str,
+    port: int,
+    max_size: int | None = None,
+):
     """Start openpi's websocket protocol on ``host:port``; returns the ``websockets`` server (close it to stop).
+    A message over ``max_size`` bytes (``serve --max_body_mb``, as for ``/act``) closes its connection with 1009;
+    a client that closes while its observation waits in the queue takes it out (no forward is spent on it).
 
     ``submit(observation, stream)`` is the HTTP server's coroutine that queues one observation for the batching
     worker and returns its result dict; every connection runs in the event loop, never blocking it.
@@ -216,7 +240,9 @@ async def serve_websocket(submit, metadata: dict, keys: OpenpiKeys, state_dim, t
                         400, f"the message is not msgpack ({type(error).__name__}: {error})"
                     ) from error
                 observation, stream = observation_from_openpi(obs, keys, state_dim)
-                result = await submit(observation, stream)
+                result = await _unless_closed(connection, submit(observation, stream))
+                if result is None:
+                    return
             except RequestError as error:
                 await connection.send(f"{error.status}: {error}")
                 continue
@@ -239,7 +265,7 @@ async def serve_websocket(submit, metadata: dict, keys: OpenpiKeys, state_dim, t
                 return
 
     server = await serve(
-        handler, host, port, process_request=process_request, compression=None, max_size=None
+        handler, host, port, process_request=process_request, compression=None, max_size=max_size
     )
     log.info("openpi websocket protocol on ws://%s:%d", host, port)
     return server

@@ -101,7 +101,7 @@ def create_app(
             keys = openpi_keys if openpi_keys is not None else OpenpiKeys()
             metadata["openpi_keys"] = dataclasses.asdict(keys)
             websocket = await serve_websocket(
-                batches.submit, metadata, keys, state_dim, token, websocket_host, websocket_port
+                batches.submit, metadata, keys, state_dim, token, websocket_host, websocket_port, limit
             )
         yield
         if websocket is not None:

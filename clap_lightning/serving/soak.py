@@ -240,8 +240,52 @@ def _malformed_openpi(port: int) -> list[tuple[str, Callable]]:
             ),
         ),
         ("no api key", _refused_handshake(port)),
+        ("message over the limit", _closed_with(port, b"x" * (2 << 20), 1009)),
+        (
+            "hang-up before the answer",
+            _hang_up_openpi(
+                port, packb({"observation/image": raw, "observation/wrist_image": raw, "prompt": PROMPT})
+            ),
+        ),
         ("bad frame", _bad_frame(port)),
     ]
+
+
+def _closed_with(port: int, message: bytes, code: int) -> Callable:
+    """Send ``message``; True when the server closes the connection with ``code``."""
+
+    def send() -> bool:
+        from websockets.exceptions import ConnectionClosed
+        from websockets.sync.client import connect
+
+        with connect(
+            f"ws://127.0.0.1:{port}", additional_headers={"Authorization": f"Api-Key {TOKEN}"}
+        ) as ws:
+            ws.recv(timeout=30)
+            try:
+                ws.send(message)
+                ws.recv(timeout=60)
+            except ConnectionClosed as error:
+                return error.rcvd is not None and error.rcvd.code == code
+        return False
+
+    return send
+
+
+def _hang_up_openpi(port: int, message: bytes) -> Callable:
+    """Send a valid observation and close at once, before its answer."""
+
+    def send() -> bool:
+        from websockets.sync.client import connect
+
+        with connect(
+            f"ws://127.0.0.1:{port}", additional_headers={"Authorization": f"Api-Key {TOKEN}"}
+        ) as ws:
+            ws.recv(timeout=30)
+            ws.send(message)
+        return True
+
+    return send
 
 
 def _refused_handshake(port: int) -> Callable:
