@@ -17,7 +17,7 @@ import json
 from clap_lightning.serving.soak import run_soak
 
 
-def main() -> None:
+def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(description=__doc__.split("::")[0])
     parser.add_argument("--seconds", type=float, default=300.0)
     parser.add_argument("--http_clients", type=int, default=8)
@@ -27,7 +27,11 @@ def main() -> None:
     parser.add_argument("--warmup_s", type=float, default=30.0)
     parser.add_argument("--max_growth_mib", type=float, default=50.0)
     parser.add_argument("--json", default=None, help="also write the report here")
-    args = parser.parse_args()
+    return parser
+
+
+def main() -> None:
+    args = build_parser().parse_args()
     report = run_soak(
         args.seconds,
         args.http_clients,
