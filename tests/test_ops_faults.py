@@ -79,17 +79,13 @@ def _weights(folder: Path) -> dict[str, torch.Tensor]:
 
 
 @pytest.mark.slow
-def test_fit_killed_or_terminated_resumes_to_the_same_weights(tmp_path):
+def test_fit_terminated_saves_a_checkpoint_and_resumes_to_the_same_weights(tmp_path):
+    """SIGTERM (a preemption notice); SIGKILL and the README's resume command are
+    ``test_ops_resume.py::test_fit_sigkilled_mid_epoch_resumes_with_the_same_command``."""
     data = write_libero_hdf5(tmp_path / "demo.hdf5", [random_episode(5, seed=s) for s in range(2)], size=16)
     full = _fit(tmp_path / "full", data, every=1)
     assert full.returncode == 0, full.stderr[-3000:]
     reference = _weights(tmp_path / "full")
-
-    # SIGKILL before step 4: the checkpoints of steps 1..3 survive, the resume redoes nothing and loses nothing
-    killed = _fit(tmp_path / "killed", data, every=1, fault="SIGKILL")
-    assert killed.returncode == -signal.SIGKILL
-    saved = tmp_path / "killed/runs/resumable/checkpoints"
-    assert torch.load(saved / "last.ckpt", weights_only=False)["global_step"] == CUT
 
     # SIGTERM before step 4, no periodic checkpoint (every 200 steps): Lightning finishes step 4, then the
     # ModelCheckpoint's save_on_exception writes it; the process exits with 143
@@ -100,13 +96,12 @@ def test_fit_killed_or_terminated_resumes_to_the_same_weights(tmp_path):
     assert torch.load(saved / "last.ckpt", weights_only=False)["global_step"] == CUT + 1
     assert (saved / f"step={CUT + 1}.ckpt").is_file()
 
-    for name in ("killed", "stopped"):
-        resumed = _fit(tmp_path / name, data, every=1 if name == "killed" else 200)
-        assert resumed.returncode == 0, resumed.stderr[-3000:]
-        weights = _weights(tmp_path / name)
-        assert weights.keys() == reference.keys()
-        for key, value in reference.items():
-            assert torch.equal(weights[key], value), (name, key)
+    resumed = _fit(tmp_path / "stopped", data, every=200)
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    weights = _weights(tmp_path / "stopped")
+    assert weights.keys() == reference.keys()
+    for key, value in reference.items():
+        assert torch.equal(weights[key], value), key
 
 
 EVALUATE = """
