@@ -53,5 +53,7 @@ def test_the_step_flops_count_the_matmuls_and_attentions_quadratic_terms(trainee
     expected = 3 * 2 * 2 * rows * length * length * text.num_attention_heads * text.head_dim / 2 * layers
     assert attention_flops(trainee.module, batch) == expected
     # the decoder's weights alone cost 6 FLOPs per weight per token position: a lower bound
-    decoder = sum(p.numel() for p in trainee.module.backbone.base_model.model.language_model.layers.parameters())
+    decoder = sum(
+        p.numel() for p in trainee.module.backbone.base_model.model.language_model.layers.parameters()
+    )
     assert step_flops(trainee) > 6 * decoder * rows * length + expected

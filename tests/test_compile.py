@@ -90,7 +90,9 @@ def test_torch_compile_decodes_the_same_tokens(clap_checkpoint, monkeypatch):
         assert got == expected
         assert eager._last_tokens == compiled._last_tokens
         stats = compiled.last_stats
-        assert stats.accepted_tokens > 0 and stats.forced_tokens == 0  # stream drafts verified in compiled chunks
+        assert (
+            stats.accepted_tokens > 0 and stats.forced_tokens == 0
+        )  # stream drafts verified in compiled chunks
         assert counters["stats"]["unique_graphs"] == 1
     finally:
         torch._dynamo.reset()

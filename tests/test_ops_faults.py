@@ -30,7 +30,9 @@ def _env() -> dict:
 def _resumable_config(folder: Path, every_n_train_steps: int) -> str:
     """configs/examples/resumable_fit.yaml with its checkpoint interval shortened for a 7-step run."""
     config = yaml.safe_load((ROOT / "configs/examples/resumable_fit.yaml").read_text())
-    config["trainer"]["callbacks+"][0]["init_args"]["every_n_train_steps"] = every_n_train_steps  # appended to the base's
+    config["trainer"]["callbacks+"][0]["init_args"]["every_n_train_steps"] = (
+        every_n_train_steps  # appended to the base's
+    )
     path = folder / "resumable_fit.yaml"
     path.write_text(yaml.safe_dump(config))
     return str(path)

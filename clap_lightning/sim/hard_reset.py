@@ -66,7 +66,6 @@ def clear() -> None:
     _contexts.clear()  # the last reference: MjRenderContext.__del__ frees its MjrContext and GL context
 
 
-
 @contextlib.contextmanager
 def cached_compilation() -> Iterator[None]:
     """While inside, robosuite's ``MjSim.from_xml_string`` compiles each distinct scene once per process, and a
