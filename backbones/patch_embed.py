@@ -16,8 +16,8 @@ def linear_patch_embeds(model: nn.Module) -> int:
     Qwen3.5) a linear layer over the flattened patch, with the same weights; returns how many it changed.
 
     The processor already cuts the image into patches of exactly the kernel's size, so the convolution applies
-    its kernel once per patch: a matmul. On a CPU the convolution's backward costs 26 ms on 256 patches, the
-    matmul's 3 ms (``benchmarks/bench_train.py`` times the whole step). The parameters and the state dict stay
+    its kernel once per patch: a matmul, whose backward is much cheaper on a CPU (docs/learning.md, "Where a
+    training step's time goes"). The parameters and the state dict stay
     the convolution's, so checkpoints load either way; a projection replaced by something else (a LoRA wrapper)
     keeps the convolution.
     """

@@ -23,6 +23,7 @@ first when absent). Prints:
 
 from __future__ import annotations
 
+import functools
 import statistics
 import sys
 import time
@@ -39,9 +40,8 @@ def options(
     system_message: bool = False, loss_chunk_size: int | None = None, fused: bool = True
 ) -> list[str]:
     """Overrides of the recipe's three speed options; the defaults are the recipe's (``learning_benchmark.yaml``):
-    no system message (a constant prefix, 150 of a sample's 520 tokens with the tiny tokenizer), the loss's logits
-    in one piece (the tiny vocabulary's 1300 × 1280 logits need no chunks recomputed in the backward), AdamW's
-    fused kernel."""
+    no system message (a constant prefix), the loss's logits in one piece (the tiny vocabulary's logits need no
+    chunks recomputed in the backward), AdamW's fused kernel."""
     return [
         f"--model.representation.init_args.system_message={str(system_message).lower()}",
         f"--model.loss_chunk_size={'null' if loss_chunk_size is None else loss_chunk_size}",
@@ -172,24 +172,27 @@ def module_groups(module) -> dict[str, list]:
     }
 
 
-class _Stamp:
-    """An identity in the autograd graph whose backward records when the gradient reached it."""
+@functools.cache
+def _stamp_function():
+    """An identity in the autograd graph whose backward records when the gradient reached it (built once)."""
+    import torch
 
-    @staticmethod
-    def apply(tensor, clock: dict, key: str):
-        import torch
+    class Stamp(torch.autograd.Function):
+        @staticmethod
+        def forward(ctx, x, clock, key):
+            ctx.clock, ctx.key = clock, key
+            return x.view_as(x)
 
-        class Stamp(torch.autograd.Function):
-            @staticmethod
-            def forward(ctx, x):
-                return x.view_as(x)
+        @staticmethod
+        def backward(ctx, grad):
+            ctx.clock.setdefault(ctx.key, []).append(time.perf_counter())
+            return grad, None, None
 
-            @staticmethod
-            def backward(ctx, grad):
-                clock.setdefault(key, []).append(time.perf_counter())
-                return grad
+    return Stamp
 
-        return Stamp.apply(tensor) if tensor.requires_grad else tensor
+
+def _stamp(tensor, clock: dict, key: str):
+    return _stamp_function().apply(tensor, clock, key) if tensor.requires_grad else tensor
 
 
 @contextmanager
@@ -206,11 +209,11 @@ def timed_modules(groups: dict[str, list], totals: dict[str, float], clocks: lis
             def pre(_m, args, kwargs, clock=clock):
                 clock["f"] = time.perf_counter()
                 if args and hasattr(args[0], "requires_grad"):
-                    return (_Stamp.apply(args[0], clock, "in"), *args[1:]), kwargs
+                    return (_stamp(args[0], clock, "in"), *args[1:]), kwargs
                 if "hidden_states" in kwargs:
                     return args, {
                         **kwargs,
-                        "hidden_states": _Stamp.apply(kwargs["hidden_states"], clock, "in"),
+                        "hidden_states": _stamp(kwargs["hidden_states"], clock, "in"),
                     }
                 return None
 
@@ -219,13 +222,13 @@ def timed_modules(groups: dict[str, list], totals: dict[str, float], clocks: lis
                     totals.get(f"{name} forward", 0.0) + time.perf_counter() - clock["f"]
                 )
                 if hasattr(output, "requires_grad"):
-                    return _Stamp.apply(output, clock, "out")
+                    return _stamp(output, clock, "out")
                 if isinstance(output, tuple) and output and hasattr(output[0], "requires_grad"):
-                    return (_Stamp.apply(output[0], clock, "out"), *output[1:])
+                    return (_stamp(output[0], clock, "out"), *output[1:])
                 if isinstance(output, dict):  # a ModelOutput (the vision tower's): each tensor field
                     for key, value in list(output.items()):
                         if hasattr(value, "requires_grad"):
-                            output[key] = _Stamp.apply(value, clock, "out")
+                            output[key] = _stamp(value, clock, "out")
                     return output
                 return None
 

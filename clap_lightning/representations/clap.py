@@ -55,8 +55,8 @@ class ClapRepresentation(Representation):
             in order, each at most once, a number and the right unit, then the gripper phrase); false leaves
             it free text of at most ``max_think_tokens`` tokens (integers and stray words included).
         system_message: write the system message (the format's instructions) before the user turn; false leaves it
-            out, for a model trained from scratch, to which a constant prefix says nothing (with the tiny tokenizer
-            it is 150 of a CLAP sample's 520 tokens: ``benchmarks/bench_train.py``).
+            out, for a model trained from scratch, to which a constant prefix says nothing (what it costs:
+            docs/learning.md, "Where a training step's time goes").
     """
 
     enable_thinking = True

@@ -15,8 +15,8 @@ model:
     init_args:
       horizon: 8
       fixed_width: true
-      # no system message: a constant prefix teaches a model trained from scratch nothing, and with the tiny
-      # tokenizer it is 150 of a sample's 520 tokens (benchmarks/bench_train.py)
+      # no system message: a constant prefix teaches a model trained from scratch nothing, and is a large share of
+      # a sample's tokens (docs/learning.md, "Where a training step's time goes")
       system_message: false
   # the tiny vocabulary's logits fit in one piece: no chunks recomputed in the backward
   loss_chunk_size: null
