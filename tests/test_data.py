@@ -399,6 +399,29 @@ def test_simulator_demos_refuse_negative_after_success_before_any_env():
         SimulatorDemoSource(recording=DemoRecording(replay_bins=-2)).check()
 
 
+def test_a_recording_of_two_layouts_reads_both_folders_and_shares_one_grid_in_its_identity():
+    """``layouts``: the same tasks and init states in further suites, one folder each, one action grid (the
+    files' identity names every suite the grid spans; a recording without layouts keeps its old identity)."""
+    from pathlib import Path
+
+    from clap_lightning.data import SimulatorDemoSource
+    from clap_lightning.sim.recording import DemoRecording
+
+    both = DemoRecording(layouts=["libero_spatial_swap"], replay_bins=1000)
+    assert both.suites == ["libero_spatial", "libero_spatial_swap"]
+    source = SimulatorDemoSource("demos", both)
+    assert [Path(f).parts for f in source.files] == [
+        ("demos", "libero_spatial"),
+        ("demos", "libero_spatial_swap"),
+    ]
+    config = both.file_config("libero_spatial_swap", 0, "task")
+    assert config["suite"] == "libero_spatial_swap"
+    assert config["replay_suites"] == ["libero_spatial", "libero_spatial_swap"]
+    assert "replay_suites" not in DemoRecording(replay_bins=1000).file_config("libero_spatial", 0, "task")
+    with pytest.raises(ValueError, match=r"recording.layouts \['libero_spatial'\] must name suites other"):
+        DemoRecording(layouts=["libero_spatial"])
+
+
 def test_prompts_are_the_rendered_template_without_rendering_each_one(tiny_backbone):
     """The chat template is rendered once around a sentinel; every prompt equals a fresh rendering, and a
     template that rewrites its content is rendered each time."""

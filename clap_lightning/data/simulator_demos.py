@@ -36,7 +36,9 @@ class SimulatorDemoSource(LiberoHdf5Source):
         self.root = root
         self.recording = recording if recording is not None else DemoRecording()
         super().__init__(
-            [str(Path(root) / self.recording.suite)], units=ActionUnits(), instruction=instruction
+            [str(Path(root) / suite) for suite in self.recording.suites],
+            units=ActionUnits(),
+            instruction=instruction,
         )
 
     @property

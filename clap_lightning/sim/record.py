@@ -19,8 +19,9 @@ from clap_lightning.sim.rollout import EpisodeResult, StepPolicy
 def record_demos(
     output: str, recording: DemoRecording | None = None, overwrite: bool = False, progress: bool = True
 ) -> list[str]:
-    """Record ``recording``'s demos under ``output``, one file per task: ``<output>/<suite>/<task_name>_demo.hdf5``.
-    A file recorded with the same config (``DemoRecording.file_config``) is reused.
+    """Record ``recording``'s demos under ``output``, one file per suite and task:
+    ``<output>/<suite>/<task_name>_demo.hdf5`` (``recording.suite``, then each of its ``layouts``). A file recorded
+    with the same config (``DemoRecording.file_config``) is reused.
 
     Args:
         output: root folder of the dataset.
@@ -29,7 +30,7 @@ def record_demos(
         progress: show a progress bar over the episodes (expert passes and replays).
 
     Returns:
-        The paths of the files, one per task.
+        The paths of the files, one per suite and task, suite by suite.
 
     Raises:
         ValueError: unknown suite, task id or init state (before any env is built).
@@ -37,21 +38,21 @@ def record_demos(
             naming its suite, task and init state: the files hold every demo asked for, or the recording fails.
     """
     recording = recording if recording is not None else DemoRecording()
-    tasks = recording.check()
     files = {}
-    for task_id, task in zip(recording.task_ids, tasks, strict=True):
-        path = os.path.join(output, recording.suite, f"{task.name}_demo.hdf5")
-        files[task_id] = _File(path, task.name, recording.file_config(task_id, task.name))
-    cached = {task_id: not overwrite and cached_config(f.path) == f.config for task_id, f in files.items()}
+    for (suite, task_id), task in recording.check().items():
+        path = os.path.join(output, suite, f"{task.name}_demo.hdf5")
+        files[(suite, task_id)] = _File(path, task.name, recording.file_config(suite, task_id, task.name))
+    cached = {key: not overwrite and cached_config(f.path) == f.config for key, f in files.items()}
     if recording.replay_bins > 0 and not all(cached.values()):
         cached = dict.fromkeys(cached, False)  # the binning grid depends on all of them
-    for task_id, is_cached in cached.items():
+    for (suite, task_id), is_cached in cached.items():
         if is_cached:
-            print(f"[record] {recording.suite} task {task_id}: reusing {files[task_id].path}", flush=True)
-    todo = [task_id for task_id, is_cached in cached.items() if not is_cached]
-    positions = {task_id: list(range(len(recording.init_states))) for task_id in todo}
+            print(f"[record] {suite} task {task_id}: reusing {files[(suite, task_id)].path}", flush=True)
+    todo = [key for key, is_cached in cached.items() if not is_cached]
+    positions = {key: list(range(len(recording.init_states))) for key in todo}
     total = sum(len(p) for p in positions.values())
-    with EpisodeProgress(total, f"recording {recording.suite}", enabled=progress and total > 0) as bar:
+    what = f"recording {' + '.join(recording.suites)}"
+    with EpisodeProgress(total, what, enabled=progress and total > 0) as bar:
         demos = _record(recording, files, positions, bar, replays=None)
         if recording.replay_bins > 0 and demos:
             bar.extend(sum(len(d) for d in demos.values()))
@@ -66,20 +67,23 @@ class _File:
     config: dict
 
 
-def _positions_of(demos: dict[int, list[dict]]) -> dict[int, list[int]]:
-    """Task id → the positions (in the init-state list) of its demos."""
-    return {task_id: [d["position"] for d in task_demos] for task_id, task_demos in demos.items()}
+def _positions_of(demos: dict[tuple[str, int], list[dict]]) -> dict[tuple[str, int], list[int]]:
+    """``(suite, task id)`` → the positions (in the init-state list) of its demos."""
+    return {key: [d["position"] for d in task_demos] for key, task_demos in demos.items()}
 
 
-def _binned(recording: DemoRecording, demos: dict[int, list[dict]]) -> dict[tuple[int, int], np.ndarray]:
-    """``(task_id, position)`` → the demo's actions on the ``replay_bins`` grid spanning every demo's actions."""
+def _binned(
+    recording: DemoRecording, demos: dict[tuple[str, int], list[dict]]
+) -> dict[tuple[str, int, int], np.ndarray]:
+    """``(suite, task_id, position)`` → the demo's actions on the ``replay_bins`` grid spanning every demo's
+    actions (of every suite and task of the recording)."""
     from clap_lightning.actions import ActionStats, Discretizer
 
     every = [d["arrays"]["actions"] for task_demos in demos.values() for d in task_demos]
     grid = Discretizer(ActionStats.from_actions(np.concatenate(every)), recording.replay_bins)
     return {
-        (task_id, d["position"]): grid.decode(grid.encode(d["arrays"]["actions"])).astype(np.float64)
-        for task_id, task_demos in demos.items()
+        (*key, d["position"]): grid.decode(grid.encode(d["arrays"]["actions"])).astype(np.float64)
+        for key, task_demos in demos.items()
         for d in task_demos
     }
 
@@ -87,25 +91,23 @@ def _binned(recording: DemoRecording, demos: dict[int, list[dict]]) -> dict[tupl
 def _record(recording, files, positions, bar, replays) -> dict[int, list[dict]]:
     """One pass over the episodes ``positions`` (task id → positions in the init-state list) on the simulator
     workers: the expert's (rendered and written at once, or unrendered and kept for the replays), or the
-    ``replays``' (rendered and written). An episode is seeded whole (placement, init state, DART noise), so one
+    ``replays``' (rendered and written). ``positions`` is keyed by ``(suite, task id)``. An episode is seeded whole (placement, init state, DART noise), so one
     that ran to its end without success would fail again the same way: it fails the recording at once. One that
     crashed (an exception, a worker that died or hung: ``result.error``) runs once more, after the pass, in a
     fresh env and (with workers) a new process; the pool itself retries nothing (``max_attempts=1``), so an
-    episode runs at most twice. A task never has fewer demos than asked. Returns task id → its demos, in the
-    init-state list's order."""
+    episode runs at most twice. A task never has fewer demos than asked. Returns ``(suite, task id)`` → its demos,
+    in the init-state list's order."""
     from clap_lightning.sim.workers import run_episodes
 
     render = replays is not None or recording.replay_bins == 0
-    keys = [
-        (recording.suite, task_id, p) for task_id, task_positions in positions.items() for p in task_positions
-    ]
-    outcomes: dict[tuple[int, int], EpisodeResult] = {}  # (task id, position) → its latest try
-    demos: dict[int, list[dict]] = {}
+    keys = [(*task, p) for task, task_positions in positions.items() for p in task_positions]
+    outcomes: dict[tuple[str, int, int], EpisodeResult] = {}  # (suite, task id, position) → its latest try
+    demos: dict[tuple[str, int], list[dict]] = {}
 
     def on_result(result: EpisodeResult) -> None:
-        task_id = result.task_id
+        task = (result.suite, result.task_id)
         init_state = recording.init_states[result.episode]
-        where = f"[record] {recording.suite} task {task_id} episode {init_state}"
+        where = f"[record] {result.suite} task {result.task_id} episode {init_state}"
         if result.error is not None:
             print(f"{where}: error {result.error} (after {result.steps} steps)", flush=True)
         else:
@@ -115,17 +117,17 @@ def _record(recording, files, positions, bar, replays) -> dict[int, list[dict]]:
                 f"{where}{kind}: steps={steps} success={result.success} ({result.seconds:.0f} s)", flush=True
             )
         bar.update(result.success)
-        outcomes[(task_id, result.episode)] = result
-        mine = [outcomes.get((task_id, p)) for p in positions[task_id]]
-        if task_id not in demos and all(r is not None and r.success for r in mine):
-            demos[task_id] = _finish_task(recording, files[task_id], task_id, mine, render, replays)
+        outcomes[result.key] = result
+        mine = [outcomes.get((*task, p)) for p in positions[task]]
+        if task not in demos and all(r is not None and r.success for r in mine):
+            demos[task] = _finish_task(recording, files[task], task, mine, render, replays)
 
     num_workers = 0 if recording.num_workers == 1 else recording.num_workers  # 1: this process
     runner = _EpisodeRecorder(recording, render, replays)
     for attempt in (1, 2):
         if attempt == 2:
             print(
-                f"[record] {recording.suite}: {len(keys)} episode(s) crashed, each runs once more in a fresh env",
+                f"[record] {len(keys)} episode(s) crashed, each runs once more in a fresh env",
                 flush=True,
             )
             bar.extend(len(keys))
@@ -138,8 +140,8 @@ def _record(recording, files, positions, bar, replays) -> dict[int, list[dict]]:
             on_result=on_result,
             max_attempts=1,  # the retry is this loop's: one, after the pass, in a new pool
         )
-        failed = [outcomes[key[1:]] for key in keys if not outcomes[key[1:]].success]
-        keys = [(recording.suite, r.task_id, r.episode) for r in failed if r.error is not None]
+        failed = [outcomes[key] for key in keys if not outcomes[key].success]
+        keys = [r.key for r in failed if r.error is not None]
         if len(keys) < len(failed) or (attempt == 2 and keys):
             raise RuntimeError(_failures(recording, files, failed, replays, attempt))
         if not keys:
@@ -158,7 +160,7 @@ def _failures(recording, files, failed: list[EpisodeResult], replays, attempt: i
             "leave the init state out of --recording.init_states or record with --recording.replay_bins 0"
         )
     lines = [
-        f"- {recording.suite!r} task {r.task_id} ({files[r.task_id].task_name}), init state "
+        f"- {r.suite!r} task {r.task_id} ({files[(r.suite, r.task_id)].task_name}), init state "
         f"{recording.init_states[r.episode]}: "
         + (
             f"crashed {'twice' if attempt == 2 else 'once'}, {r.error}"
@@ -174,16 +176,16 @@ def _failures(recording, files, failed: list[EpisodeResult], replays, attempt: i
     )
 
 
-def _finish_task(recording, file: _File, task_id: int, outcomes, render: bool, replays) -> list[dict]:
+def _finish_task(
+    recording, file: _File, task: tuple[str, int], outcomes, render: bool, replays
+) -> list[dict]:
     """A task's demos (every episode succeeded) in the init-state list's order, written to its file when
     rendered."""
     demos = sorted((r.demo for r in outcomes), key=lambda demo: demo["position"])
     if render:
         write_demo_file(file.path, demos[0]["task"], demos, file.config)
         grid = "" if replays is None else f" (actions on the {recording.replay_bins}-bin grid)"
-        print(
-            f"[record] {recording.suite} task {task_id}: {len(demos)} demos{grid} -> {file.path}", flush=True
-        )
+        print(f"[record] {task[0]} task {task[1]}: {len(demos)} demos{grid} -> {file.path}", flush=True)
     return demos
 
 
@@ -191,7 +193,7 @@ def _finish_task(recording, file: _File, task_id: int, outcomes, render: bool, r
 class _EpisodeRecorder:
     """The `EpisodeRunner` of a recording: key ``(suite, task_id, position)`` is init state
     ``init_states[position]``, run by the scripted expert or, with ``replays``, by the replay of
-    ``replays[(task_id, position)]``. Its DART noise comes from its own generator ``[seed, task_id, position]``,
+    ``replays[key]``. Its DART noise comes from its own generator ``[seed, task_id, position]``,
     so a demo does not depend on which process records it or in which order. The result's ``episode`` is the
     position; a success carries its demo (arrays, reset index, the task's file attributes)."""
 
@@ -208,7 +210,7 @@ class _EpisodeRecorder:
         if self.replays is None:
             policy, noise = scripted_expert(), recording.action_noise
         else:
-            policy, noise = ReplayPolicy(self.replays[(task_id, position)]), 0.0
+            policy, noise = ReplayPolicy(self.replays[tuple(key)]), 0.0
         rng = np.random.default_rng([recording.seed, task_id, position])
         init_state = recording.init_states[position]
         result, arrays = record_episode(

@@ -49,6 +49,10 @@ class DemoRecording:
             env; 1 records in this process. Episode ``i`` keeps its own placement and its own noise whichever
             process records it, so the files do not depend on it. Rendering dominates recording, so 2 on a
             2-core machine nearly halves it. Not part of the recording's identity (the cache key).
+        layouts: further suites whose same tasks and init states are recorded too, each in its own folder, on
+            one action grid with ``suite``'s (``replay_bins`` spans the demos of all of them): e.g.
+            ``libero_spatial_swap``, LIBERO-PRO's layout of the same tasks with the objects moved and the
+            instruction kept, so that a policy trained on both must look to tell them apart.
     """
 
     suite: str = "libero_spatial"
@@ -61,9 +65,16 @@ class DemoRecording:
     after_success: int = 0
     replay_bins: int = 0
     num_workers: int = 1
+    layouts: list[str] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         self.task_ids, self.init_states = list(self.task_ids), list(self.init_states)
+        self.layouts = list(self.layouts)
+        if self.suite in self.layouts or len(set(self.layouts)) < len(self.layouts):
+            raise ValueError(
+                f"recording.layouts {self.layouts} must name suites other than recording.suite "
+                f"{self.suite!r}, each once"
+            )
         if self.after_success < 0:
             raise ValueError(
                 f"after_success must be >= 0 (steps recorded after success), got {self.after_success}"
@@ -88,24 +99,32 @@ class DemoRecording:
             instruction=TASK_LANGUAGE,
         )
 
-    def check(self) -> list:
-        """Validate the suite, task ids and init states against the installed LIBERO without building an env;
-        return the tasks."""
+    @property
+    def suites(self) -> list[str]:
+        """``suite`` and the ``layouts``: the suites recorded, in that order."""
+        return [self.suite, *self.layouts]
+
+    def check(self) -> dict[tuple[str, int], object]:
+        """Validate the suites, task ids and init states against the installed LIBERO without building an env;
+        return the tasks by ``(suite, task id)``, suite by suite."""
         from clap_lightning.sim.env import libero_benchmark
         from clap_lightning.sim.suites import is_generated
 
-        if is_generated(self.suite):
-            raise ValueError(
-                f"recording.suite {self.suite!r}: demos are recorded from the suites the package ships; generated "
-                "LIBERO-PRO suites (<suite>_env, <suite>+env+swap) are for evaluation"
-            )
-        bench = libero_benchmark(self.suite)
-        check_task_ids(self.suite, self.task_ids, bench.n_tasks)
-        for task_id in self.task_ids:
-            check_init_states(self.suite, task_id, self.init_states, len(bench.get_task_init_states(task_id)))
-        return [bench.get_task(task_id) for task_id in self.task_ids]
+        tasks = {}
+        for key, suite in zip(["suite"] + ["layouts"] * len(self.layouts), self.suites, strict=True):
+            if is_generated(suite):
+                raise ValueError(
+                    f"recording.{key} {suite!r}: demos are recorded from the suites the package ships; "
+                    "generated LIBERO-PRO suites (<suite>_env, <suite>+env+swap) are for evaluation"
+                )
+            bench = libero_benchmark(suite)
+            check_task_ids(suite, self.task_ids, bench.n_tasks)
+            for task_id in self.task_ids:
+                check_init_states(suite, task_id, self.init_states, len(bench.get_task_init_states(task_id)))
+                tasks[(suite, task_id)] = bench.get_task(task_id)
+        return tasks
 
-    def file_config(self, task_id: int, task_name: str) -> dict:
+    def file_config(self, suite: str, task_id: int, task_name: str) -> dict:
         """The identity of one task's file (stored in it as ``data.attrs["recording"]``): a file is reused only
         when its stored config equals this one."""
         from clap_lightning.sim.env import package_versions
@@ -119,7 +138,7 @@ class DemoRecording:
                 "version": EXPERT_VERSION,
                 **{f.name: getattr(expert, f.name) for f in fields(expert) if f.init},
             },
-            "suite": self.suite,
+            "suite": suite,
             "task_id": task_id,
             "task_name": task_name,
             "init_states": list(self.init_states),
@@ -138,4 +157,6 @@ class DemoRecording:
         if self.replay_bins > 0:  # the bins' min/max span every task of the recording
             config["replay_bins"] = self.replay_bins
             config["replay_task_ids"] = list(self.task_ids)
+            if self.layouts:
+                config["replay_suites"] = self.suites
         return config
