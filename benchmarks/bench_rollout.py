@@ -14,8 +14,10 @@ import time
 
 import numpy as np
 
+from clap_lightning.policy_interface import ChunkPolicy
 
-class _StillPolicy:
+
+class _StillPolicy(ChunkPolicy):
     horizon = 8
 
     def act(self, observations):

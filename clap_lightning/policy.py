@@ -15,13 +15,14 @@ from clap_lightning.actions import Discretizer
 from clap_lightning.collate import PromptBuilder, pad_rows
 from clap_lightning.decoding import GREEDY, ConstrainedDecoder, DecodeStats, greedy_generate
 from clap_lightning.observation import Observation
+from clap_lightning.policy_interface import ChunkPolicy
 from clap_lightning.representations.base import ParsedChunk, Representation, TokenIds
 from clap_lightning.representations.grammar import ActionGrammar, bind_segments
 from clap_lightning.spec import DataMetadata, PolicySpec, read_checkpoint, read_export_config
 
 
-class Policy:
-    """A trained VLA policy.
+class Policy(ChunkPolicy):
+    """A trained VLA policy (a ``policy_interface.ChunkPolicy`` that writes text and drafts from its streams).
 
     Decoding is constrained greedy (``ActionGrammar``). With ``fast_decoding`` (the default) it runs through
     ``clap_lightning.decoding.ConstrainedDecoder``: the same tokens as ``generate`` with the grammar

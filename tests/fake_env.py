@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from clap_lightning.observation import Observation
+from clap_lightning.policy_interface import ChunkPolicy, StepPolicy
 from clap_lightning.sim.protocol import RolloutProtocol
 from clap_lightning.sim.rollout import EnvLike
 from clap_lightning.sim.suites import Suite
@@ -155,7 +156,7 @@ def fake_env_factory(**kwargs) -> functools.partial:
     return functools.partial(make_fake_env, **kwargs)
 
 
-class FakeChunkPolicy:
+class FakeChunkPolicy(ChunkPolicy):
     """A chunk policy for tests: always the same action, ``horizon`` steps; counts calls and batch sizes."""
 
     def __init__(self, action: list[float] | None = None, horizon: int = 8, fail: bool = False):
@@ -174,7 +175,7 @@ class FakeChunkPolicy:
         return np.tile(self.action, (len(observations), self.horizon, 1))
 
 
-class FakeExpert:
+class FakeExpert(StepPolicy):
     """A privileged step policy for tests: pushes towards the goal read from the raw observation."""
 
     def reset(self, env, raw_obs: dict) -> None:

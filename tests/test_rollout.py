@@ -16,6 +16,7 @@ import torch
 
 from callbacks import LiberoRolloutCallback
 from clap_lightning.commands.evaluate import evaluate
+from clap_lightning.policy_interface import ChunkPolicy
 from clap_lightning.sim.protocol import (
     RolloutProtocol,
     episode_keys,
@@ -71,7 +72,7 @@ def test_after_success_goes_on_that_many_steps_and_says_so():
     assert result.steps == 10 + 13  # without after_success the episode ends at its success
 
 
-class CountingChunkPolicy:
+class CountingChunkPolicy(ChunkPolicy):
     """The k-th query's chunk moves by k at every step of the chunk (horizon 3)."""
 
     horizon = 3
@@ -105,7 +106,7 @@ def test_temporal_ensembling_queries_every_step_and_weights_newest_one_older_hal
 
 
 def test_ensembled_gripper_is_snapped_to_open_or_close_as_vla0_does():
-    class Flipping:
+    class Flipping(ChunkPolicy):
         """Chunks of 3 steps whose gripper command is, per query, close, open, open, close, ..."""
 
         horizon, calls = 3, 0

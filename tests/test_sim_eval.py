@@ -19,6 +19,7 @@ pytestmark = pytest.mark.sim
 pytest.importorskip("libero.libero")
 
 from clap_lightning.commands.evaluate import evaluate  # noqa: E402
+from clap_lightning.policy_interface import ChunkPolicy  # noqa: E402
 from clap_lightning.sim.protocol import RolloutProtocol  # noqa: E402
 
 torch.set_num_threads(1)
@@ -26,7 +27,7 @@ STILL = np.array([0, 0, 0, 0, 0, 0, -1], dtype=np.float64)
 LIMIT = 16
 
 
-class StillPolicy:
+class StillPolicy(ChunkPolicy):
     """Never moves; remembers what it saw. ``kill_worker_at`` SIGKILLs the rollout worker on that call."""
 
     horizon = 8

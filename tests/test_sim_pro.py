@@ -15,6 +15,7 @@ pytestmark = pytest.mark.sim
 pytest.importorskip("libero.libero")
 
 from clap_lightning.commands.evaluate import evaluate  # noqa: E402
+from clap_lightning.policy_interface import ChunkPolicy  # noqa: E402
 from clap_lightning.sim.generated import CACHE_VARIABLE, GeneratedSuite  # noqa: E402
 from clap_lightning.sim.protocol import RolloutProtocol  # noqa: E402
 
@@ -22,7 +23,7 @@ SUITE = "libero_spatial+env+swap"
 LIMIT = 8
 
 
-class StillPolicy:
+class StillPolicy(ChunkPolicy):
     horizon = 8
 
     def act(self, observations):

@@ -13,6 +13,7 @@ pytestmark = pytest.mark.sim
 pytest.importorskip("libero.libero")
 
 from clap_lightning.commands.evaluate import evaluate  # noqa: E402
+from clap_lightning.policy_interface import ChunkPolicy  # noqa: E402
 from clap_lightning.sim import hard_reset as rebuild  # noqa: E402
 from clap_lightning.sim.env import LiberoEnv  # noqa: E402
 from clap_lightning.sim.protocol import NUM_WAIT_STEPS, WAIT_ACTION, RolloutProtocol  # noqa: E402
@@ -142,7 +143,7 @@ def test_instruction_convention_of_the_env():
         bddl.close()
 
 
-class FirstFramePolicy:
+class FirstFramePolicy(ChunkPolicy):
     """Never moves; remembers each episode's first frame (one query per episode with max_steps=1)."""
 
     horizon = 8

@@ -11,6 +11,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from clap_lightning.policy_interface import StepPolicy
+
 POSITION_UNIT = 0.05
 """Metres of translation per OSC_POSE action unit."""
 ROTATION_UNIT = 0.5
@@ -212,9 +214,9 @@ def pick_place_tasks(env) -> list[PickPlaceTask]:
 
 
 @dataclass
-class ScriptedExpert:
-    """Waypoint controller: above the object, descend, grasp, lift, above the target, lower, release, retreat
-    (then the next pick-and-place goal, if the task has several).
+class ScriptedExpert(StepPolicy):
+    """Waypoint controller (a ``policy_interface.StepPolicy``): above the object, descend, grasp, lift, above the
+    target, lower, release, retreat (then the next pick-and-place goal, if the task has several).
 
     Stateful per episode and independent of rendering: call :meth:`reset` with the env after each
     ``env.reset(episode)``, then :meth:`act` with each raw observation (the 10 protocol wait steps included or
@@ -243,9 +245,14 @@ class ScriptedExpert:
     tasks: list[PickPlaceTask] = field(default_factory=list, init=False)
     phase: str = field(default="idle", init=False)
 
-    def reset(self, env_or_tasks) -> None:
+    def reset(self, env_or_tasks, raw_obs: dict | None = None) -> None:
         """Start an episode: read the sub-tasks from a ``LiberoEnv`` (or raw LIBERO env) after its reset, or take
-        :class:`PickPlaceTask` s (one or a list, done in order)."""
+        :class:`PickPlaceTask` s (one or a list, done in order).
+
+        Args:
+            env_or_tasks: the env just reset, a ``PickPlaceTask`` or a list of them.
+            raw_obs: the reset's raw observation (unused: the first ``act`` reads the poses).
+        """
         if isinstance(env_or_tasks, PickPlaceTask):
             self.tasks = [env_or_tasks]
         elif isinstance(env_or_tasks, list | tuple):

@@ -14,6 +14,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from clap_lightning.policy_interface import StepPolicy
 from clap_lightning.sim.rollout import snap_gripper
 
 
@@ -49,8 +50,9 @@ def mean_action_sequences(source: Demos) -> dict[str, np.ndarray]:
     return means
 
 
-class ReplayPolicy:
-    """Step policy executing a fixed action sequence open-loop, then holding its last action.
+class ReplayPolicy(StepPolicy):
+    """Step policy (``policy_interface.StepPolicy``) executing a fixed action sequence open-loop, then holding its
+    last action.
 
     Args:
         sequence: the actions (T×7) every episode replays; or
