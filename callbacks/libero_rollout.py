@@ -12,6 +12,7 @@ import logging
 import lightning.pytorch as pl
 from lightning.pytorch.callbacks import Callback
 
+from clap_lightning.policy_interface import ChunkPolicy, check_chunk_policy
 from clap_lightning.progress import EpisodeProgress
 from clap_lightning.sim.protocol import (
     RolloutProtocol,
@@ -31,7 +32,7 @@ class LiberoRolloutCallback(Callback):
 
     Logs ``rollout/success`` (all episodes), ``rollout/success/<suite>`` and
     ``rollout/success/<suite>/task_<id>``; with a ``WandbLogger`` also a per-task table and episode videos.
-    The module must provide ``as_policy()`` (a `ChunkPolicy` sharing its weights).
+    The module must provide ``as_policy()`` (a ``policy_interface.ChunkPolicy`` sharing its weights).
 
     Args:
         suites: suites to roll out (LIBERO or LIBERO-PRO names, e.g. ``libero_spatial``, ``libero_goal_swap``, the
@@ -116,7 +117,7 @@ class LiberoRolloutCallback(Callback):
         try:
             from clap_lightning.sim.workers import run_episodes
 
-            policy = pl_module.as_policy()
+            policy = check_chunk_policy(pl_module.as_policy(), f"{type(pl_module).__name__}.as_policy()")
             self._settle_protocol(policy)
             # a bar where the trainer shows one (rank 0; not when its progress bar is off)
             shown = getattr(trainer, "progress_bar_callback", None) is not None and trainer.global_rank == 0
@@ -171,7 +172,7 @@ class LiberoRolloutCallback(Callback):
     def teardown(self, trainer: pl.Trainer, pl_module: pl.LightningModule, stage: str) -> None:
         self.close_workers()
 
-    def _settle_protocol(self, policy) -> None:
+    def _settle_protocol(self, policy: ChunkPolicy) -> None:
         """Run ``policy`` under the protocol ``evaluate`` would (its training data's instruction convention unless
         one was given, then they must agree; a horizon that covers the executed steps)."""
         self.protocol = settle_protocol(self.configured, policy)

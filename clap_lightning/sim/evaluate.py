@@ -8,13 +8,17 @@ import json
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING
 
+from clap_lightning.policy_interface import ChunkPolicy, check_chunk_policy
 from clap_lightning.progress import EpisodeProgress
 from clap_lightning.sim.protocol import RolloutProtocol, settle_protocol, shard
 from clap_lightning.sim.results import ResultsFile, protocol_fingerprint
-from clap_lightning.sim.rollout import ChunkPolicy, EnvFactory, EpisodeResult, StepPolicyFactory, libero_env
+from clap_lightning.sim.rollout import EnvFactory, EpisodeResult, StepPolicyFactory, libero_env
 from clap_lightning.sim.shards import Shards
+
+if TYPE_CHECKING:
+    from clap_lightning.spec import PolicySpec
 
 Key = tuple[str, int, int]
 
@@ -34,7 +38,7 @@ class EvaluatedPolicy:
     """
 
     record: dict
-    declared: Any = None
+    declared: PolicySpec | None = None
     load: Callable[[int], ChunkPolicy] | None = None
     step_policy_factory: StepPolicyFactory | None = None
 
@@ -185,7 +189,7 @@ def _run(policy: EvaluatedPolicy, protocol, todo, shards, num_workers, env_facto
 
     chunk_policy = None
     if policy.load is not None:
-        chunk_policy = policy.load(shards.local_rank)
+        chunk_policy = check_chunk_policy(policy.load(shards.local_rank), "the evaluated policy's loader")
         settle_protocol(
             protocol, chunk_policy
         )  # the loaded policy must agree with the protocol it was settled to

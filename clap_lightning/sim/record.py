@@ -8,12 +8,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from clap_lightning.policy_interface import StepPolicy
 from clap_lightning.progress import EpisodeProgress
 from clap_lightning.sim.demo_file import cached_config, task_attrs, write_demo_file
 from clap_lightning.sim.env import LiberoEnv
 from clap_lightning.sim.protocol import RolloutProtocol
 from clap_lightning.sim.recording import DemoRecording
-from clap_lightning.sim.rollout import EpisodeResult, StepPolicy
+from clap_lightning.sim.rollout import EpisodeResult
 
 
 def record_demos(

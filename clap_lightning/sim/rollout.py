@@ -2,7 +2,7 @@
 
 The loop is a generator: it yields a `Query` whenever the policy must act and receives the action chunk,
 so the same code runs a policy in-process, inside a worker process (the scripted expert), or with the
-queries of many workers batched into one ``policy.act`` call in the parent.
+queries of many workers batched into one ``policy.act_with_details`` call in the parent.
 """
 
 from __future__ import annotations
@@ -12,12 +12,13 @@ import time
 import traceback
 from collections.abc import Callable, Generator
 from dataclasses import asdict, dataclass, field
-from typing import Any, Protocol, runtime_checkable
+from typing import Any, Protocol
 
 import numpy as np
 
 from clap_lightning.observation import Observation
-from clap_lightning.sim.expert import GRIPPER_CLOSE, GRIPPER_OPEN
+from clap_lightning.policy_interface import ChunkPolicy, StepPolicy, check_chunk_policy
+from clap_lightning.sim.expert import GRIPPER_CLOSE, GRIPPER_OPEN, ScriptedExpert
 from clap_lightning.sim.protocol import RolloutProtocol
 
 log = logging.getLogger(__name__)
@@ -33,24 +34,6 @@ def snap_gripper(actions: np.ndarray) -> np.ndarray:
     snapped = np.array(actions, dtype=np.float64)
     snapped[..., GRIPPER] = np.where(snapped[..., GRIPPER] > 0, GRIPPER_CLOSE, GRIPPER_OPEN)
     return snapped
-
-
-@runtime_checkable
-class ChunkPolicy(Protocol):
-    """A policy that maps a batch of observations to action chunks ``(B, horizon, 7)`` in env units."""
-
-    horizon: int
-
-    def act(self, observations: list[Observation]) -> np.ndarray: ...
-
-
-class StepPolicy(Protocol):
-    """A privileged policy that runs inside the worker beside its env (the scripted expert): one action per
-    step from the raw observation (object poses), no camera frames needed."""
-
-    def reset(self, env: Any, raw_obs: dict) -> None: ...
-
-    def act(self, raw_obs: dict) -> np.ndarray: ...
 
 
 class EnvLike(Protocol):
@@ -127,28 +110,23 @@ EpisodeLoop = Generator[Query, np.ndarray | tuple[np.ndarray, dict], EpisodeResu
 
 
 def act_on_batch(policy: ChunkPolicy, observations: list, streams: list) -> tuple[np.ndarray, list[dict]]:
-    """``policy.act`` on a batch (a ``Policy``'s ``act_with_details``), and per row a note: its text and parse
-    status when the policy reports them, and the batch's latency. A policy that takes ``streams`` (one id per
-    episode) drafts from each episode's own previous chunk (the actions are the same either way)."""
-    import inspect
-
+    """``policy.act_with_details`` on a batch, and per row a note: its text and parse status when the policy
+    writes text, and the batch's latency. ``streams`` (one id per episode) let a policy that drafts from a
+    stream's previous chunk draft from each episode's own (the actions are the same either way)."""
     import torch
 
-    detailed = getattr(policy, "act_with_details", None)
-    method = detailed if detailed is not None else policy.act
-    kwargs = {"streams": streams} if "streams" in inspect.signature(method).parameters else {}
     start = time.perf_counter()
     with torch.no_grad():
-        answer = method(observations, **kwargs)
+        chunks, parsed, texts = policy.act_with_details(observations, streams=streams)
     latency = time.perf_counter() - start
-    chunks, notes = answer, [{} for _ in observations]
-    if detailed is not None:
-        chunks, parsed, texts = answer
+    notes = [{} for _ in observations]
+    if texts is not None:
         notes = [{"text": t, "status": p.status} for t, p in zip(texts, parsed, strict=True)]
     chunks = np.asarray(chunks)
     if chunks.ndim != 3 or chunks.shape[0] != len(observations) or chunks.shape[2] != 7:
         raise ValueError(
-            f"policy.act returned shape {chunks.shape} for {len(observations)} observations; expected (B, horizon, 7)"
+            f"policy.act_with_details returned chunks of shape {chunks.shape} for {len(observations)} "
+            "observations; expected (B, horizon, 7)"
         )
     for note in notes:
         note.update(latency_s=latency, batch_size=len(observations))
@@ -329,7 +307,8 @@ def run_episode(
     if (policy is None) == (step_policy is None):
         raise ValueError("run_episode needs exactly one of policy (a ChunkPolicy) or step_policy")
     if policy is not None:
-        return drive(episode_loop(env, episode, protocol, True, record_video), chunk_policy_actor(policy))
+        actor = chunk_policy_actor(check_chunk_policy(policy, "run_episode"))
+        return drive(episode_loop(env, episode, protocol, True, record_video), actor)
     loop = episode_loop(env, episode, protocol, needs_images=False, record_video=record_video)
     return drive(loop, step_actor(env, step_policy))
 
@@ -386,21 +365,6 @@ def libero_env(suite: str, task_id: int, protocol: RolloutProtocol) -> EnvLike:
     return LiberoEnv(suite, task_id, protocol)
 
 
-class _ExpertStepPolicy:
-    """`ScriptedExpert` as a `StepPolicy` (it reads the task's goal and geometry from the env at reset)."""
-
-    def __init__(self) -> None:
-        from clap_lightning.sim.expert import ScriptedExpert
-
-        self.expert = ScriptedExpert()
-
-    def reset(self, env: Any, raw_obs: dict) -> None:
-        self.expert.reset(env)
-
-    def act(self, raw_obs: dict) -> np.ndarray:
-        return self.expert.act(raw_obs)
-
-
 def scripted_expert() -> StepPolicy:
     """Picklable factory of the scripted pick-and-place expert as a step policy (runs inside the workers)."""
-    return _ExpertStepPolicy()
+    return ScriptedExpert()

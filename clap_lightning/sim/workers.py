@@ -1,8 +1,9 @@
 """Parallel episodes: spawned worker processes each own one env; the parent batches their policy queries.
 
 Each worker runs `rollout.episode_loop` for the episodes it is given. A chunk policy (the model) lives in
-the parent: the queries of all workers are answered by ONE ``policy.act`` call. An `EpisodeRunner` runs whole
-episodes inside each worker instead: a privileged step policy's (the scripted expert, a replay) or ``record``'s.
+the parent: the queries of all workers are answered by ONE ``policy.act_with_details`` call. An `EpisodeRunner`
+runs whole episodes inside each worker instead: a privileged step policy's (the scripted expert, a replay) or
+``record``'s.
 A worker that dies or stops making progress is replaced and its episode retried once, then counted as failed;
 every wait has a timeout. Evaluation, the rollout callback and recording all run on this one pool.
 
@@ -29,9 +30,9 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from multiprocessing.connection import Connection, wait
 
+from clap_lightning.policy_interface import ChunkPolicy, check_chunk_policy
 from clap_lightning.sim.protocol import RolloutProtocol
 from clap_lightning.sim.rollout import (
-    ChunkPolicy,
     EnvFactory,
     EpisodeResult,
     EpisodeRunner,
@@ -294,6 +295,8 @@ class WorkerPool:
         """Run all episodes ``keys`` and return their results (in completion order)."""
         if (policy is None) == (self.runner is None):
             raise ValueError("WorkerPool.run needs a chunk policy, or a runner, not both or none")
+        if policy is not None:
+            check_chunk_policy(policy, "WorkerPool.run")
         session = _Session(self, keys, on_result, self._take_kept())
         finished = False
         try:
@@ -335,7 +338,7 @@ class WorkerPool:
                 for w, chunk, note in zip(querying, chunks, notes, strict=True)
             ]
         except Exception as batch_error:  # find which observation fails; the others still get actions
-            log.warning("batched policy.act failed (%s); retrying one by one", batch_error)
+            log.warning("batched policy.act_with_details failed (%s); retrying one by one", batch_error)
             replies = []
             for worker, observation in zip(querying, observations, strict=True):
                 try:
