@@ -637,8 +637,10 @@ def test_evaluate_refuses_a_checkpoint_trained_on_another_instruction_convention
 def test_callback_prompts_with_the_training_datas_convention():
     from types import SimpleNamespace
 
+    policy = FakeChunkPolicy()
+    policy.metadata = SimpleNamespace(instruction="bddl")
     callback = LiberoRolloutCallback(suites=["libero_goal"], task_ids=[0], num_workers=0)
-    callback._settle_protocol(SimpleNamespace(metadata=SimpleNamespace(instruction="bddl")))
+    callback._settle_protocol(policy)
     assert callback.protocol.instruction == "bddl"
     pinned = LiberoRolloutCallback(
         suites=["libero_goal"],
@@ -647,7 +649,7 @@ def test_callback_prompts_with_the_training_datas_convention():
         protocol=RolloutProtocol(instruction="task_language"),
     )
     with pytest.raises(ValueError, match="'bddl' convention"):
-        pinned._settle_protocol(SimpleNamespace(metadata=SimpleNamespace(instruction="bddl")))
+        pinned._settle_protocol(policy)
 
 
 def test_checkpoint_metadata_records_instruction_tiling_and_state_and_reads_old_orientation_flags():

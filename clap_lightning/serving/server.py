@@ -85,7 +85,7 @@ def create_app(
     # so that a refusal keeps this API's error body.
     bearer = HTTPBearer(auto_error=False, description="serve --token / $CLAP_LIGHTNING_TOKEN")
 
-    state_stats = getattr(getattr(policy, "metadata", None), "state_stats", None)
+    state_stats = policy.metadata.state_stats
     state_dim = None if state_stats is None else state_stats.dim
     batches = BatchingQueue(policy, max_batch)
     limit = int(max_body_mb * 2**20)

@@ -9,11 +9,15 @@ from __future__ import annotations
 import dataclasses
 import warnings
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING
 
+from clap_lightning.policy_interface import ChunkPolicy
 from clap_lightning.representations.base import HORIZON
 from clap_lightning.sim.instruction import TASK_LANGUAGE, check_convention
 from clap_lightning.sim.suites import SUITES, Suite, check_init_states, check_task_ids
+
+if TYPE_CHECKING:
+    from clap_lightning.spec import PolicySpec
 
 NUM_WAIT_STEPS = 10
 """Steps of :data:`WAIT_ACTION` the standard protocol runs after ``set_init_state`` before the policy acts."""
@@ -110,22 +114,25 @@ class RolloutProtocol:
         return dataclasses.asdict(self)
 
 
-def settle_protocol(protocol: RolloutProtocol, policy: Any = None) -> RolloutProtocol:
+def settle_protocol(
+    protocol: RolloutProtocol, policy: ChunkPolicy | PolicySpec | None = None
+) -> RolloutProtocol:
     """The protocol ``policy`` is run under: the one place ``evaluate`` and the rollout callback settle it.
 
     The instruction convention is the protocol's when given, else the one the policy's training data declares
     (``policy.metadata.instruction``), else ``task_language``; a given one that differs from the declared one is
     refused (a policy with metadata but no declared convention passes with a warning). A policy that predicts
-    fewer steps (``policy.horizon``, else ``policy.metadata.horizon``) than the protocol executes per query is
-    refused.
+    fewer steps (a chunk policy's ``horizon``, a spec's ``metadata.horizon``) than the protocol executes per
+    query is refused.
 
     Args:
         protocol: the configured protocol.
-        policy: what the policy declares: a loaded policy, a checkpoint's ``PolicySpec`` (read before loading),
-            or None for a policy that declares nothing (the scripted expert, a replay, a test double).
+        policy: what the policy declares: a loaded `ChunkPolicy` (its ``metadata`` None when it declares no
+            training data), a checkpoint's ``PolicySpec`` (read before loading), or None for a policy that
+            declares nothing (the scripted expert, a replay).
     """
-    metadata = getattr(policy, "metadata", None)
-    declared = getattr(metadata, "instruction", None)
+    metadata = None if policy is None else policy.metadata
+    declared = None if metadata is None else metadata.instruction
     if protocol.instruction is None:
         protocol = dataclasses.replace(protocol, instruction=declared or TASK_LANGUAGE)
     elif declared is not None and declared != protocol.instruction:
@@ -139,8 +146,9 @@ def settle_protocol(protocol: RolloutProtocol, policy: Any = None) -> RolloutPro
             f"--protocol.instruction {protocol.instruction}",
             stacklevel=1,  # one location: shown once, whether settled from the spec, the policy or both
         )
-    horizon = getattr(policy, "horizon", None)
-    horizon = getattr(metadata, "horizon", None) if horizon is None else horizon
+    horizon = (
+        policy.horizon if isinstance(policy, ChunkPolicy) else None if metadata is None else metadata.horizon
+    )
     if horizon is not None and horizon < protocol.steps_per_query:
         raise ValueError(
             f"the policy predicts {horizon} steps per query but the protocol executes "
