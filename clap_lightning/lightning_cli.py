@@ -4,7 +4,11 @@ from __future__ import annotations
 
 import os
 import sys
+from pathlib import Path
 
+import lightning.pytorch as pl
+import yaml
+from jsonargparse import ActionConfigFile
 from lightning.pytorch.cli import LightningArgumentParser, LightningCLI, SaveConfigCallback
 
 from clap_lightning.cli_parser import (
@@ -26,6 +30,51 @@ class LoggedConfigCallback(SaveConfigCallback):
             trainer.logger.log_hyperparams(self.config.as_dict())
 
 
+def config_files(path: str | os.PathLike) -> list[Path]:
+    """The files ``--config path`` applies, in order: those it builds on, then itself. A config file names the files
+    it builds on under ``config:`` (one path or a list, relative to its own folder; they may build on others)."""
+    path = Path(path)
+
+    def visit(file: Path, chain: tuple[Path, ...]) -> list[Path]:
+        if file.resolve() in chain:
+            cycle = " -> ".join(map(str, (*chain, file.resolve())))
+            raise TypeError(f"config files that build on each other in a circle: {cycle}")
+        try:
+            text = yaml.safe_load(file.read_text())
+        except (OSError, yaml.YAMLError):
+            return [file]  # not a readable YAML file: jsonargparse says what is wrong with it
+        bases = text.get("config") if isinstance(text, dict) else None
+        out = []
+        for base in [bases] if isinstance(bases, str) else bases or []:
+            target = file.parent / base
+            if not target.is_file():
+                raise TypeError(
+                    f"{file}: config: {base!r} does not exist (paths are relative to {file.parent})"
+                )
+            out += visit(target, (*chain, file.resolve()))
+        return [*out, file]
+
+    return visit(path, ()) if os.path.isfile(path) else [path]  # else a config string, or a missing file
+
+
+class ComposedConfigFile(ActionConfigFile):
+    """``--config FILE``, where FILE may build on other config files (``config: [base.yaml, overlay.yaml]``,
+    :func:`config_files`): they are applied first, as ``--config base.yaml --config overlay.yaml --config FILE``
+    would apply them, so FILE's own keys override theirs one by one. (jsonargparse by itself applies one path given
+    there, not a list, and a section the including file writes then replaces the included file's whole section:
+    ``trainer: {max_steps: 100}`` would drop every other trainer setting of the file it builds on.)"""
+
+    @staticmethod
+    def apply_config(parser, cfg, dest, value) -> None:
+        *bases, _ = config_files(value) if isinstance(value, str) else [value]
+        for base in bases:
+            ActionConfigFile.apply_config(parser, cfg, dest, str(base))
+        applied = list(cfg[dest]) if bases else []
+        ActionConfigFile.apply_config(parser, cfg, dest, value)
+        if bases:  # the files applied, not the raw `config:` entries jsonargparse keeps from FILE
+            cfg[dest] = [*applied, cfg[dest][-1]]
+
+
 class ClapArgumentParser(OneLineErrors, LightningArgumentParser):
     """Lightning's parser, its errors in one line with the option meant (``cli_parser.OneLineErrors``)."""
 
@@ -37,6 +86,18 @@ class ClapLightningCLI(LightningCLI):
     @staticmethod
     def subcommands() -> dict[str, set[str]]:
         return {name: skip for name, skip in LightningCLI.subcommands().items() if name in TRAINER_COMMANDS}
+
+    def init_parser(self, **kwargs) -> LightningArgumentParser:
+        """Lightning's parser, its ``--config`` a :class:`ComposedConfigFile`."""
+        kwargs.setdefault("dump_header", [f"lightning.pytorch=={pl.__version__}"])
+        parser = self.parser_class(**kwargs)
+        parser.add_argument(
+            "-c",
+            "--config",
+            action=ComposedConfigFile,
+            help="a YAML config file (repeat it to layer files; a file names those it builds on under `config:`)",
+        )
+        return parser
 
     def _add_subcommands(self, parser, **kwargs) -> None:
         super()._add_subcommands(parser, **kwargs)
