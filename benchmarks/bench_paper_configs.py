@@ -210,18 +210,27 @@ def _peak_gb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
 
 
-def _load(path: Path) -> dict:
+def _load(path: Path) -> list[dict]:
+    """The config's files as ``--config`` applies them: those it builds on (its ``config:``), then itself."""
     import yaml
 
-    return yaml.safe_load(path.read_text())
+    from clap_lightning.lightning_cli import config_files
+
+    return [yaml.safe_load(file.read_text()) or {} for file in config_files(path)]
 
 
 def _config_precision(path: Path) -> str:
-    return str(_load(path).get("trainer", {}).get("precision", "32-true"))
+    precisions = [str(c["trainer"]["precision"]) for c in _load(path) if "precision" in c.get("trainer", {})]
+    return precisions[-1] if precisions else "32-true"
 
 
 def _config_backbone(path: Path) -> dict:
-    return dict(_load(path).get("model", {}).get("backbone", {}).get("init_args", {}))
+    """The backbone's ``init_args`` the config's files set, a later file's key over an earlier one's."""
+    return {
+        k: v
+        for c in _load(path)
+        for k, v in c.get("model", {}).get("backbone", {}).get("init_args", {}).items()
+    }
 
 
 def _supported_precision(wanted: str) -> str:

@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from clap_lightning.lightning_cli import build_cli
+from clap_lightning.lightning_cli import build_cli, config_files
 from tests.conftest import random_episode, write_libero_hdf5
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
@@ -23,8 +23,13 @@ def data_dir(tmp_path_factory):
     return folder
 
 
+def config_text(config: Path) -> str:
+    """The text of ``config`` and of the files it builds on (its ``config:`` key)."""
+    return "\n".join(file.read_text() for file in config_files(config))
+
+
 def overrides(config: Path, tiny_model_dir: str, data_dir: Path) -> list[str]:
-    text = config.read_text()
+    text = config_text(config)
     args = []
     if "backbones.Qwen3_5Backbone" in text:
         args += [f"--model.backbone.init_args.model_name_or_path={tiny_model_dir}"]
@@ -51,17 +56,20 @@ def test_config_parses_and_instantiates(config, tiny_model_dir, data_dir, tmp_pa
     ]
     cli = build_cli(args, run=False)
     model, data = cli.model, cli.datamodule
-    text = config.read_text()
-    if "ClapRepresentation" in text:
+    if "ClapRepresentation" in config_text(config) and "qwen3_5-" not in config.stem:
         assert type(model.representation).__name__ == "ClapRepresentation"
-        assert model.representation.mask_p_max == (0.4 if "masked" in config.stem else 0.0)
+        assert model.representation.mask_p_max == 0.0
     if "qwen3_5-" in config.stem:
+        representation = "Vla0Representation" if config.stem.endswith("vla0") else "ClapRepresentation"
+        assert type(model.representation).__name__ == representation
+        assert model.representation.mask_p_max == (0.4 if "masked" in config.stem else 0.0)
         assert data.batch_size == 16 and cli.trainer.max_steps == 17000
         assert cli.trainer.precision == "bf16-mixed"
         optimizer = model.configure_optimizers()
         assert optimizer.defaults["lr"] == 5e-6 and optimizer.defaults["weight_decay"] == 1e-10
         size = config.stem.split("-")[1].upper()
         assert model.backbone.init_args["size"] == size
+        assert model.backbone.init_args["gradient_checkpointing"] == (size == "4B")
 
 
 def test_unknown_config_key_is_rejected_with_its_name(tiny_model_dir, data_dir, capsys):

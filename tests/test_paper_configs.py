@@ -1,5 +1,6 @@
-"""The paper configs follow the standard protocol (a rollout callback, task.language prompts), validate on the
-last demonstrations of every task, and a mistyped data folder fails before any backbone is built or downloaded."""
+"""The paper configs are one base plus size and representation overlays, follow the standard protocol (a rollout
+callback, task.language prompts), validate on the last demonstrations of every task, and a mistyped data folder
+fails before any backbone is built or downloaded."""
 
 from __future__ import annotations
 
@@ -7,12 +8,28 @@ import functools
 from pathlib import Path
 
 import pytest
+import yaml
 
-from clap_lightning.lightning_cli import build_cli
+from clap_lightning.lightning_cli import build_cli, config_files
 from tests.conftest import random_episode, tiny_paper_config, write_libero_hdf5
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 PAPER_CONFIGS = sorted(CONFIGS.glob("qwen3_5-*.yaml"))
+BASE = CONFIGS / "paper" / "base.yaml"
+
+
+def overlays(config: Path) -> list[Path]:
+    """The overlays a paper config's name says it layers on the base: its size (0.8B is the base's), then its
+    representation (CLAP is the base's)."""
+    _, size, representation = config.stem.split("-", 2)
+    names = [n for n, base in ((size, "0.8b"), (representation, "clap")) if n != base]
+    return [CONFIGS / "paper" / f"{name}.yaml" for name in names]
+
+
+def print_config(args: list[str], capsys) -> dict:
+    with pytest.raises(SystemExit):
+        build_cli([*args, "--print_config"], run=False)
+    return yaml.safe_load(capsys.readouterr().out)
 
 
 @pytest.fixture(scope="module")
@@ -54,12 +71,55 @@ def test_paper_configs_train_on_all_demos_and_roll_out_at_epoch_ends(
     assert rollout.protocol.hard_reset is True  # the paper configs roll out under the standard reset
 
 
-def test_every_paper_config_declares_the_protocol_fields():
+def test_every_paper_config_is_the_base_with_its_overlays_and_its_own_run_folder():
     for config in PAPER_CONFIGS:
-        text = config.read_text()
-        assert "val_episodes: 2\n  val_per_task: true" in text, config.name
-        assert "callbacks.LiberoRolloutCallback" in text, config.name
-        assert "instruction: task_language" in text, config.name
+        assert config_files(config) == [BASE, *overlays(config), config], config.name
+        own = yaml.safe_load(config.read_text())
+        assert own.pop("trainer") == {"default_root_dir": f"runs/{config.stem}"}, config.name
+        assert set(own) == {"config"}, config.name
+    for overlay in {o for config in PAPER_CONFIGS for o in overlays(config)}:
+        assert set(yaml.safe_load(overlay.read_text())) == {"model"}, (
+            overlay.name
+        )  # data, protocol: the base's
+
+
+@pytest.mark.parametrize("config", ["qwen3_5-0.8b-clap", "qwen3_5-2b-clap-masked", "qwen3_5-4b-vla0"])
+def test_a_paper_config_resolves_as_its_files_layered_by_hand(config, capsys):
+    config = CONFIGS / f"{config}.yaml"
+    by_hand = [a for file in (BASE, *overlays(config)) for a in ("--config", str(file))]
+    by_hand.append(f"--trainer.default_root_dir=runs/{config.stem}")
+    assert print_config(["--config", str(config)], capsys) == print_config(by_hand, capsys)
+
+
+def test_the_base_declares_the_protocol_fields(capsys):
+    resolved = print_config(["--config", str(BASE)], capsys)
+    data = resolved["data"]
+    assert (data["val_episodes"], data["val_per_task"]) == (2, True)
+    assert data["source"]["init_args"]["instruction"] == "task_language"
+    (rollout,) = [
+        c for c in resolved["trainer"]["callbacks"] if c["class_path"] == "callbacks.LiberoRolloutCallback"
+    ]
+    assert rollout["init_args"]["protocol"]["hard_reset"] is True
+
+
+def test_a_config_file_builds_on_others_key_by_key(tmp_path, capsys):
+    """``config:`` in a file applies the files it names first, as ``--config`` would: a section the file writes
+    overrides theirs key by key (with jsonargparse alone it would replace the whole section), and a file missing
+    or a circle is said in one line."""
+    mine = tmp_path / "mine.yaml"
+    mine.write_text(f"config: {CONFIGS / 'qwen3_5-4b-vla0.yaml'}\ntrainer:\n  max_steps: 100\n")
+    resolved = print_config(["--config", str(mine)], capsys)
+    expected = print_config(
+        ["--config", str(CONFIGS / "qwen3_5-4b-vla0.yaml"), "--trainer.max_steps=100"], capsys
+    )
+    assert resolved == expected and resolved["trainer"]["precision"] == "bf16-mixed"
+    (tmp_path / "missing.yaml").write_text("config: [nothere.yaml]\n")
+    (tmp_path / "a.yaml").write_text("config: b.yaml\n")
+    (tmp_path / "b.yaml").write_text("config: [a.yaml]\n")
+    for name, message in (("missing", "config: 'nothere.yaml' does not exist"), ("a", "in a circle")):
+        with pytest.raises(SystemExit):
+            build_cli(["--config", str(tmp_path / f"{name}.yaml")], run=False)
+        assert message in capsys.readouterr().err
 
 
 def test_fit_then_validate_as_the_readme_says_reports_the_validation_metrics(
