@@ -1,4 +1,5 @@
-"""The Lightning CLI: ``fit`` / ``validate`` with the model, its plugins and the data configured in YAML."""
+"""The Lightning CLI: ``fit`` / ``validate`` with the model, its plugins and the data configured in YAML files that
+may build on one another (``config:``)."""
 
 from __future__ import annotations
 
