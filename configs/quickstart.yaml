@@ -1,13 +1,14 @@
 # Quickstart: a small tiny Qwen3.5-architecture backbone (random weights, built offline) trained with CLAP on
-# three demonstrations the scripted expert records in the real LIBERO simulator (recorded once, then cached),
-# validated on a fourth and rolled out closed-loop from the three training init states at the end. On a
-# 2-core CPU, recording included:
+# demonstrations the scripted expert records in the real LIBERO simulator (recorded once, then cached): one task
+# in two layouts under one instruction (libero_spatial and its LIBERO-PRO swap layout, init states 0-3 of each),
+# validated on the last swap demo and rolled out closed-loop from init states 0-2 of both layouts at the end.
+# The robot starts in the same pose in both layouts: only the camera tells them apart. On a 2-core CPU,
+# recording included:
 #   python -m clap_lightning fit --config configs/quickstart.yaml
 # It memorises the demos' query steps (every 8th step: the observations a chunked policy replaying a demo is
 # queried with), with the robot state in the prompt (data.state; not in the paper's recipe, which sees images
 # only). The demos are recorded with their actions on the policy's 1000-bin grid (replay_bins), so a model
-# that writes them exactly retraces them. val/vision_gap is measured on the held-out demo (≈ 0: three demos
-# teach no generalisation to an unseen init state). What it achieves: docs/learning.md, "The quickstart".
+# that writes them exactly retraces them. What it achieves: docs/learning.md, "The quickstart".
 seed_everything: 0
 model:
   backbone:
@@ -19,11 +20,16 @@ model:
     class_path: clap_lightning.representations.ClapRepresentation
     init_args:
       horizon: 8
+      # a constant prefix teaches a model trained from scratch nothing (docs/learning.md)
+      system_message: false
+  # the tiny vocabulary's logits in one piece: no chunks recomputed in the backward
+  loss_chunk_size: null
   optimizer:
     class_path: torch.optim.AdamW
     init_args:
       lr: 0.003
       weight_decay: 1.0e-10
+      fused: true
   # One cycle over the whole run (total_steps left out: the trainer's optimizer steps, 60 epochs of 10 batches
   # on the default demos): warm-up, then annealing to ≈ 0, which takes the training token accuracy to 1.0.
   lr_scheduler:
@@ -36,11 +42,15 @@ data:
   source:
     class_path: clap_lightning.data.SimulatorDemoSource
     init_args:
-      root: data/simulator_demos
+      root: data/quickstart_demos
       recording:
         suite: libero_spatial
+        # the same task with its objects moved (LIBERO-PRO), one instruction for both: only the camera tells
+        # the layouts apart at the first query, where the robot starts in the same pose
+        layouts: [libero_spatial_swap]
         task_ids: [0]
-        # 0-2 train; 3 is held out (val_episodes): its loss, decoded L1 and vision gap.
+        # in each layout; the last demo of the swap layout is held out (val_episodes): its loss, decoded L1
+        # and vision gap
         init_states: [0, 1, 2, 3]
         camera_size: 128
         # Re-record each demo by executing its actions as the 1000-bin representation writes them: without it
@@ -83,7 +93,8 @@ trainer:
         save_top_k: -1
     - class_path: callbacks.LiberoRolloutCallback
       init_args:
-        suites: [libero_spatial]
+        # the training init states 0-2 of both layouts
+        suites: [libero_spatial, libero_spatial_swap]
         task_ids: [0]
         episodes_per_task: 3
         every_n_epochs: 60

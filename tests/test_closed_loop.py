@@ -21,16 +21,21 @@ QUICKSTART = Path(__file__).resolve().parents[1] / "configs" / "quickstart.yaml"
 CONFIG = yaml.safe_load(QUICKSTART.read_text())
 SOURCE = CONFIG["data"]["source"]["init_args"]
 RECORDING = SOURCE["recording"]
-# The quickstart trains on the first init states and holds out the last val_episodes.
-TRAIN_INIT_STATES = RECORDING["init_states"][: len(RECORDING["init_states"]) - CONFIG["data"]["val_episodes"]]
 CAMERA = RECORDING["camera_size"]
+# The quickstart's rollout: the training init states of both layouts (its last demo, of the swap layout, is
+# held out).
+(ROLLOUT,) = [
+    c["init_args"] for c in CONFIG["trainer"]["callbacks"] if c["class_path"].endswith("RolloutCallback")
+]
+LAYOUTS = ROLLOUT["suites"]
+TRAIN_INIT_STATES = list(range(ROLLOUT["episodes_per_task"]))
 
 
 @pytest.fixture(scope="session")
 def workdir(tmp_path_factory) -> Path:
-    """The quickstart's demos, recorded once per run as its config says (libero_spatial task 0, init states 0–3,
-    128 px, actions on the 1000-bin grid; ≈ 2 min in two processes), under a folder that its relative paths then
-    resolve against."""
+    """The quickstart's demos, recorded once per run as its config says (libero_spatial task 0 in its base and
+    swap layouts, init states 0–3, 128 px, actions on one 1000-bin grid; two processes), under a folder that its
+    relative paths then resolve against."""
     from clap_lightning.sim.record import record_demos
     from clap_lightning.sim.recording import DemoRecording
 
@@ -95,7 +100,7 @@ def test_expert_chunks_through_the_representation_text_keep_the_expert_success(w
         policy="model",
         policy_factory=lambda: replay,
         output=str(tmp_path / "replay.json"),
-        suites=["libero_spatial"],
+        suites=LAYOUTS,
         task_ids=[0],
         episodes_per_task=len(TRAIN_INIT_STATES),
         num_workers=0,
@@ -103,7 +108,7 @@ def test_expert_chunks_through_the_representation_text_keep_the_expert_success(w
         progress=False,
     )
     episodes = results["episodes"]
-    assert [e["success"] for e in episodes] == [True] * len(TRAIN_INIT_STATES), episodes
+    assert [e["success"] for e in episodes] == [True] * len(LAYOUTS) * len(TRAIN_INIT_STATES), episodes
     # the assistant turn after the generation prompt (which opens <think>): description, </think>, integers
     think, numbers = replay.texts[0].split("</think>")
     assert think.startswith("move forward") and len(numbers.split()) == 56
@@ -112,8 +117,8 @@ def test_expert_chunks_through_the_representation_text_keep_the_expert_success(w
 @pytest.mark.slow
 def test_the_quickstart_recipe_learns_a_policy_that_succeeds_from_its_init_states(workdir, monkeypatch):
     """The quickstart's model, representation, data and schedule, trained from scratch on its demos (without the
-    validation loop and the rollout callback: ≈ 7 min), then ``evaluate`` from the training init states with
-    hard resets: at least 2 of 3 succeed."""
+    validation loop and the rollout callback), then ``evaluate`` from the training init states of both layouts
+    with hard resets: at least 2 of the 3 of the base layout succeed, and 3 of the 6."""
     from clap_lightning.cli import main
     from clap_lightning.commands.evaluate import evaluate
 
@@ -141,7 +146,7 @@ def test_the_quickstart_recipe_learns_a_policy_that_succeeds_from_its_init_state
     results = evaluate(
         checkpoint=str(run / "checkpoints" / "last.ckpt"),
         output=str(run / "eval.json"),
-        suites=["libero_spatial"],
+        suites=LAYOUTS,
         task_ids=[0],
         episodes_per_task=len(TRAIN_INIT_STATES),
         num_workers=0,
@@ -149,5 +154,9 @@ def test_the_quickstart_recipe_learns_a_policy_that_succeeds_from_its_init_state
         progress=False,
     )
     episodes = results["episodes"]
-    assert [e["episode"] for e in episodes] == TRAIN_INIT_STATES  # episode i starts from init state i
-    assert sum(e["success"] for e in episodes) >= 2, episodes
+    assert [(e["suite"], e["episode"]) for e in episodes] == [
+        (s, i) for s in LAYOUTS for i in TRAIN_INIT_STATES
+    ]
+    base = [e["success"] for e in episodes if e["suite"] == LAYOUTS[0]]
+    # what the quickstart proves (docs/learning.md): its base layout; the swap layout is reported, not required
+    assert sum(base) >= 2 and sum(e["success"] for e in episodes) >= 3, episodes

@@ -75,7 +75,9 @@ def _flaky_recording(monkeypatch, plan: dict[int, list[str]]):
     monkeypatch.setattr(record, "LiberoEnv", env)
     monkeypatch.setattr(record, "task_attrs", lambda env: {})
     monkeypatch.setattr(record, "cached_config", lambda path: None)
-    monkeypatch.setattr(DemoRecording, "check", lambda self: [SimpleNamespace(name="task_a")])
+    monkeypatch.setattr(
+        DemoRecording, "check", lambda self: {(self.suite, self.task_ids[0]): SimpleNamespace(name="task_a")}
+    )
 
     def write(path, task, demos, config):
         written[path.rsplit("/", 1)[-1]] = [d["init_state"] for d in demos]

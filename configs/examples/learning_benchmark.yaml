@@ -37,6 +37,8 @@ data:
     init_args:
       root: data/bench_demos
       recording:
+        # one layout (the quickstart records two)
+        layouts: []
         init_states: [10, 11, 12, 13, 14, 15, 16, 17, 18, 19]
         # the quickstart's binned replays (bench_learning.py --replay_bins sets it): the demos' actions on the
         # policy's grid, their rendering in two processes

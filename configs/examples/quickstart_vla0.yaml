@@ -7,6 +7,7 @@ model:
     class_path: clap_lightning.representations.Vla0Representation
     init_args:
       horizon: 8
+      system_message: false
 trainer:
   default_root_dir: runs/quickstart_vla0
   callbacks:
@@ -19,7 +20,7 @@ trainer:
         save_top_k: -1
     - class_path: callbacks.LiberoRolloutCallback
       init_args:
-        suites: [libero_spatial]
+        suites: [libero_spatial, libero_spatial_swap]
         task_ids: [0]
         episodes_per_task: 3
         every_n_epochs: 60
