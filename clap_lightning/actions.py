@@ -1,4 +1,5 @@
-"""Per-dimension action statistics and the VLA-0 1000-bin discretization (integers 0..num_bins)."""
+"""Actions: the format a chunk is written in, per-dimension statistics and the VLA-0 discretization (integers
+0..num_bins)."""
 
 from __future__ import annotations
 
@@ -8,6 +9,60 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+# The action format's defaults (the paper's: 8-step chunks of 7-D actions on 1000 bins; with masking on, 40 % of
+# samples stay unmasked), written once: `ActionFormat` and every representation's constructor read them here.
+HORIZON, ACTION_DIM, NUM_BINS, UNMASKED_PROB = 8, 7, 1000, 0.4
+
+
+@dataclass(frozen=True)
+class ActionFormat:
+    """What an action chunk is as integers: its length, its dimensions, its bins, how the training inputs mask it and
+    how wide each integer is written. A representation owns one (``Representation.action_format``); the data cuts
+    its chunks to ``horizon``, the discretizer bins on ``num_bins`` and the protocol executes ``horizon`` steps per
+    query unless told otherwise. The words around the integers (prompt, description, grammar) are the
+    representation's text style, not part of the format.
+
+    Args:
+        horizon: action steps per chunk (h).
+        action_dim: dimensions per action step.
+        num_bins: largest bin index K (integers 0..K).
+        mask_p_max: action masking: the largest fraction of input integers replaced by ``?`` (0 disables).
+        unmasked_prob: action masking: probability that a sample is left unmasked.
+        fixed_width: zero-pad every integer to the digits of ``num_bins`` (``0017 0437 1000``).
+    """
+
+    horizon: int = HORIZON
+    action_dim: int = ACTION_DIM
+    num_bins: int = NUM_BINS
+    mask_p_max: float = 0.0
+    unmasked_prob: float = UNMASKED_PROB
+    fixed_width: bool = False
+
+    def __post_init__(self) -> None:
+        if self.horizon < 1 or self.action_dim < 1 or self.num_bins < 1:
+            raise ValueError(
+                "horizon, action_dim and num_bins must be positive, got "
+                f"{self.horizon}, {self.action_dim}, {self.num_bins}"
+            )
+        if not 0.0 <= self.mask_p_max <= 1.0:
+            raise ValueError(f"mask_p_max must be in [0, 1], got {self.mask_p_max}")
+        if not 0.0 <= self.unmasked_prob <= 1.0:
+            raise ValueError(f"unmasked_prob must be in [0, 1], got {self.unmasked_prob}")
+
+    @property
+    def num_integers(self) -> int:
+        """Integers per chunk (horizon × action dim)."""
+        return self.horizon * self.action_dim
+
+    @property
+    def width(self) -> int | None:
+        """Digits of every integer with ``fixed_width`` (those of ``num_bins``); None: as many as its value needs."""
+        return len(str(self.num_bins)) if self.fixed_width else None
+
+    def discretizer(self, stats: ActionStats) -> Discretizer:
+        """The discretizer of actions with these statistics onto this format's bins."""
+        return Discretizer(stats, self.num_bins)
 
 
 @dataclass(frozen=True)
@@ -74,7 +129,7 @@ class Discretizer:
     """
 
     stats: ActionStats
-    num_bins: int = 1000
+    num_bins: int = NUM_BINS
     tolerance: float = 1e-6
 
     def _range(self) -> tuple[np.ndarray, np.ndarray]:

@@ -131,7 +131,7 @@ class VLAModule(L.LightningModule):
 
     @property
     def discretizer(self) -> Discretizer:
-        return Discretizer(self._require_metadata().stats, self.representation.num_bins)
+        return self.representation.action_format.discretizer(self._require_metadata().stats)
 
     def collator(self, train: bool) -> Collator:
         metadata = self._require_metadata()

@@ -11,7 +11,6 @@ import torch
 from transformers import LogitsProcessorList
 
 from backbones.base import Backbone
-from clap_lightning.actions import Discretizer
 from clap_lightning.collate import PromptBuilder, pad_rows
 from clap_lightning.decoding import GREEDY, ConstrainedDecoder, DecodeStats, greedy_generate
 from clap_lightning.observation import Observation
@@ -65,7 +64,7 @@ class Policy(ChunkPolicy):
         self.last_stats = None  # DecodeStats of the latest generate_chunks call
         self._previous: dict[Hashable, list[int]] = {}
         self._last_tokens: list[list[int]] = []
-        self.discretizer = Discretizer(metadata.stats, representation.num_bins)
+        self.discretizer = representation.action_format.discretizer(metadata.stats)
         self.prompts = PromptBuilder(
             backbone.processor, representation, metadata.state_stats, metadata.state_bins
         )
@@ -82,7 +81,8 @@ class Policy(ChunkPolicy):
 
     @property
     def horizon(self) -> int:
-        return self.representation.horizon
+        """Steps of each chunk (its representation's action format's)."""
+        return self.representation.action_format.horizon
 
     @staticmethod
     def default_device(device: str | None, local_rank: int = 0) -> str:

@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from clap_lightning.representations.base import HORIZON
+from clap_lightning.actions import HORIZON
 
 if TYPE_CHECKING:
     from clap_lightning.data.source import EpisodeSource

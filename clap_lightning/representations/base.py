@@ -9,6 +9,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from clap_lightning.actions import ActionFormat
 from clap_lightning.representations.segments import Integers, Literal, RenderContext, Segment, TextSpan
 from clap_lightning.representations.tokens import TokenIds
 from clap_lightning.template import ActionUnits
@@ -17,9 +18,6 @@ if TYPE_CHECKING:
     from clap_lightning.actions import ActionStats
 
 IGNORE_INDEX = -100
-# The action format's defaults (the paper's: 8-step chunks of 7-D actions on 1000 bins; with masking on, 40 % of
-# samples stay unmasked), written once: every representation's constructor and the data read them from here.
-HORIZON, ACTION_DIM, NUM_BINS, UNMASKED_PROB = 8, 7, 1000, 0.4
 
 
 @dataclass
@@ -53,19 +51,40 @@ class ParsedChunk:
 class Representation(ABC):
     """An output representation: the system prompt and the action format, as a list of segments.
 
-    Implementations are small: a system prompt, the reasoning text for a chunk (if any) and the segments the
+    Implementations are small: their ``action_format`` (``actions.ActionFormat``: chunk length, dimensions, bins,
+    masking, integer width), a system prompt, the reasoning text for a chunk (if any) and the segments the
     assistant writes (``segments.py``). The training tokens, the generation grammar, the fast decoder's forced
-    tokens and drafts, and the parsing of generated text all follow from the segments.
+    tokens and drafts, and the parsing of generated text all follow from the segments. ``horizon``,
+    ``action_dim``, ``num_bins`` and the masking options read the format; the format is the one place they live.
     """
 
-    horizon: int
-    action_dim: int
-    num_bins: int
+    action_format: ActionFormat
     enable_thinking: bool
-    mask_p_max: float = 0.0
-    unmasked_prob: float = UNMASKED_PROB
-    fixed_width: bool = False
     system_message: bool = True
+
+    @property
+    def horizon(self) -> int:
+        return self.action_format.horizon
+
+    @property
+    def action_dim(self) -> int:
+        return self.action_format.action_dim
+
+    @property
+    def num_bins(self) -> int:
+        return self.action_format.num_bins
+
+    @property
+    def mask_p_max(self) -> float:
+        return self.action_format.mask_p_max
+
+    @property
+    def unmasked_prob(self) -> float:
+        return self.action_format.unmasked_prob
+
+    @property
+    def fixed_width(self) -> bool:
+        return self.action_format.fixed_width
 
     @abstractmethod
     def system_prompt(self) -> str:
@@ -128,7 +147,7 @@ class Representation(ABC):
 
     @property
     def num_integers(self) -> int:
-        return self.horizon * self.action_dim
+        return self.action_format.num_integers
 
     def spans(self, text: str) -> list[tuple[Segment, str | None]]:
         """Generated text cut into its segments' spans, leniently (a missing literal is skipped)."""

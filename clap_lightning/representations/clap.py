@@ -4,20 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from clap_lightning.actions import Discretizer
+from clap_lightning.actions import ACTION_DIM, HORIZON, NUM_BINS, UNMASKED_PROB, ActionFormat
 from clap_lightning.plugins import records_init_args
-from clap_lightning.representations.base import (
-    ACTION_DIM,
-    HORIZON,
-    NUM_BINS,
-    UNMASKED_PROB,
-    Completion,
-    Representation,
-    TokenIds,
-)
+from clap_lightning.representations.base import Completion, Representation, TokenIds
 from clap_lightning.representations.segments import FreeText, Literal, Segment
 from clap_lightning.representations.template_text import DescribedBins, TemplateText
-from clap_lightning.representations.vla0 import _check
 from clap_lightning.template import (
     PHRASE_ORDERS,
     ActionUnits,
@@ -57,6 +48,8 @@ class ClapRepresentation(Representation):
         system_message: write the system message (the format's instructions) before the user turn; false leaves it
             out, for a model trained from scratch, to which a constant prefix says nothing (what it costs:
             docs/learning.md, "Where a training step's time goes").
+
+    The first five and ``fixed_width`` make its ``action_format``; the rest is text style.
     """
 
     enable_thinking = True
@@ -75,19 +68,15 @@ class ClapRepresentation(Representation):
         think_grammar: bool = True,
         system_message: bool = True,
     ) -> None:
-        check_clap_options(
-            horizon, action_dim, num_bins, mask_p_max, unmasked_prob, template_order, template_units
+        self.action_format = ActionFormat(
+            horizon, action_dim, num_bins, mask_p_max, unmasked_prob, fixed_width
         )
+        check_clap_options(self.action_format, template_order, template_units)
         if max_think_tokens < 1:
             raise ValueError(f"max_think_tokens must be positive, got {max_think_tokens}")
-        self.horizon, self.action_dim, self.num_bins = horizon, action_dim, num_bins
-        self.mask_p_max, self.unmasked_prob, self.max_think_tokens = (
-            mask_p_max,
-            unmasked_prob,
-            max_think_tokens,
-        )
+        self.max_think_tokens = max_think_tokens
         self.template_order, self.template_units = template_order, template_units
-        self.fixed_width, self.think_grammar = fixed_width, think_grammar
+        self.think_grammar = think_grammar
         self.system_message = system_message
 
     def system_prompt(self) -> str:
@@ -153,8 +142,9 @@ def described_bins(representation, stats, units: ActionUnits) -> DescribedBins |
     not the template's 7 dimensions)."""
     if stats.dim != 7:
         return None
-    discretizer = Discretizer(stats, representation.num_bins)
-    return DescribedBins(discretizer, representation.horizon, units, representation.template_units)
+    action_format = representation.action_format
+    discretizer = action_format.discretizer(stats)
+    return DescribedBins(discretizer, action_format.horizon, units, representation.template_units)
 
 
 def template_limits(representation, stats, units: ActionUnits) -> tuple[int, ...]:
@@ -162,19 +152,11 @@ def template_limits(representation, stats, units: ActionUnits) -> tuple[int, ...
     return largest_values(stats.min, stats.max, representation.horizon, units, representation.template_units)
 
 
-def check_clap_options(
-    horizon: int,
-    action_dim: int,
-    num_bins: int,
-    mask_p_max: float,
-    unmasked_prob: float,
-    template_order: str,
-    template_units: str,
-) -> None:
+def check_clap_options(action_format: ActionFormat, template_order: str, template_units: str) -> None:
     """The options every representation writing the CLAP template shares, checked."""
-    _check(horizon, action_dim, num_bins, mask_p_max, unmasked_prob)
     check_template_options(template_order, template_units)
-    if action_dim != 7:
+    if action_format.action_dim != 7:
         raise ValueError(
-            f"the CLAP template describes 7-D actions (xyz, rpy, gripper), got action_dim={action_dim}"
+            "the CLAP template describes 7-D actions (xyz, rpy, gripper), got "
+            f"action_dim={action_format.action_dim}"
         )

@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from clap_lightning.actions import ACTION_DIM, HORIZON, NUM_BINS, UNMASKED_PROB, ActionFormat
 from clap_lightning.plugins import records_init_args
-from clap_lightning.representations.base import ACTION_DIM, HORIZON, NUM_BINS, UNMASKED_PROB, Representation
+from clap_lightning.representations.base import Representation
 from clap_lightning.representations.clap import (
     check_clap_options,
     described_bins,
@@ -39,6 +40,8 @@ class ClapSuffixRepresentation(Representation):
         description_grammar: generation: the description can only be one of the template's sentences (see
             ``ClapRepresentation.think_grammar``); false leaves it free text.
         system_message: write the system message before the user turn (see ``ClapRepresentation``).
+
+    The first five and ``fixed_width`` make its ``action_format``; the rest is text style.
     """
 
     enable_thinking = False
@@ -57,16 +60,15 @@ class ClapSuffixRepresentation(Representation):
         description_grammar: bool = True,
         system_message: bool = True,
     ) -> None:
-        check_clap_options(
-            horizon, action_dim, num_bins, mask_p_max, unmasked_prob, template_order, template_units
+        self.action_format = ActionFormat(
+            horizon, action_dim, num_bins, mask_p_max, unmasked_prob, fixed_width
         )
+        check_clap_options(self.action_format, template_order, template_units)
         if max_description_tokens < 1:
             raise ValueError(f"max_description_tokens must be positive, got {max_description_tokens}")
-        self.horizon, self.action_dim, self.num_bins = horizon, action_dim, num_bins
-        self.mask_p_max, self.unmasked_prob = mask_p_max, unmasked_prob
         self.max_description_tokens = max_description_tokens
         self.template_order, self.template_units = template_order, template_units
-        self.fixed_width, self.description_grammar = fixed_width, description_grammar
+        self.description_grammar = description_grammar
         self.system_message = system_message
 
     def system_prompt(self) -> str:

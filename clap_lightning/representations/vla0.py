@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from clap_lightning.actions import ACTION_DIM, HORIZON, NUM_BINS, UNMASKED_PROB, ActionFormat
 from clap_lightning.plugins import records_init_args
-from clap_lightning.representations.base import ACTION_DIM, HORIZON, NUM_BINS, UNMASKED_PROB, Representation
+from clap_lightning.representations.base import Representation
 from clap_lightning.representations.segments import Segment
 from clap_lightning.template import ActionUnits
 
@@ -22,6 +23,8 @@ class Vla0Representation(Representation):
         unmasked_prob: action masking: probability that a sample is left unmasked.
         fixed_width: zero-pad every integer to the digits of ``num_bins`` (see ``ClapRepresentation``).
         system_message: write the system message before the user turn (see ``ClapRepresentation``).
+
+    The first six make its ``action_format``.
     """
 
     enable_thinking = False
@@ -36,10 +39,9 @@ class Vla0Representation(Representation):
         fixed_width: bool = False,
         system_message: bool = True,
     ) -> None:
-        _check(horizon, action_dim, num_bins, mask_p_max, unmasked_prob)
-        self.horizon, self.action_dim, self.num_bins = horizon, action_dim, num_bins
-        self.mask_p_max, self.unmasked_prob = mask_p_max, unmasked_prob
-        self.fixed_width = fixed_width
+        self.action_format = ActionFormat(
+            horizon, action_dim, num_bins, mask_p_max, unmasked_prob, fixed_width
+        )
         self.system_message = system_message
 
     def system_prompt(self) -> str:
@@ -55,14 +57,3 @@ class Vla0Representation(Representation):
 
     def segments(self) -> list[Segment]:
         return [self.integers()]
-
-
-def _check(horizon: int, action_dim: int, num_bins: int, mask_p_max: float, unmasked_prob: float) -> None:
-    if horizon < 1 or action_dim < 1 or num_bins < 1:
-        raise ValueError(
-            f"horizon, action_dim and num_bins must be positive, got {horizon}, {action_dim}, {num_bins}"
-        )
-    if not 0.0 <= mask_p_max <= 1.0:
-        raise ValueError(f"mask_p_max must be in [0, 1], got {mask_p_max}")
-    if not 0.0 <= unmasked_prob <= 1.0:
-        raise ValueError(f"unmasked_prob must be in [0, 1], got {unmasked_prob}")
