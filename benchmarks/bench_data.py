@@ -67,9 +67,7 @@ def bench_data(
     module = VLAModule(TinyBackbone(size="small"), ClapRepresentation())
     from clap_lightning.data.datamodule import ActionChunkDataModule
 
-    datamodule = ActionChunkDataModule(
-        source, horizon=8, image=image, num_workers=0, state=state, cache_stats=False
-    )
+    datamodule = ActionChunkDataModule(source, image=image, num_workers=0, state=state, cache_stats=False)
     datamodule.setup("fit")
     module.metadata = datamodule.metadata()
     collate = module.collator(train=True)

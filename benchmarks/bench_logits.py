@@ -43,7 +43,7 @@ def random_batch(module, batch_size: int, image_size: int = 224, seed: int = 0):
 
     rng = np.random.default_rng(seed)
     module.metadata = DataMetadata(
-        ActionStats((-1.0,) * 7, (1.0,) * 7), ActionUnits(), ImagePreprocessing(image_size=image_size), 8
+        ActionStats((-1.0,) * 7, (1.0,) * 7), ActionUnits(), ImagePreprocessing(image_size=image_size)
     )
     prep = module.metadata.image
     samples = []

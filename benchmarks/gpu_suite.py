@@ -108,7 +108,7 @@ def _policy(size: str, device: str, dtype: str, compile: bool):
     from clap_lightning.spec import DataMetadata
     from clap_lightning.template import ActionUnits
 
-    metadata = DataMetadata(ActionStats((-1.0,) * 7, (1.0,) * 7), ActionUnits(), ImagePreprocessing(), 8)
+    metadata = DataMetadata(ActionStats((-1.0,) * 7, (1.0,) * 7), ActionUnits(), ImagePreprocessing())
     backbone = TinyBackbone(size=size, dtype=dtype).to(device).eval()
     return Policy(backbone, ClapRepresentation(), metadata, compile=compile)
 

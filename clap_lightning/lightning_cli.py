@@ -119,12 +119,6 @@ class ClapLightningCLI(LightningCLI):
         # Bad data must fail before the model is built: a hub download of the backbone takes minutes.
         check_data_sources(self.config[self.subcommand] if self.subcommand else self.config)
 
-    def instantiate_classes(self) -> None:
-        super().instantiate_classes()
-        data, model = getattr(self, "datamodule", None), getattr(self, "model", None)
-        if getattr(data, "horizon", 0) is None and hasattr(model, "representation"):
-            data.horizon = model.representation.horizon  # the action format's owner says the chunk length
-
     def before_fit(self) -> None:
         from clap_lightning.resume import check_ckpt_path
 
@@ -135,14 +129,15 @@ class ClapLightningCLI(LightningCLI):
 
 def check_data_sources(config) -> None:
     """Build ``data.source`` and ``data.val_source`` alone from the parsed config and run their ``check()``
-    (files exist, keys present), raising what they raise."""
+    (files exist, keys present), raising what they raise. (Whether their actions fit the representation's bins is
+    the datamodule's check, before it records any demo: ``ActionChunkDataModule.check_action_grid``.)"""
     from jsonargparse import ArgumentParser
 
     from clap_lightning.data.source import EpisodeSource
 
-    def build(key: str, value, kind):
+    def build(key: str, value) -> EpisodeSource:
         parser = ArgumentParser(exit_on_error=False)
-        parser.add_argument(f"--{key}", type=kind)
+        parser.add_argument(f"--{key}", type=EpisodeSource)
         value = value.as_dict() if hasattr(value, "as_dict") else value
         return parser.instantiate_classes(parser.parse_object({key: value}))[key]
 
@@ -151,20 +146,7 @@ def check_data_sources(config) -> None:
         source = data.get(key) if data is not None else None
         if source is None:
             continue
-        built = build(key, source, EpisodeSource)
-        built.check()
-        replay_bins = getattr(built, "replay_bins", 0)
-        model = config.get("model")
-        representation = model.get("representation") if model is not None else None
-        if replay_bins and representation is not None:
-            from clap_lightning.representations.base import Representation
-
-            num_bins = build("representation", representation, Representation).num_bins
-            if num_bins != replay_bins:
-                raise ValueError(
-                    f"data.{key}.replay_bins={replay_bins} puts the demos' actions on a {replay_bins}-bin grid, "
-                    f"but model.representation writes {num_bins} bins: set them equal"
-                )
+        build(key, source).check()
 
 
 def build_cli(args: list[str] | None = None, run: bool = True) -> ClapLightningCLI:

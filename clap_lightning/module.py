@@ -111,15 +111,10 @@ class VLAModule(L.LightningModule):
         datamodule = getattr(self.trainer, "datamodule", None) if self._trainer is not None else None
         if datamodule is not None and hasattr(datamodule, "metadata"):
             metadata = datamodule.metadata()
-            if metadata.horizon != self.representation.horizon:
-                raise ValueError(
-                    f"data.horizon={metadata.horizon} differs from model.representation horizon="
-                    f"{self.representation.horizon}; set both to the same chunk length"
-                )
-            if metadata.stats.dim != self.representation.action_dim:
+            if metadata.stats.dim != self.representation.action_format.action_dim:
                 raise ValueError(
                     f"the data has {metadata.stats.dim}-D actions but model.representation.action_dim="
-                    f"{self.representation.action_dim}"
+                    f"{self.representation.action_format.action_dim}"
                 )
             if self.metadata is None:
                 self.metadata = metadata

@@ -32,7 +32,7 @@ class Policy(ChunkPolicy):
     Args:
         backbone: the VLM (weights already trained).
         representation: how the model writes actions.
-        metadata: action statistics, units, image preprocessing and horizon from the training data.
+        metadata: action statistics, units, image preprocessing and camera size from the training data.
         fast_decoding: draft-and-verify decoding (token-identical to ``generate``); False calls ``generate``.
         max_draft: draft tokens verified per row and forward pass (fast decoding).
         stream_drafts: use each stream's previous output as a draft (fast decoding).

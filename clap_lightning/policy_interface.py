@@ -28,9 +28,11 @@ class ChunkPolicy(ABC):
     output (`clap_lightning.policy.Policy`), overrides it.
 
     Attributes:
-        horizon: steps of each predicted chunk; the protocol must not execute more per query.
-        metadata: what the policy was trained on (``spec.DataMetadata``: its instruction convention, horizon,
-            statistics); None for a policy that declares nothing (a test double, a hand-written controller).
+        horizon: steps of each predicted chunk; the protocol executes them all per query unless told otherwise, and
+            never more.
+        metadata: what the policy was trained on (``spec.DataMetadata``: its instruction convention, its demos'
+            camera size, statistics); None for a policy that declares nothing (a test double, a hand-written
+            controller).
     """
 
     horizon: int

@@ -8,11 +8,11 @@ reads or writes these documents.
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from clap_lightning.actions import ActionStats
+from clap_lightning.actions import ActionFormat, ActionStats
 from clap_lightning.observation import ImagePreprocessing
 from clap_lightning.template import ActionUnits
 
@@ -26,19 +26,22 @@ EXPORT_FORMAT_VERSION = 1
 
 @dataclass(frozen=True)
 class DataMetadata:
-    """What a policy needs from its training data to act: statistics, units, image preprocessing, horizon,
-    the instruction convention of its texts (``task_language`` / ``bddl``; None when not declared) and, when
-    the prompt carries the robot state, its statistics."""
+    """What a policy needs from its training data to act: statistics, units, image preprocessing, the camera size
+    of its demos, the instruction convention of its texts (``task_language`` / ``bddl``; None when not declared)
+    and, when the prompt carries the robot state, its statistics. The action format (chunk length, bins) is not
+    here: it is the representation's, stored once in the spec's representation entry."""
 
     stats: ActionStats
     units: ActionUnits
     image: ImagePreprocessing
-    horizon: int
-    instruction: str | None = None
-    state_stats: ActionStats | None = None
+    instruction: str | None = field(default=None, kw_only=True)
+    state_stats: ActionStats | None = field(default=None, kw_only=True)
     """Per-dimension min/max of the robot state when the prompt carries it (``data.state: true``), else None."""
-    state_bins: int | None = None
+    state_bins: int | None = field(default=None, kw_only=True)
     """Bins of each state dimension in the prompt (``data.state_bins``); None: the representation's ``num_bins``."""
+    camera_size: int | None = field(default=None, kw_only=True)
+    """Side of the demos' square camera frames (what a rollout renders unless its protocol says otherwise); None
+    when the source does not say (frames of several sizes, not square) or the checkpoint predates the field."""
 
     def to_dict(self) -> dict:
         image = {k: v for k, v in asdict(self.image).items() if not k.startswith("_")}
@@ -46,10 +49,10 @@ class DataMetadata:
             "stats": self.stats.to_dict(),
             "units": asdict(self.units),
             "image": image,
-            "horizon": self.horizon,
             "instruction": self.instruction,
             "state_stats": None if self.state_stats is None else self.state_stats.to_dict(),
             "state_bins": self.state_bins,
+            "camera_size": self.camera_size,
         }
 
     @classmethod
@@ -60,14 +63,15 @@ class DataMetadata:
         image.pop("rotate_180", None)
         # Written before the backend option existed: trained with kornia's ops (``torch`` is the default now).
         image.setdefault("backend", "kornia")
+        # Older checkpoints also stored the horizon here, a copy of their representation's: it is read from there.
         return cls(
             ActionStats.from_dict(data["stats"]),
             ActionUnits(**data["units"]),
             ImagePreprocessing(**image),
-            int(data["horizon"]),
-            data.get("instruction"),
-            ActionStats.from_dict(data["state_stats"]) if data.get("state_stats") else None,
-            data.get("state_bins"),
+            instruction=data.get("instruction"),
+            state_stats=ActionStats.from_dict(data["state_stats"]) if data.get("state_stats") else None,
+            state_bins=data.get("state_bins"),
+            camera_size=data.get("camera_size"),
         )
 
 
@@ -110,6 +114,16 @@ class PolicySpec:
         from clap_lightning.plugins import instantiate
 
         return instantiate(self.representation)
+
+    @property
+    def action_format(self) -> ActionFormat:
+        """The representation's action format (built from its entry: the one place a checkpoint stores it)."""
+        return self.build_representation().action_format
+
+    @property
+    def horizon(self) -> int:
+        """Steps of each chunk the policy predicts (its action format's)."""
+        return self.action_format.horizon
 
     def build_backbone(self, pretrained: bool = False):
         """The backbone as trained (random weights unless ``pretrained``: the checkpoint's replace them)."""

@@ -17,7 +17,7 @@ import numpy as np
 
 from clap_lightning.observation import Observation
 from clap_lightning.policy_interface import ChunkPolicy, StepPolicy
-from clap_lightning.sim.protocol import RolloutProtocol
+from clap_lightning.sim.protocol import RolloutProtocol, settle_protocol
 from clap_lightning.sim.rollout import EnvLike
 from clap_lightning.sim.suites import Suite
 
@@ -141,7 +141,9 @@ def _wait_at_barrier(folder: str, count: int, timeout_s: float = 60.0) -> None:
 
 
 def make_fake_env(suite: str, task_id: int, protocol: RolloutProtocol, **kwargs) -> FakeLiberoEnv:
-    """Env factory with the signature the rollout code expects; bind ``kwargs`` with `fake_env_factory`."""
+    """Env factory with the signature the rollout code expects; bind ``kwargs`` with `fake_env_factory`. An
+    unsettled protocol renders as `LiberoEnv` renders it (``settle_protocol`` for a policy declaring nothing)."""
+    protocol = settle_protocol(protocol)
     return FakeLiberoEnv(suite, task_id, camera_size=protocol.camera_size, seed=protocol.seed, **kwargs)
 
 

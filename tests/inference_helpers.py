@@ -64,7 +64,6 @@ def train_checkpoint(
     rep = ClapRepresentation(max_think_tokens=24) if representation == "clap" else Vla0Representation()
     datamodule = ActionChunkDataModule(
         LiberoHdf5Source([data]),
-        horizon=8,
         image=ImagePreprocessing(image_size=image_size),
         num_workers=0,
         cache_stats=False,
@@ -76,7 +75,7 @@ def train_checkpoint(
     from clap_lightning.data.dataset import ChunkDataset
 
     # Centre crop, no jitter: the model memorises exactly the inputs a policy will see.
-    dataset = ChunkDataset(datamodule.source, [0], 8, datamodule.image, train=False)
+    dataset = ChunkDataset(datamodule.source, [0], rep.horizon, datamodule.image, train=False)
     picks = np.linspace(0, len(dataset) // 2 - 1, samples).round().astype(int)
     batch = module.collator(train=False)([dataset[int(i)] for i in picks])
     optimizer = torch.optim.AdamW(module.parameters(), lr=lr, weight_decay=0.0)

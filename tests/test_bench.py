@@ -125,7 +125,7 @@ def test_bench_reports_how_well_the_description_predicts_a_chunks_first_step():
     from clap_lightning.template import ActionUnits
 
     stats = ActionStats((-0.9375,) * 3 + (-0.375,) * 3 + (-1.0,), (0.9375,) * 3 + (0.375,) * 3 + (1.0,))
-    metadata = DataMetadata(stats, ActionUnits(), ImagePreprocessing(image_size=64), 8)
+    metadata = DataMetadata(stats, ActionUnits(), ImagePreprocessing(image_size=64))
     policy = Policy(TinyBackbone(), ClapRepresentation(), metadata)
     # "move forward 4 cm": x 0.1 per step -> bin 553, the unsaid dimensions 500, close -> 1000; the chunk's
     # first step misses x by 3 and pitch by 20 bins

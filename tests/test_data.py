@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import torch
 
+from clap_lightning.actions import ActionFormat
 from clap_lightning.data import ActionChunkDataModule, LiberoHdf5Source
 from clap_lightning.data.dataset import chunk_at
 from clap_lightning.observation import ImagePreprocessing
@@ -99,9 +100,7 @@ def test_chunks_pad_the_episode_end_with_its_last_action():
 
 
 def test_datamodule_splits_stats_cache_and_samples(libero_file, tmp_path):
-    dm = ActionChunkDataModule(
-        LiberoHdf5Source([libero_file]), val_episodes=1, horizon=8, batch_size=2, num_workers=0
-    )
+    dm = ActionChunkDataModule(LiberoHdf5Source([libero_file]), val_episodes=1, batch_size=2, num_workers=0)
     dm.setup("fit")
     train, val = dm.splits()
     assert train == [0, 1] and val == [2]
@@ -111,7 +110,7 @@ def test_datamodule_splits_stats_cache_and_samples(libero_file, tmp_path):
     np.testing.assert_allclose(stats.max, all_actions.max(0), rtol=1e-6)
     cache = json.loads((tmp_path / "action_stats.json").read_text())
     assert cache["min"] == list(stats.min)
-    sample = dm._dataset(train=True)[5]
+    sample = dm.dataset(True, ActionFormat())[5]
     assert sample["image"].shape == (3, 224, 224) and sample["image"].dtype == torch.uint8
     assert sample["actions"].shape == (8, 7) and sample["name"].endswith("demo_0:5")
     # A second datamodule reads the cache (same fingerprint) instead of recomputing.
@@ -120,9 +119,11 @@ def test_datamodule_splits_stats_cache_and_samples(libero_file, tmp_path):
     cached["min"][0] = -5.0
     cache_path.write_text(json.dumps(cached))
     assert ActionChunkDataModule(LiberoHdf5Source([libero_file])).action_stats().min[0] == -5.0
-    # the chunk length is the representation's unless given: alone, the datamodule cannot know it
-    with pytest.raises(ValueError, match="data.horizon is None, which takes the model's representation's"):
-        ActionChunkDataModule(LiberoHdf5Source([libero_file])).metadata()
+    # the chunk length is the representation's: alone, the datamodule cuts chunks for the format it is given
+    alone = ActionChunkDataModule(LiberoHdf5Source([libero_file]))
+    assert alone.dataset(True, ActionFormat(horizon=3))[5]["actions"].shape == (3, 7)
+    with pytest.raises(ValueError, match="the action format .* is the model's representation's"):
+        alone.dataset(train=True)
 
 
 def test_val_per_task_holds_out_the_last_episodes_of_every_task(tmp_path):
@@ -135,14 +136,14 @@ def test_val_per_task_holds_out_the_last_episodes_of_every_task(tmp_path):
     )
     source = LiberoHdf5Source([spatial, goal])
     assert [e.instruction for e in source.episodes()] == ["put the bowl"] * 3 + ["open the drawer"] * 4
-    data = ActionChunkDataModule(source, val_episodes=2, val_per_task=True, horizon=8)
+    data = ActionChunkDataModule(source, val_episodes=2, val_per_task=True)
     assert data.splits() == ([0, 3, 4], [1, 2, 5, 6])
-    assert ActionChunkDataModule(source, val_episodes=2, horizon=8).splits() == ([0, 1, 2, 3, 4], [5, 6])
+    assert ActionChunkDataModule(source, val_episodes=2).splits() == ([0, 1, 2, 3, 4], [5, 6])
     with pytest.raises(
         ValueError,
         match="data.val_episodes=3 with data.val_per_task leaves no training episode of the task 'put the bowl' \\(it has 3",
     ):
-        ActionChunkDataModule(source, val_episodes=3, val_per_task=True, horizon=8).splits()
+        ActionChunkDataModule(source, val_episodes=3, val_per_task=True).splits()
 
 
 def test_missing_file_and_folder_are_named(tmp_path):
@@ -186,7 +187,6 @@ def test_statistics_cover_a_separate_validation_source(tmp_path, libero_file):
     dm = ActionChunkDataModule(
         LiberoHdf5Source([libero_file]),
         val_source=LiberoHdf5Source([val_file]),
-        horizon=8,
         batch_size=2,
         num_workers=0,
     )
@@ -319,9 +319,9 @@ def test_robot_state_comes_from_ee_and_gripper_states_and_enters_the_prompt(tmp_
         expected = np.concatenate(
             [f["data/demo_1/obs/ee_states"][:], f["data/demo_1/obs/gripper_states"][:]], 1
         )
-    dm = ActionChunkDataModule(LiberoHdf5Source([path]), horizon=8, batch_size=2, num_workers=0, state=True)
+    dm = ActionChunkDataModule(LiberoHdf5Source([path]), batch_size=2, num_workers=0, state=True)
     dm.setup("fit")
-    np.testing.assert_allclose(dm._dataset(train=True)[8]["state"].numpy(), expected[2], rtol=1e-6)
+    np.testing.assert_allclose(dm.dataset(True, ActionFormat())[8]["state"].numpy(), expected[2], rtol=1e-6)
     stats = dm.metadata().state_stats
     assert stats.dim == 8 and stats.max[6] <= 0.04
     prompts = PromptBuilder(tiny_backbone.processor, Vla0Representation(), stats)
@@ -359,7 +359,7 @@ def test_state_bins_write_the_state_on_a_coarser_grid_recorded_in_the_checkpoint
     with h5py.File(path, "a") as f:
         f["data/demo_0/obs/ee_states"] = np.zeros((6, 6))
         f["data/demo_0/obs/gripper_states"] = np.zeros((6, 2))
-    dm = ActionChunkDataModule(LiberoHdf5Source([path]), horizon=8, num_workers=0, state=True, state_bins=50)
+    dm = ActionChunkDataModule(LiberoHdf5Source([path]), num_workers=0, state=True, state_bins=50)
     dm.setup("fit")
     assert dm.metadata().state_bins == 50
     with pytest.raises(ValueError, match="data.state_bins=50 needs data.state: true"):
@@ -378,11 +378,9 @@ def test_state_noise_perturbs_training_states_by_a_share_of_their_range(tmp_path
         f["data/demo_0/obs/gripper_states"] = np.stack([steps % 2 * 0.03, steps % 3 * 0.02], axis=1)
         raw = np.concatenate([f["data/demo_0/obs/ee_states"][:], f["data/demo_0/obs/gripper_states"][:]], 1)
     torch.manual_seed(0)
-    dm = ActionChunkDataModule(
-        LiberoHdf5Source([path]), horizon=8, num_workers=0, state=True, state_noise=0.01
-    )
+    dm = ActionChunkDataModule(LiberoHdf5Source([path]), num_workers=0, state=True, state_noise=0.01)
     dm.setup("fit")
-    noisy = np.stack([dm._dataset(train=True)[t]["state"].numpy() for t in range(40)])
+    noisy = np.stack([dm.dataset(True, ActionFormat())[t]["state"].numpy() for t in range(40)])
     spread = (noisy - raw).std(0) / (raw.max(0) - raw.min(0))
     np.testing.assert_allclose(spread, 0.01, rtol=0.35)
     with pytest.raises(ValueError, match="data.state_noise=0.01 needs data.state: true"):

@@ -30,7 +30,7 @@ def _policy(representation: str, architecture: str = "qwen3_5", **options):
         "vla0": Vla0Representation,
     }[representation]()
     metadata = DataMetadata(
-        ActionStats((-1.0,) * 7, (1.0,) * 7), ActionUnits(), ImagePreprocessing(image_size=64), 8
+        ActionStats((-1.0,) * 7, (1.0,) * 7), ActionUnits(), ImagePreprocessing(image_size=64)
     )
     backbone = TinyBackbone(architecture=architecture)
     backbone.eval()

@@ -73,7 +73,7 @@ def build(
     episodes = make_episodes(same_instruction=same_instruction)
     source = InMemorySource(episodes)
     stats = ActionStats((-1.0,) * 7, (1.0,) * 7)  # LIBERO's action range
-    metadata = DataMetadata(stats, source.units, ImagePreprocessing(), representation.horizon)
+    metadata = DataMetadata(stats, source.units, ImagePreprocessing())
     backbone = TinyBackbone(size=size)
     module = VLAModule(backbone, representation, optimizer=lambda p: torch.optim.AdamW(p, lr=lr))
     module.metadata = metadata
@@ -243,7 +243,7 @@ def test_other_architecture_families_train_through_the_same_code_path(architectu
         Vla0Representation(),
         optimizer=lambda p: torch.optim.AdamW(p, lr=3e-3),
     )
-    module.metadata = DataMetadata(stats, source.units, ImagePreprocessing(), 8)
+    module.metadata = DataMetadata(stats, source.units, ImagePreprocessing())
     assert type(module.backbone.base_model).__name__ == model_class
     dataset = ChunkDataset(source, [0, 1], 8, module.metadata.image, train=True)
     losses = overfit(module, [dataset[0], dataset[8]], steps=8)
@@ -255,9 +255,7 @@ def test_other_architecture_families_train_through_the_same_code_path(architectu
 
 def test_clap_on_a_template_without_thinking_is_a_clear_error():
     module = VLAModule(TinyBackbone(architecture="qwen2_5_vl"), ClapRepresentation())
-    module.metadata = DataMetadata(
-        ActionStats((0.0,) * 7, (1.0,) * 7), ActionUnits(), ImagePreprocessing(), 8
-    )
+    module.metadata = DataMetadata(ActionStats((0.0,) * 7, (1.0,) * 7), ActionUnits(), ImagePreprocessing())
     with pytest.raises(ValueError, match="does not open one"):
         module.collator(train=True)
 
@@ -273,7 +271,7 @@ def test_lora_gradient_checkpointing_and_frozen_vision_train():
     episodes = make_episodes()
     stats = ActionStats.from_actions(np.concatenate([e["actions"] for e in episodes]))
     module = VLAModule(backbone, Vla0Representation(), optimizer=lambda p: torch.optim.AdamW(p, lr=1e-2))
-    module.metadata = DataMetadata(stats, ActionUnits(), ImagePreprocessing(), 8)
+    module.metadata = DataMetadata(stats, ActionUnits(), ImagePreprocessing())
     dataset = ChunkDataset(InMemorySource(episodes), [0, 1], 8, module.metadata.image, train=False)
     before = {n: p.detach().clone() for n, p in backbone.named_parameters()}
     losses = overfit(module, [dataset[0], dataset[8]], steps=3)

@@ -27,7 +27,6 @@ def _state_policy():
         ActionStats((-1.0,) * 7, (1.0,) * 7),
         ActionUnits(),
         ImagePreprocessing(image_size=64),
-        8,
         state_stats=ActionStats((-1.0,) * 8, (1.0,) * 8),
     )
     backbone = TinyBackbone()

@@ -194,16 +194,14 @@ def test_statistics_from_data_or_meta_and_a_clear_error_without_them(tmp_path):
     with_stats = write_lerobot(tmp_path / "a", "v3.0", EPISODES)
     expected = np.concatenate(EPISODES)
     for stats_from in ("data", "meta"):
-        data = ActionChunkDataModule(
-            LeRobotSource(str(with_stats), stats_from=stats_from), horizon=8, cache_stats=False
-        )
+        data = ActionChunkDataModule(LeRobotSource(str(with_stats), stats_from=stats_from), cache_stats=False)
         np.testing.assert_allclose(data.action_stats().min, expected.min(0), rtol=1e-6)
         np.testing.assert_allclose(data.action_stats().max, expected.max(0), rtol=1e-6)
     without = write_lerobot(tmp_path / "b", "v2.1", EPISODES, stats=False)
-    data = ActionChunkDataModule(LeRobotSource(str(without), stats_from="meta"), horizon=8)
+    data = ActionChunkDataModule(LeRobotSource(str(without), stats_from="meta"))
     with pytest.raises(FileNotFoundError, match=r"stats\.json does not exist .*stats_from: data"):
         data.action_stats()
-    computed = ActionChunkDataModule(LeRobotSource(str(without)), horizon=8)  # the default computes them
+    computed = ActionChunkDataModule(LeRobotSource(str(without)))  # the default computes them
     np.testing.assert_allclose(computed.action_stats().max, expected.max(0), rtol=1e-6)
     assert (without / "data" / "chunk-000" / "action_stats.json").is_file()  # cached beside the data
 
@@ -228,17 +226,22 @@ def test_wrong_keys_and_folders_name_what_exists(tmp_path):
 
 def test_trains_through_the_datamodule_with_workers(tmp_path, tiny_backbone):
     """Samples from a v3.0 video dataset reach the collator in DataLoader workers (handles reopened per worker)."""
+    from types import SimpleNamespace
+
     from clap_lightning.data.datamodule import ActionChunkDataModule
     from clap_lightning.observation import ImagePreprocessing
+    from clap_lightning.representations import Vla0Representation
 
     root = write_lerobot(tmp_path / "ds", "v3.0", EPISODES, video=True)
     data = ActionChunkDataModule(
         LeRobotSource(str(root)),
-        horizon=8,
         image=ImagePreprocessing(image_size=32),
         batch_size=4,
         num_workers=2,
     )
+    # the module served, as a trainer gives it: its representation's format cuts the chunks (collation stubbed)
+    module = SimpleNamespace(representation=Vla0Representation(), collator=None)
+    data.trainer = SimpleNamespace(lightning_module=module, world_size=1, global_rank=0)
     data.setup("fit")
     data.collate_fns = {"train": lambda samples: samples}
     batches = list(data.train_dataloader())

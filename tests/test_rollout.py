@@ -21,6 +21,7 @@ from clap_lightning.sim.protocol import (
     RolloutProtocol,
     episode_keys,
     select_init_states,
+    settle_protocol,
     shard,
     validate_selection,
 )
@@ -350,7 +351,7 @@ def _env_noting_threads(suite, task_id, protocol, folder):
 
     for name in THREAD_VARIABLES:
         (Path(folder) / name).write_text(os.environ.get(name, "unset"))
-    return FakeLiberoEnv(suite, task_id, camera_size=protocol.camera_size)
+    return FakeLiberoEnv(suite, task_id, camera_size=settle_protocol(protocol).camera_size)
 
 
 def test_workers_thread_pools_get_their_share_of_the_cores_unless_the_user_set_them(tmp_path, monkeypatch):
@@ -596,7 +597,7 @@ def test_evaluate_refuses_a_checkpoint_trained_on_another_instruction_convention
     def trained_with(convention):
         def factory():
             policy = FakeChunkPolicy()
-            policy.metadata = SimpleNamespace(instruction=convention)
+            policy.metadata = SimpleNamespace(instruction=convention, camera_size=None)
             return policy
 
         return factory
@@ -638,7 +639,7 @@ def test_callback_prompts_with_the_training_datas_convention():
     from types import SimpleNamespace
 
     policy = FakeChunkPolicy()
-    policy.metadata = SimpleNamespace(instruction="bddl")
+    policy.metadata = SimpleNamespace(instruction="bddl", camera_size=None)
     callback = LiberoRolloutCallback(suites=["libero_goal"], task_ids=[0], num_workers=0)
     callback._settle_protocol(policy)
     assert callback.protocol.instruction == "bddl"
@@ -662,10 +663,9 @@ def test_checkpoint_metadata_records_instruction_tiling_and_state_and_reads_old_
         ActionStats((-1.0,) * 7, (1.0,) * 7),
         ActionUnits(),
         ImagePreprocessing(tiling="side_by_side"),
-        8,
-        "task_language",
-        ActionStats((0.0,) * 8, (2.0,) * 8),
-        50,
+        instruction="task_language",
+        state_stats=ActionStats((0.0,) * 8, (2.0,) * 8),
+        state_bins=50,
     )
     saved = metadata.to_dict()
     assert saved["instruction"] == "task_language" and saved["image"]["tiling"] == "side_by_side"

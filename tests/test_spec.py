@@ -25,7 +25,7 @@ from clap_lightning.template import ActionUnits
 def _spec() -> PolicySpec:
     from clap_lightning.plugins import spec
 
-    metadata = DataMetadata(ActionStats((-1.0,) * 7, (1.0,) * 7), ActionUnits(), ImagePreprocessing(), 8)
+    metadata = DataMetadata(ActionStats((-1.0,) * 7, (1.0,) * 7), ActionUnits(), ImagePreprocessing())
     backbone = {"class_path": "backbones.TinyBackbone", "init_args": {"size": "small"}}
     return PolicySpec(backbone, spec(ClapSuffixRepresentation(max_description_tokens=7)), metadata)
 
@@ -56,7 +56,7 @@ def test_broken_specs_are_refused_naming_the_file(tmp_path):
 
 def test_the_image_backend_travels_with_the_metadata_and_older_ones_read_as_kornia():
     stats = ActionStats((-1.0,) * 7, (1.0,) * 7)
-    fast = DataMetadata(stats, ActionUnits(), ImagePreprocessing(backend="torch"), 8)
+    fast = DataMetadata(stats, ActionUnits(), ImagePreprocessing(backend="torch"))
     assert DataMetadata.from_dict(fast.to_dict()).image.backend == "torch"
     older = fast.to_dict()
     del older["image"]["backend"]  # written before the option existed: trained with kornia's ops

@@ -157,7 +157,7 @@ def test_a_policy_bounds_its_description_by_its_data(tokenizer, ids):
     from clap_lightning.spec import DataMetadata
 
     stats = ActionStats((-0.9375,) * 3 + (-0.375,) * 3 + (-1.0,), (0.9375,) * 3 + (0.375,) * 3 + (1.0,))
-    metadata = DataMetadata(stats, ActionUnits(), ImagePreprocessing(image_size=64), 8)
+    metadata = DataMetadata(stats, ActionUnits(), ImagePreprocessing(image_size=64))
     policy = Policy(TinyBackbone(), ClapRepresentation(), metadata)
     assert policy.grammar().segments[0].limits == (38, 38, 38, 90, 90, 90)
     raw = Policy(TinyBackbone(), ClapRepresentation(template_units="raw"), metadata)
@@ -272,7 +272,7 @@ def test_a_clap_policy_drafts_the_first_step_from_its_description(tokenizer, ids
     from clap_lightning.spec import DataMetadata
 
     stats = ActionStats((-0.9375,) * 3 + (-0.375,) * 3 + (-1.0,), (0.9375,) * 3 + (0.375,) * 3 + (1.0,))
-    metadata = DataMetadata(stats, ActionUnits(), ImagePreprocessing(image_size=64), 8)
+    metadata = DataMetadata(stats, ActionUnits(), ImagePreprocessing(image_size=64))
     policy = Policy(TinyBackbone(), ClapRepresentation(), metadata)
     grammar = policy.grammar()
     written = encode(tokenizer, "move forward 4 cm, close gripper\n</think>\n\n")
@@ -294,7 +294,7 @@ def test_a_clap_suffix_policy_drafts_its_description_from_the_integers_before_it
     from clap_lightning.spec import DataMetadata
 
     stats = ActionStats((-0.9375,) * 3 + (-0.375,) * 3 + (-1.0,), (0.9375,) * 3 + (0.375,) * 3 + (1.0,))
-    metadata = DataMetadata(stats, ActionUnits(), ImagePreprocessing(image_size=64), 8)
+    metadata = DataMetadata(stats, ActionUnits(), ImagePreprocessing(image_size=64))
     policy = Policy(TinyBackbone(), ClapSuffixRepresentation(), metadata)
     grammar = policy.grammar()
     # x bin 553 -> 0.099 per step, 4 cm over 8 steps; z bin 447 -> -0.099, down 4 cm; the rest 0; 1000 -> close

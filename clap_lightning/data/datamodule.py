@@ -11,7 +11,7 @@ import lightning as L
 import numpy as np
 from torch.utils.data import DataLoader
 
-from clap_lightning.actions import ActionStats
+from clap_lightning.actions import ActionFormat, ActionStats
 from clap_lightning.data.dataset import ChunkDataset
 from clap_lightning.data.source import EpisodeSource
 from clap_lightning.observation import ImagePreprocessing
@@ -21,10 +21,12 @@ log = logging.getLogger(__name__)
 
 
 class ActionChunkDataModule(L.LightningDataModule):
-    """Demonstration episodes cut into ``horizon``-step action chunks.
+    """Demonstration episodes cut into action chunks.
 
-    The batches are tokenized by the LightningModule's collator (it owns the backbone's processor and the
-    representation), so the same data serves every backbone and representation.
+    It serves a VLA module (the trainer's): the chunks are as long as the module's representation's action format
+    says (``Representation.action_format``, the one owner of the horizon and the bins), and the batches are
+    tokenized by the module's collator (it owns the backbone's processor and the representation), so the same
+    data serves every backbone and representation.
 
     Args:
         source: the training episodes (e.g. ``clap_lightning.data.LiberoHdf5Source``).
@@ -35,8 +37,6 @@ class ActionChunkDataModule(L.LightningDataModule):
         val_per_task: ``val_episodes`` counts per task (the episodes sharing an instruction): the last
             ``val_episodes`` episodes of every task are held out, so each task is validated (LIBERO: one task per
             file, the paper configs hold out 2 of its 50 demonstrations).
-        horizon: actions per chunk; None (the default) takes the model's representation's, which owns the
-            action format. Given, it must equal the representation's.
         image: the image preprocessing shared by training, rollouts and the server.
         batch_size: samples per batch on each device.
         num_workers: DataLoader worker processes.
@@ -65,7 +65,6 @@ class ActionChunkDataModule(L.LightningDataModule):
         val_source: EpisodeSource | None = None,
         val_episodes: int = 0,
         val_per_task: bool = False,
-        horizon: int | None = None,
         image: ImagePreprocessing = ImagePreprocessing(),  # noqa: B008 - a config value, shown by --help
         batch_size: int = 16,
         num_workers: int = 4,
@@ -81,15 +80,13 @@ class ActionChunkDataModule(L.LightningDataModule):
         super().__init__()
         if train_stride < 1:
             raise ValueError(f"data.train_stride must be positive, got {train_stride}")
-        if horizon is not None and horizon < 1:
-            raise ValueError(f"data.horizon must be positive, got {horizon}")
         if batch_size < 1:
             raise ValueError(f"data.batch_size must be positive, got {batch_size}")
         if val_episodes < 0:
             raise ValueError(f"data.val_episodes must be >= 0, got {val_episodes}")
         self.source, self.val_source, self.val_episodes = source, val_source, val_episodes
         self.val_per_task = val_per_task
-        self.horizon, self.image, self.batch_size, self.num_workers = horizon, image, batch_size, num_workers
+        self.image, self.batch_size, self.num_workers = image, batch_size, num_workers
         self.stats_file, self.cache_stats, self.val_max_samples = stats_file, cache_stats, val_max_samples
         if state_noise < 0 or (state_noise > 0 and not state):
             raise ValueError(f"data.state_noise={state_noise} needs data.state: true and a value >= 0")
@@ -102,21 +99,34 @@ class ActionChunkDataModule(L.LightningDataModule):
         self._stats: ActionStats | None = None
         self._splits: tuple[list[int], list[int]] | None = None
 
-    # -- metadata -------------------------------------------------------------------------------------
-    def chunk_horizon(self) -> int:
-        """Actions per chunk: ``data.horizon``, or by default the model's representation's (its action format's
-        owner), read through the trainer."""
-        if self.horizon is not None:
-            return self.horizon
+    # -- the module served -----------------------------------------------------------------------------
+    def _served(self):
+        """The VLA module of this datamodule's trainer (None when it is used alone)."""
         module = self.trainer.lightning_module if self.trainer is not None else None
-        representation = getattr(module, "representation", None)
-        if representation is None:
-            raise ValueError(
-                "data.horizon is None, which takes the model's representation's horizon, but this datamodule is "
-                "not attached to a VLA module's trainer: give ActionChunkDataModule(horizon=...)"
-            )
-        return representation.horizon
+        return module if hasattr(module, "representation") and hasattr(module, "collator") else None
 
+    def action_format(self) -> ActionFormat:
+        """The action format the chunks are cut for: the served module's representation's."""
+        module = self._served()
+        if module is None:
+            raise ValueError(
+                "the action format (the chunks' length) is the model's representation's, but this datamodule is not "
+                "attached to a VLA module's trainer: build its datasets with dataset(train, action_format)"
+            )
+        return module.representation.action_format
+
+    def check_action_grid(self, action_format: ActionFormat) -> None:
+        """Refuse sources whose demos' actions lie on another bin grid than ``action_format``'s (``replay_bins`` of
+        a ``SimulatorDemoSource``); checked before the demos are recorded."""
+        for key, source in (("source", self.source), ("val_source", self.val_source)):
+            replay_bins = getattr(source, "replay_bins", 0)
+            if replay_bins and replay_bins != action_format.num_bins:
+                raise ValueError(
+                    f"data.{key}.replay_bins={replay_bins} puts the demos' actions on a {replay_bins}-bin grid, "
+                    f"but model.representation writes {action_format.num_bins} bins: set them equal"
+                )
+
+    # -- metadata -------------------------------------------------------------------------------------
     def metadata(self) -> DataMetadata:
         convention = getattr(self.source, "instruction_convention", None)
         if self.val_source is not None:
@@ -130,10 +140,10 @@ class ActionChunkDataModule(L.LightningDataModule):
             self.action_stats(),
             self.source.units,
             self.image,
-            self.chunk_horizon(),
-            convention,
-            self.state_stats() if self.state else None,
-            self.state_bins,
+            instruction=convention,
+            state_stats=self.state_stats() if self.state else None,
+            state_bins=self.state_bins,
+            camera_size=self.source.camera_size(),
         )
 
     def _state_range(self) -> np.ndarray:
@@ -230,19 +240,30 @@ class ActionChunkDataModule(L.LightningDataModule):
 
     # -- Lightning hooks ------------------------------------------------------------------------------
     def setup(self, stage: str | None = None) -> None:
+        if (module := self._served()) is not None:
+            self.check_action_grid(module.representation.action_format)  # before the statistics record demos
         self.action_stats()  # validates the data and fixes the statistics before any training
         if self.state:
             self.state_stats()
         if self.val_source is not None:
             self.val_source.episodes()
 
-    def _dataset(self, train: bool) -> ChunkDataset:
+    def dataset(self, train: bool, action_format: ActionFormat | None = None) -> ChunkDataset:
+        """The training (``train``) or the validation samples, their chunks ``action_format.horizon`` long.
+
+        Args:
+            train: the training split (augmented, ``train_stride``) or the validation one.
+            action_format: the format the chunks are cut for; None: the served module's (``action_format()``).
+        """
+        action_format = self.action_format() if action_format is None else action_format
+        self.check_action_grid(action_format)
+        horizon = action_format.horizon
         train_ids, val_ids = self.splits()
         if train:
             return ChunkDataset(
                 self.source,
                 train_ids,
-                self.chunk_horizon(),
+                horizon,
                 self.image,
                 train=True,
                 stride=self.train_stride,
@@ -254,12 +275,12 @@ class ActionChunkDataModule(L.LightningDataModule):
             source, ids = self.val_source, list(range(len(self.val_source.episodes())))
         else:
             source, ids = self.source, val_ids
-        return ChunkDataset(source, ids, self.chunk_horizon(), self.image, train=False, state=self.state)
+        return ChunkDataset(source, ids, horizon, self.image, train=False, state=self.state)
 
     def _collate(self, split: str):
         if split not in self.collate_fns:
-            module = self.trainer.lightning_module if self.trainer is not None else None
-            if module is None or not hasattr(module, "collator"):
+            module = self._served()
+            if module is None:
                 raise RuntimeError(
                     "ActionChunkDataModule needs collate_fns set, or a trainer with a VLA module"
                 )
@@ -271,7 +292,7 @@ class ActionChunkDataModule(L.LightningDataModule):
 
         trainer = self.trainer
         return ResumableDataLoader(
-            self._dataset(train=True),
+            self.dataset(train=True),
             batch_size=self.batch_size,
             seed=self.seed,
             num_replicas=trainer.world_size if trainer is not None else 1,
@@ -282,7 +303,7 @@ class ActionChunkDataModule(L.LightningDataModule):
         )
 
     def val_dataloader(self) -> DataLoader | list:
-        dataset = self._dataset(train=False)
+        dataset = self.dataset(train=False)
         if len(dataset) == 0:
             return self._no_validation()
         from clap_lightning.data.val_sampler import WholeBatchSampler

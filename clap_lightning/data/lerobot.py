@@ -389,6 +389,15 @@ class LeRobotSource(EpisodeSource):
             handle.streams.video[0].thread_count = 1
         return handle
 
+    def camera_size(self) -> int | None:
+        """The cameras' side as ``meta/info.json`` declares their features' shapes, when both are one square size."""
+        self.episodes()
+        sizes = {_height_width(self.info["features"][key]) for key in self.camera_keys}
+        if len(sizes) != 1:
+            return None
+        ((height, width),) = sizes
+        return height if height is not None and height == width else None
+
     def fingerprint(self) -> str:
         return f"lerobot:{self.action_key}:" + super().fingerprint()
 
@@ -396,6 +405,21 @@ class LeRobotSource(EpisodeSource):
         state = dict(self.__dict__)
         state["_handles"], state["_cells"] = {}, OrderedDict()
         return state
+
+
+def _height_width(feature: dict) -> tuple[int | None, int | None]:
+    """(height, width) of an image or video feature: by its ``names`` when given, else its shape read as H×W×C or
+    C×H×W (whichever has the 3 channels); (None, None) when neither fits."""
+    shape, names = list(feature.get("shape") or []), feature.get("names")
+    if len(shape) != 3:
+        return None, None
+    if isinstance(names, list) and {"height", "width"} <= set(names) and len(names) == 3:
+        return int(shape[names.index("height")]), int(shape[names.index("width")])
+    if shape[-1] == 3:
+        return int(shape[0]), int(shape[1])
+    if shape[0] == 3:
+        return int(shape[1]), int(shape[2])
+    return None, None
 
 
 def decode_frame(container, timestamp: float, tolerance: float, where: str = "video") -> np.ndarray:

@@ -70,6 +70,7 @@ class LiberoHdf5Source(EpisodeSource):
         self._cameras: dict[int, tuple] = {}  # each episode's two frame datasets, in the open files
         self._states: dict[int, np.ndarray] = {}
         self._flip: dict[str, bool] = {}
+        self._frame_sizes: set[tuple[int, int]] = set()
 
     def resolved_files(self) -> list[Path]:
         paths: list[Path] = []
@@ -96,7 +97,7 @@ class LiberoHdf5Source(EpisodeSource):
     def _load_index(self) -> None:
         import h5py
 
-        index, episodes, actions = [], [], []
+        index, episodes, actions, sizes = [], [], [], set()
         for path in self.resolved_files():
             try:
                 handle = h5py.File(path, "r")
@@ -145,13 +146,14 @@ class LiberoHdf5Source(EpisodeSource):
                             raise ValueError(
                                 f"{name}: obs/{key} must be T×H×W×3 with T={len(episode_actions)}, got {frames.shape}"
                             )
+                        sizes.add(tuple(frames.shape[1:3]))
                     index.append((str(path), demo))
                     actions.append(episode_actions)
                     episodes.append(EpisodeInfo(name, len(episode_actions), instruction))
         dims = {a.shape[1] for a in actions}
         if len(dims) != 1:
             raise ValueError(f"episodes have different action dimensions {sorted(dims)} in {self.files}")
-        self._index, self._episodes, self._actions = index, episodes, actions
+        self._index, self._episodes, self._actions, self._frame_sizes = index, episodes, actions, sizes
 
     def _instruction(self, data, path: Path) -> str:
         bddl_text = None
@@ -179,6 +181,14 @@ class LiberoHdf5Source(EpisodeSource):
     def actions(self, episode: int) -> np.ndarray:
         self.episodes()
         return self._actions[episode]
+
+    def camera_size(self) -> int | None:
+        """The frames' side when every episode's two cameras share one square size (LIBERO's files: 128)."""
+        self.episodes()
+        if len(self._frame_sizes) != 1:
+            return None
+        ((height, width),) = self._frame_sizes
+        return height if height == width else None
 
     def states(self, episode: int) -> np.ndarray:
         """``obs/ee_states`` (eef position + axis-angle) beside ``obs/gripper_states``: the 8-D state the env

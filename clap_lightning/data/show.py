@@ -38,11 +38,13 @@ def samples_as_the_model_sees_them(module, data, samples: int, split: str, seed:
     them; per sample its image, name, prompt, target and input texts."""
     import torch
 
+    action_format = module.representation.action_format
+    data.check_action_grid(action_format)  # before the statistics record demos
     data.setup("fit")
     metadata = data.metadata()
     module.metadata = metadata
     train = split == "train"
-    dataset = data._dataset(train=train)
+    dataset = data.dataset(train, action_format)
     if len(dataset) == 0:
         raise ValueError(f"show-data: the {split} split has no samples (data.val_episodes / data.val_source)")
     picks = np.random.default_rng(seed).choice(len(dataset), size=min(samples, len(dataset)), replace=False)

@@ -49,6 +49,12 @@ class EpisodeSource(ABC):
             "stores one (LiberoHdf5Source, SimulatorDemoSource, LeRobotSource)"
         )
 
+    def camera_size(self) -> int | None:
+        """The side of every episode's square camera frames, both cameras alike (what a rollout renders for a
+        policy trained on them, stored in its checkpoint); None when they differ or are not square, and by default
+        (a source that does not say)."""
+        return None
+
     def check(self) -> None:
         """Validate the data cheaply enough to run before any model is built or downloaded (the CLI does):
         raise naming the missing file, folder or key. The default validates every episode."""

@@ -31,7 +31,7 @@ def tiny_policy(image_size: int = 64):
     from clap_lightning.template import ActionUnits
 
     metadata = DataMetadata(
-        ActionStats((-1.0,) * 7, (1.0,) * 7), ActionUnits(), ImagePreprocessing(image_size=image_size), 8
+        ActionStats((-1.0,) * 7, (1.0,) * 7), ActionUnits(), ImagePreprocessing(image_size=image_size)
     )
     backbone = TinyBackbone()
     backbone.eval()

@@ -17,8 +17,8 @@ import numpy as np
 
 from clap_lightning.observation import Observation, upright
 from clap_lightning.sim import hard_reset as rebuild
-from clap_lightning.sim.instruction import TASK_LANGUAGE, task_instruction
-from clap_lightning.sim.protocol import RolloutProtocol
+from clap_lightning.sim.instruction import task_instruction
+from clap_lightning.sim.protocol import RolloutProtocol, settle_protocol
 from clap_lightning.sim.suites import check_task_ids, suite_names
 
 REFERENCE_MUJOCO = "2.3.7"
@@ -226,15 +226,17 @@ class LiberoEnv:
             but the contact solver's warm start may differ in its last bits, see ``tests/test_sim_protocol.py``) and
             ``instruction`` (``task_language``: the standard scripts' ``task.language``, the BDDL text for
             LIBERO-PRO suites that perturb the instruction; ``bddl``: the BDDL text, ``env.language_instruction``;
-            None: ``task_language``). None is the standard protocol.
+            None: ``task_language``); its unset fields settled as for a policy that declares nothing
+            (``settle_protocol``). None is the standard protocol.
         renderer: ``MUJOCO_GL`` backend; None chooses one (see :func:`select_renderer`).
     """
 
     def __init__(
         self, suite: str, task_id: int, protocol: RolloutProtocol | None = None, renderer: str | None = None
     ) -> None:
-        protocol = protocol if protocol is not None else RolloutProtocol()
-        camera_size, instruction = protocol.camera_size, protocol.instruction or TASK_LANGUAGE
+        # an unsettled protocol (its camera size, its convention None) as a policy declaring nothing has it
+        protocol = settle_protocol(protocol if protocol is not None else RolloutProtocol())
+        camera_size, instruction = protocol.camera_size, protocol.instruction
         self.renderer = select_renderer(renderer)
         mujoco_version_warning()
         task_name, bddl_file, init_states = _task_files(suite, task_id, protocol.perturbation_seed)

@@ -19,6 +19,8 @@ from clap_lightning.sim.suites import SUITES, Suite, check_init_states, check_ta
 if TYPE_CHECKING:
     from clap_lightning.spec import PolicySpec
 
+CAMERA_SIZE = 256
+"""The published scripts' camera resolution: what a rollout renders for a policy that declares no camera size."""
 NUM_WAIT_STEPS = 10
 """Steps of :data:`WAIT_ACTION` the standard protocol runs after ``set_init_state`` before the policy acts."""
 WAIT_ACTION = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0)
@@ -38,8 +40,9 @@ class RolloutProtocol:
         max_steps: policy step limit for every suite; ``None`` takes each base suite's published limit
             (220 / 280 / 300 / 520, 400 for libero_90; PRO suites take their base suite's).
         action_horizon: steps of each predicted chunk that are executed open-loop before the policy is
-            queried again: the published CLAP / VLA-0 protocol executes the action format's whole chunk
-            (``representations.base.HORIZON``, 8); a policy must predict at least as many (``settle_protocol``).
+            queried again; a policy must predict at least as many (``settle_protocol``). None (the published CLAP /
+            VLA-0 protocol) executes the policy's whole chunk: its action format's horizon, read from the
+            checkpoint (``actions.HORIZON`` for a policy that declares none).
         replan_steps: overrides ``action_horizon`` (e.g. 5 as in openpi); ``None`` uses ``action_horizon``.
         ensemble: temporal ensembling (VLA-0's LIBERO protocol): the policy is queried at every step and the
             executed action is the weighted mean of every chunk that covers the step, the newest with weight 1
@@ -48,7 +51,9 @@ class RolloutProtocol:
         snap_gripper: with ``ensemble``, the executed gripper command (a weighted mean of the chunks' commands,
             between −1 and +1 where they disagree) is snapped to +1 (close) when positive, else −1 (open), as
             VLA-0's LIBERO evaluation does after averaging; without ``ensemble`` it changes nothing.
-        camera_size: square resolution of both camera frames.
+        camera_size: square resolution of both camera frames; None takes the one the checkpoint's demos were
+            recorded at (``DataMetadata.camera_size``; :data:`CAMERA_SIZE`, the published scripts' 256, when it
+            declares none).
         hard_reset: a new simulation on every reset (LIBERO's default and the standard scripts') instead of
             reusing it (the fast reset, cheaper; both timed in docs/performance.md, "Targets"). The fast reset
             gives the same placements and first frames, but the contact solver's warm start differs in its last
@@ -71,11 +76,11 @@ class RolloutProtocol:
     num_wait_steps: int = NUM_WAIT_STEPS
     wait_action: list[float] = field(default_factory=lambda: list(WAIT_ACTION))
     max_steps: int | None = None
-    action_horizon: int = HORIZON
+    action_horizon: int | None = None
     replan_steps: int | None = None
     ensemble: float | None = None
     snap_gripper: bool = True
-    camera_size: int = 256
+    camera_size: int | None = None
     hard_reset: bool = True
     perturbation_seed: int = 28
     instruction: str | None = None
@@ -87,13 +92,13 @@ class RolloutProtocol:
             raise ValueError(f"wait_action must have 7 entries, got {self.wait_action}")
         if self.max_steps is not None and self.max_steps < 1:
             raise ValueError(f"max_steps must be >= 1 or None, got {self.max_steps}")
-        if self.action_horizon < 1:
+        if self.action_horizon is not None and self.action_horizon < 1:
             raise ValueError(f"action_horizon must be >= 1, got {self.action_horizon}")
         if self.replan_steps is not None and self.replan_steps < 1:
             raise ValueError(f"replan_steps must be >= 1 or None, got {self.replan_steps}")
         if self.ensemble is not None and self.ensemble < 0:
             raise ValueError(f"ensemble (the older chunks' weight) must be >= 0 or None, got {self.ensemble}")
-        if self.camera_size < 8:
+        if self.camera_size is not None and self.camera_size < 8:
             raise ValueError(f"camera_size must be >= 8, got {self.camera_size}")
         if self.instruction is not None:
             check_convention(self.instruction, "protocol.instruction")
@@ -101,10 +106,13 @@ class RolloutProtocol:
 
     @property
     def steps_per_query(self) -> int:
-        """Chunk steps executed open-loop between two policy queries (1 with temporal ensembling)."""
+        """Chunk steps executed open-loop between two policy queries (1 with temporal ensembling; an unsettled
+        ``action_horizon``: the format's default chunk)."""
         if self.ensemble is not None:
             return 1
-        return self.replan_steps if self.replan_steps is not None else self.action_horizon
+        if self.replan_steps is not None:
+            return self.replan_steps
+        return self.action_horizon if self.action_horizon is not None else HORIZON
 
     def step_limit(self, suite: str) -> int:
         """Policy step limit of ``suite`` (wait steps not included)."""
@@ -121,9 +129,11 @@ def settle_protocol(
 
     The instruction convention is the protocol's when given, else the one the policy's training data declares
     (``policy.metadata.instruction``), else ``task_language``; a given one that differs from the declared one is
-    refused (a policy with metadata but no declared convention passes with a warning). A policy that predicts
-    fewer steps (a chunk policy's ``horizon``, a spec's ``metadata.horizon``) than the protocol executes per
-    query is refused.
+    refused (a policy with metadata but no declared convention passes with a warning). The camera size is the
+    protocol's when given, else the one of the policy's demos (``policy.metadata.camera_size``), else
+    :data:`CAMERA_SIZE`; the executed steps (``action_horizon``) the protocol's when given, else the policy's whole
+    chunk (``policy.horizon``: its action format's), else ``actions.HORIZON``. A policy that predicts fewer steps
+    than the protocol executes per query is refused.
 
     Args:
         protocol: the configured protocol.
@@ -146,9 +156,12 @@ def settle_protocol(
             f"--protocol.instruction {protocol.instruction}",
             stacklevel=1,  # one location: shown once, whether settled from the spec, the policy or both
         )
-    horizon = (
-        policy.horizon if isinstance(policy, ChunkPolicy) else None if metadata is None else metadata.horizon
-    )
+    horizon = None if policy is None else policy.horizon
+    if protocol.action_horizon is None:
+        protocol = dataclasses.replace(protocol, action_horizon=horizon or HORIZON)
+    if protocol.camera_size is None:
+        declared_size = None if metadata is None else metadata.camera_size
+        protocol = dataclasses.replace(protocol, camera_size=declared_size or CAMERA_SIZE)
     if horizon is not None and horizon < protocol.steps_per_query:
         raise ValueError(
             f"the policy predicts {horizon} steps per query but the protocol executes "
