@@ -17,8 +17,6 @@ model:
       size: small
   representation:
     class_path: clap_lightning.representations.ClapRepresentation
-    init_args:
-      horizon: 8
   optimizer:
     class_path: torch.optim.AdamW
     init_args:

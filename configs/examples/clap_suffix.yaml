@@ -8,7 +8,5 @@
 model:
   representation:
     class_path: clap_lightning.representations.ClapSuffixRepresentation
-    init_args:
-      horizon: 8
 trainer:
   default_root_dir: runs/clap_suffix

@@ -13,7 +13,6 @@ model:
   representation:
     class_path: clap_lightning.representations.ClapRepresentation
     init_args:
-      horizon: 8
       fixed_width: true
       # no system message: a constant prefix teaches a model trained from scratch nothing, and is a large share of
       # a sample's tokens (docs/learning.md, "Where a training step's time goes")

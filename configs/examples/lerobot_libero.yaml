@@ -18,7 +18,6 @@ model:
   representation:
     class_path: clap_lightning.representations.ClapRepresentation
     init_args:
-      horizon: 8
       mask_p_max: 0.4
   optimizer:
     class_path: torch.optim.AdamW

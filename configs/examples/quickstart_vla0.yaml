@@ -5,8 +5,6 @@
 model:
   representation:
     class_path: clap_lightning.representations.Vla0Representation
-    init_args:
-      horizon: 8
 trainer:
   default_root_dir: runs/quickstart_vla0
   callbacks:
