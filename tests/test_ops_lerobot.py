@@ -186,6 +186,7 @@ def test_reads_episodes_actions_tasks_and_frames(tmp_path, version, video):
         tolerance = 4 if video else 0  # lossy codec (< 5: neighbouring frames differ by 10)
         assert np.abs(agentview.astype(int) - frame(e, t, 0)).max() <= tolerance, (e, t)
         assert np.abs(wrist.astype(int) - frame(e, t, 1)).max() <= tolerance, (e, t)
+    assert source.camera_size() == 16  # as info.json declares the frames (the checkpoint records it)
 
 
 def test_statistics_from_data_or_meta_and_a_clear_error_without_them(tmp_path):
