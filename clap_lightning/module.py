@@ -111,15 +111,10 @@ class VLAModule(L.LightningModule):
         datamodule = getattr(self.trainer, "datamodule", None) if self._trainer is not None else None
         if datamodule is not None and hasattr(datamodule, "metadata"):
             metadata = datamodule.metadata()
-            if metadata.horizon != self.representation.horizon:
-                raise ValueError(
-                    f"data.horizon={metadata.horizon} differs from model.representation horizon="
-                    f"{self.representation.horizon}; set both to the same chunk length"
-                )
-            if metadata.stats.dim != self.representation.action_dim:
+            if metadata.stats.dim != self.representation.action_format.action_dim:
                 raise ValueError(
                     f"the data has {metadata.stats.dim}-D actions but model.representation.action_dim="
-                    f"{self.representation.action_dim}"
+                    f"{self.representation.action_format.action_dim}"
                 )
             if self.metadata is None:
                 self.metadata = metadata
@@ -131,7 +126,7 @@ class VLAModule(L.LightningModule):
 
     @property
     def discretizer(self) -> Discretizer:
-        return Discretizer(self._require_metadata().stats, self.representation.num_bins)
+        return self.representation.action_format.discretizer(self._require_metadata().stats)
 
     def collator(self, train: bool) -> Collator:
         metadata = self._require_metadata()

@@ -19,7 +19,6 @@ model:
   representation:
     class_path: clap_lightning.representations.ClapRepresentation
     init_args:
-      horizon: 8
       # a constant prefix teaches a model trained from scratch nothing (docs/learning.md)
       system_message: false
   # the tiny vocabulary's logits in one piece: no chunks recomputed in the backward
