@@ -218,28 +218,86 @@ class ConstrainedDecoder:
         """
         start = time.perf_counter()
         stats = self.stats = DecodeStats()
-        model, grammar = self.model, self.grammar
         input_ids, attention = inputs["input_ids"], inputs["attention_mask"]
         batch = input_ids.shape[0]
         device = input_ids.device
-        grammar.start(batch)
+        rows = self._start_rows(input_ids, attention, references)
+
+        cache = self.backbone.decoding_cache()
+        positions = self._prompt_positions(inputs)
+        logits, closed_rows = self._prefill(inputs, positions, cache)
+        self.backbone.start_recording(cache, self.feed_limit)
+        next_position = positions[..., -1] + 1  # (B,) or (planes, B)
+
+        choices = self._choose(logits[:, -1:], None, [[(0, self.grammar.allowed(b))] for b in range(batch)])
+        done = [False] * batch
+        self._draft_length = [
+            self.max_draft if r.reference else min(self.max_draft, max(self.min_draft, 4)) for r in rows
+        ]
+        pending = [self._commit(b, rows[b], choices[b][0], done) for b in range(batch)]
+        costs = PassCosts.of(self.model, batch) if self.cost_aware else None
+        while not all(done):
+            feeds, drafts, length = self._plan_feeds(rows, pending, done, costs)
+            ids, fresh = self._chunk_inputs(feeds, length, attention.dtype)
+            attention = torch.cat([attention, fresh.to(device)], dim=1)
+            reads = self._reads(pending, drafts, feeds)
+            closed_only = closed_rows is not None and not any(
+                isinstance(s, Free) for row in reads for _, s in row
+            )
+            tick = time.perf_counter()
+            logits, closed = self._verify(
+                ids.to(device),
+                attention,
+                next_position[..., None] + torch.arange(length, device=device),
+                cache,
+                closed_rows if closed_only else None,
+            )
+            choices = self._choose(logits, closed, reads)
+            if costs is not None:  # the choices read the logits on the host: the pass has finished
+                costs.record(length, time.perf_counter() - tick)
+            kept = [0] * batch
+            pending_next: list[list[int]] = [[] for _ in range(batch)]
+            for b in range(batch):
+                if feeds[b]:
+                    accepted, pending_next[b] = self._accept(b, rows[b], drafts[b], choices[b], done, costs)
+                    kept[b] = len(pending[b]) + accepted
+            pending = pending_next
+            attention = self._roll_back(cache, attention, [length - k for k in kept])
+            next_position = next_position + torch.tensor(kept, device=device)
+        stats.generated_tokens = sum(len(r.tokens) for r in rows)
+        stats.seconds = time.perf_counter() - start
+        return [r.tokens for r in rows]
+
+    # -- the loop's steps -------------------------------------------------------------------------------
+    def _start_rows(
+        self, input_ids: torch.Tensor, attention: torch.Tensor, references: list[list[int] | None] | None
+    ) -> list[RowHistory]:
+        """Start the grammar on the batch and each row's history: its prompt, its reference and the grammar
+        states along that reference."""
+        batch = input_ids.shape[0]
+        self.grammar.start(batch)
         references = references if references is not None else [None] * batch
         if len(references) != batch:
             raise ValueError(f"references: {len(references)} entries for a batch of {batch}")
-        rows = [
+        return [
             RowHistory(
                 prompt=input_ids[b][attention[b].bool()].tolist(),
                 reference=list(ref) if ref else None,
-                reference_states=grammar.walk(list(ref)) if ref else None,
+                reference_states=self.grammar.walk(list(ref)) if ref else None,
             )
             for b, ref in enumerate(references)
         ]
 
-        cache = self.backbone.decoding_cache()
-        positions = self._prompt_positions(inputs)
+    def _prefill(
+        self, inputs: dict[str, torch.Tensor], positions: torch.Tensor, cache
+    ) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor | None] | None]:
+        """The prompt's forward pass (eager, its last position's logits) and this call's rows of the closed
+        vocabulary in the LM head (weight, bias), or None where the full head is kept.
+
+        The first prefill of a model also checks that its last hidden state is what its head reads."""
         head = self._head()
         check = head is not None and _HEAD_CHECK_ATTRIBUTE not in self.model.__dict__
-        out = model(
+        out = self.model(
             **inputs,
             position_ids=positions,
             cache=cache,
@@ -247,126 +305,132 @@ class ConstrainedDecoder:
             logits_to_keep=1,
             **({"output_hidden_states": True} if check else {}),
         )
-        stats.forward_passes += 1
+        self.stats.forward_passes += 1
         if check:
             self.model.__dict__[_HEAD_CHECK_ATTRIBUTE] = _feeds_head(
                 head, out.hidden_states[-1][:, -1:], out.logits
             )
-        if head is not None and not self.model.__dict__[_HEAD_CHECK_ATTRIBUTE]:
-            head = None
-        # this call's rows of the closed vocabulary (the weights may change between calls, e.g. in training)
-        closed_weight = None if head is None else head.weight[self._closed_index.to(head.weight.device)]
-        closed_bias = (
-            None if head is None or head.bias is None else head.bias[self._closed_index.to(head.bias.device)]
-        )
-        keep = self.feed_limit
-        self.backbone.start_recording(cache, keep)
-        next_position = positions[..., -1] + 1  # (B,) or (planes, B)
+        if head is None or not self.model.__dict__[_HEAD_CHECK_ATTRIBUTE]:
+            return out.logits, None
+        # read per call: the weights may change between calls (e.g. in training)
+        weight = head.weight[self._closed_index.to(head.weight.device)]
+        bias = None if head.bias is None else head.bias[self._closed_index.to(head.bias.device)]
+        return out.logits, (weight, bias)
 
-        choices = self._choose(out.logits[:, -1:], None, [[(0, grammar.allowed(b))] for b in range(batch)])
-        pending: list[list[int]] = []
-        done = [False] * batch
-        self._draft_length = [
-            self.max_draft if r.reference else min(self.max_draft, max(self.min_draft, 4)) for r in rows
-        ]
-        for b in range(batch):
-            pending.append(self._commit(b, rows[b], choices[b][0], done))
-        costs = PassCosts.of(model, batch) if self.cost_aware else None
-        while not all(done):
-            drafts = [[] if done[b] else self._draft(b, rows[b]) for b in range(batch)]
-            if costs is not None:
-                drafts = [
-                    d[: worth_drafting(costs, len(pending[b]), len(d), costs.acceptance)]
-                    for b, d in enumerate(drafts)
-                ]
-            feeds = [pending[b] + drafts[b] for b in range(batch)]
-            length = min(max(len(f) for f in feeds), keep)
-            feeds = [f[:length] for f in feeds]
-            drafts = [feeds[b][len(pending[b]) :] for b in range(batch)]
-            if self.compile:  # a few fixed widths: the padding is rolled back as rejected tokens
-                length = next((w for w in COMPILE_WIDTHS if w >= length and w <= keep), keep)
-            ids = torch.full((batch, length), self.pad, dtype=torch.long)
-            fresh = torch.zeros((batch, length), dtype=attention.dtype)
-            for b, feed in enumerate(feeds):
-                ids[b, : len(feed)] = torch.tensor(feed, dtype=torch.long)
-                fresh[b, : len(feed)] = 1
-            attention = torch.cat([attention, fresh.to(device)], dim=1)
-            step = torch.arange(length, device=device)
-            # Logit rows to read: the last pending token's (predicts the first draft) and each draft token's.
-            reads = [
-                [len(pending[b]) - 1 + j for j in range(len(drafts[b]) + 1)] if feeds[b] else []
-                for b in range(batch)
+    def _plan_feeds(
+        self, rows: list[RowHistory], pending: list[list[int]], done: list[bool], costs: PassCosts | None
+    ) -> tuple[list[list[int]], list[list[int]], int]:
+        """What each row feeds the next pass (its pending tokens, then its draft, cut to what pays for itself
+        and to the feed limit), the drafts kept in it, and the chunk width (a compile width when compiled)."""
+        batch = len(rows)
+        drafts = [[] if done[b] else self._draft(b, rows[b]) for b in range(batch)]
+        if costs is not None:
+            drafts = [
+                d[: worth_drafting(costs, len(pending[b]), len(d), costs.acceptance)]
+                for b, d in enumerate(drafts)
             ]
-            # The choices depend on the grammar state at each drafted position: walk the drafts on a copy.
-            states = [self._states_along(b, drafts[b]) if feeds[b] else [] for b in range(batch)]
-            closed_only = closed_weight is not None and not any(
-                isinstance(s, Free) for row in states for s in row
+        feeds = [pending[b] + drafts[b] for b in range(batch)]
+        length = min(max(len(f) for f in feeds), self.feed_limit)
+        feeds = [f[:length] for f in feeds]
+        drafts = [feeds[b][len(pending[b]) :] for b in range(batch)]
+        if self.compile:  # a few fixed widths: the padding is rolled back as rejected tokens
+            length = next(
+                (w for w in COMPILE_WIDTHS if w >= length and w <= self.feed_limit), self.feed_limit
             )
-            tick = time.perf_counter()
-            out = self._forward(
-                input_ids=ids.to(device),
-                attention_mask=attention,
-                position_ids=next_position[..., None] + step,
-                cache=cache,
-                use_cache=True,
-                **(
-                    {"logits_to_keep": _NO_POSITIONS.to(device), "output_hidden_states": True}
-                    if closed_only
-                    else {}
-                ),
-            )
-            stats.forward_passes += 1
-            kept = [0] * batch
-            pending_next: list[list[int]] = [[] for _ in range(batch)]
-            if closed_only:
-                stats.closed_head_passes += 1
-                closed = torch.nn.functional.linear(out.hidden_states[-1], closed_weight, closed_bias)
-                logits = None
-            else:
-                closed, logits = None, out.logits
-            choices = self._choose(
-                logits,
-                closed,
-                [[(r, s) for r, s in zip(reads[b], states[b], strict=False)] for b in range(batch)],
-            )
-            if costs is not None:  # the choices read the logits on the host: the pass has finished
-                costs.record(length, time.perf_counter() - tick)
-            for b in range(batch):
-                if not feeds[b]:
-                    continue
-                kept[b] = len(pending[b])
-                stats.drafted_tokens += len(drafts[b])
-                accepted = 0
-                for j, choice in enumerate(choices[b]):
-                    if j < len(drafts[b]) and choice == drafts[b][j] and not done[b]:
-                        self._commit(b, rows[b], choice, done, chain=False)
-                        stats.accepted_tokens += 1
-                        kept[b] += 1
-                        accepted += 1
-                        continue
-                    if not done[b]:
-                        pending_next[b] = self._commit(b, rows[b], choice, done)
-                    break
-                if drafts[b]:
-                    if costs is not None:
-                        costs.observe(accepted, len(drafts[b]))
-                    full = accepted == len(drafts[b])
-                    grown = self._draft_length[b] + 2 if full else accepted + 1
-                    self._draft_length[b] = min(self.max_draft, max(self.min_draft, grown))
-            pending = pending_next
-            rejected = [length - k for k in kept]
-            # compiled: strides are guarded, so views left by crops would recompile
-            self.backbone.rollback(cache, rejected, contiguous=self.compile)
-            # The attention layers dropped the last min(rejected) entries; the rest of each row's become holes.
-            low = min(rejected)
-            attention = attention[:, : attention.shape[1] - low].clone()
-            for b, r in enumerate(rejected):
-                if r > low:
-                    attention[b, attention.shape[1] - (r - low) :] = 0
-            next_position = next_position + torch.tensor(kept, device=device)
-        stats.generated_tokens = sum(len(r.tokens) for r in rows)
-        stats.seconds = time.perf_counter() - start
-        return [r.tokens for r in rows]
+        return feeds, drafts, length
+
+    def _chunk_inputs(
+        self, feeds: list[list[int]], length: int, dtype: torch.dtype
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The pass's input ids (each row's feed, then padding) and their attention columns (1 where fed)."""
+        ids = torch.full((len(feeds), length), self.pad, dtype=torch.long)
+        fresh = torch.zeros((len(feeds), length), dtype=dtype)
+        for b, feed in enumerate(feeds):
+            ids[b, : len(feed)] = torch.tensor(feed, dtype=torch.long)
+            fresh[b, : len(feed)] = 1
+        return ids, fresh
+
+    def _reads(self, pending: list[list[int]], drafts: list[list[int]], feeds: list[list[int]]) -> list[list]:
+        """Per row, the (chunk position, allowed tokens) pairs the pass is read at: the last pending token's
+        (it predicts the first draft token) and each draft token's, with the grammar's allowed set there (the
+        drafts walked on a copy of the grammar state); none for a row that feeds nothing."""
+        reads = []
+        for b in range(len(feeds)):
+            positions = [len(pending[b]) - 1 + j for j in range(len(drafts[b]) + 1)] if feeds[b] else []
+            states = self._states_along(b, drafts[b]) if feeds[b] else []
+            reads.append([(r, s) for r, s in zip(positions, states, strict=False)])
+        return reads
+
+    def _verify(
+        self,
+        ids: torch.Tensor,
+        attention: torch.Tensor,
+        position_ids: torch.Tensor,
+        cache,
+        closed_rows: tuple[torch.Tensor, torch.Tensor | None] | None,
+    ) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+        """One verification pass over the chunk: the full logits, or with ``closed_rows`` the closed
+        vocabulary's logits only (the LM head skipped, its rows applied to the last hidden state)."""
+        out = self._forward(
+            input_ids=ids,
+            attention_mask=attention,
+            position_ids=position_ids,
+            cache=cache,
+            use_cache=True,
+            **(
+                {"logits_to_keep": _NO_POSITIONS.to(ids.device), "output_hidden_states": True}
+                if closed_rows is not None
+                else {}
+            ),
+        )
+        self.stats.forward_passes += 1
+        if closed_rows is None:
+            return out.logits, None
+        self.stats.closed_head_passes += 1
+        return None, torch.nn.functional.linear(out.hidden_states[-1], *closed_rows)
+
+    def _accept(
+        self,
+        b: int,
+        row: RowHistory,
+        draft: list[int],
+        choices: list[int],
+        done: list[bool],
+        costs: PassCosts | None,
+    ) -> tuple[int, list[int]]:
+        """Keep the longest draft prefix the model's choices agree with, commit the model's own token after it
+        and adapt the row's draft length. Returns the accepted count and the tokens the next pass feeds."""
+        self.stats.drafted_tokens += len(draft)
+        accepted, pending = 0, []
+        for j, choice in enumerate(choices):
+            if j < len(draft) and choice == draft[j] and not done[b]:
+                self._commit(b, row, choice, done, chain=False)
+                self.stats.accepted_tokens += 1
+                accepted += 1
+                continue
+            if not done[b]:
+                pending = self._commit(b, row, choice, done)
+            break
+        if draft:
+            if costs is not None:
+                costs.observe(accepted, len(draft))
+            grown = self._draft_length[b] + 2 if accepted == len(draft) else accepted + 1
+            self._draft_length[b] = min(self.max_draft, max(self.min_draft, grown))
+        return accepted, pending
+
+    def _roll_back(self, cache, attention: torch.Tensor, rejected: list[int]) -> torch.Tensor:
+        """Drop each row's rejected tokens from the cache; returns the attention mask to go on with.
+
+        The attention layers drop the last ``min(rejected)`` entries of every row; a row's further rejected
+        entries stay in the cache as holes, masked out."""
+        # compiled: strides are guarded, so views left by crops would recompile
+        self.backbone.rollback(cache, rejected, contiguous=self.compile)
+        low = min(rejected)
+        attention = attention[:, : attention.shape[1] - low].clone()
+        for b, r in enumerate(rejected):
+            if r > low:
+                attention[b, attention.shape[1] - (r - low) :] = 0
+        return attention
 
     # -- pieces -----------------------------------------------------------------------------------------
     def _prompt_positions(self, inputs: dict[str, torch.Tensor]) -> torch.Tensor:
