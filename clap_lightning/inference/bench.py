@@ -13,6 +13,7 @@ import json
 import resource
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import torch
@@ -64,10 +65,6 @@ def bench_policy(
             random weights, whose digits-only text ends anywhere); off, it ends where the model writes its end.
         label: what the report names as the checkpoint.
     """
-    from transformers import LogitsProcessorList
-
-    from clap_lightning.decoding import greedy_generate
-
     device = str(next(policy.backbone.model.parameters()).device)
     count = warmup + queries
     if stride < 1:
@@ -78,9 +75,50 @@ def bench_policy(
     batches = [observations[i * batch_size : (i + 1) * batch_size] for i in range(count)]
     inputs = [policy.prompt_inputs(b) for b in batches]
     model = policy.backbone.model
+    paths = _decoding_paths(policy, equal_lengths)
+    if methods is not None:
+        unknown = sorted(set(methods) - set(paths))
+        if unknown:
+            raise ValueError(f"bench methods {unknown} are not among {list(paths)}")
+        paths = {n: run for n, run in paths.items() if n in methods or n == REFERENCE}
+    results, outputs = _take_turns(paths, inputs, warmup, device)
+    reference = outputs[REFERENCE]
+    baseline = baseline_method(results)
+    for name, result in results.items():
+        result["identical_to_grammar_generate"] = outputs[name] == reference
+        result["latency_ratio"] = result["latency_s"] / results[baseline]["latency_s"]
+        result["passes_per_token"] = result["forward_passes"] / max(result["generated_tokens"], 1)
+    report = {
+        "checkpoint": label,
+        "device": str(next(model.parameters()).device),
+        "threads": torch.get_num_threads(),
+        "queries": queries,
+        "warmup": warmup,
+        "batch_size": batch_size,
+        "stride": stride,
+        "start": start,
+        "compile": policy.compile,
+        "representation": type(policy.representation).__name__,
+        "baseline": baseline,
+        "methods": results,
+        "integer_predictability": integer_predictability(policy, reference),
+    }
+    _print(report)
+    if output:
+        Path(output).write_text(json.dumps(report, indent=2))
+    return report
+
+
+def _decoding_paths(policy, equal_lengths: bool) -> dict[str, Callable]:
+    """The decoding paths by name, each ``(inputs, previous rows, query index) -> (rows, forward passes)``;
+    the reference (``generate+grammar``) first, since plain ``generate`` with ``equal_lengths`` reads its
+    lengths. Plain ``generate`` reports its longest row's length as its passes (one per token)."""
+    from transformers import LogitsProcessorList
+
+    from clap_lightning.decoding import greedy_generate
+
     ids = policy.ids
     digits = DigitsOnlyProcessor([*ids.digits, ids.space, ids.eos])
-
     reference_lengths: list[int] = []  # per query, from generate+grammar (which runs first)
 
     def plain_generate(x, processor, query):
@@ -111,7 +149,7 @@ def bench_policy(
             policy.closed_head = kept
         return rows, policy.last_stats.forward_passes
 
-    paths = {
+    return {
         REFERENCE: grammar_generate,
         DIGITS: lambda x, prev, query: plain_generate(x, digits, query),
         "fast (cold)": lambda x, prev, query: fast(x, prev, False),
@@ -119,13 +157,16 @@ def bench_policy(
         # the LM head over the whole vocabulary in every pass: what the closed head saves, side by side
         "fast (cold), full head": lambda x, prev, query: fast(x, prev, False, closed_head=False),
     }
-    if methods is not None:
-        unknown = sorted(set(methods) - set(paths))
-        if unknown:
-            raise ValueError(f"bench methods {unknown} are not among {list(paths)}")
-        paths = {n: run for n, run in paths.items() if n in methods or n == REFERENCE}
-    # The methods take turns query by query, so that a machine that speeds up or slows down (other processes,
-    # clocks) shifts every method alike and the ratios stay side by side.
+
+
+def _take_turns(
+    paths: dict[str, Callable], inputs: list[dict], warmup: int, device: str
+) -> tuple[dict[str, dict], dict[str, list]]:
+    """Run every path on every query, the paths taking turns query by query, so that a machine that speeds up
+    or slows down (other processes, clocks) shifts every path alike and the ratios stay side by side.
+
+    Returns per path its means over the queries after ``warmup`` (latency, tokens, passes, tokens per second)
+    and its peak memory, and per path its rows of each of those queries."""
     previous = {name: None for name in paths}
     latencies = {name: [] for name in paths}
     passes = {name: [] for name in paths}
@@ -157,31 +198,7 @@ def bench_policy(
         }
         for name in paths
     }
-    reference = outputs[REFERENCE]
-    baseline = baseline_method(results)
-    for name, result in results.items():
-        result["identical_to_grammar_generate"] = outputs[name] == reference
-        result["latency_ratio"] = result["latency_s"] / results[baseline]["latency_s"]
-        result["passes_per_token"] = result["forward_passes"] / max(result["generated_tokens"], 1)
-    report = {
-        "checkpoint": label,
-        "device": str(next(model.parameters()).device),
-        "threads": torch.get_num_threads(),
-        "queries": queries,
-        "warmup": warmup,
-        "batch_size": batch_size,
-        "stride": stride,
-        "start": start,
-        "compile": policy.compile,
-        "representation": type(policy.representation).__name__,
-        "baseline": baseline,
-        "methods": results,
-        "integer_predictability": integer_predictability(policy, reference),
-    }
-    _print(report)
-    if output:
-        Path(output).write_text(json.dumps(report, indent=2))
-    return report
+    return results, outputs
 
 
 def baseline_method(results: dict) -> str:
