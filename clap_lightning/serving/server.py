@@ -76,12 +76,11 @@ def create_app(
     from fastapi import Depends, FastAPI, Request
     from fastapi.responses import JSONResponse
     from fastapi.security import HTTPBearer
-    from starlette.requests import ClientDisconnect
 
     from clap_lightning.serving.batching import BatchingQueue
     from clap_lightning.serving.schema import ERRORS, ActRequest, ActResponse, Health
 
-    # Declared for the OpenAPI page (the lock on /act and /info); the check itself is `unauthorized` below,
+    # Declared for the OpenAPI page (the lock on /act and /info); the check itself is `_unauthorized`,
     # so that a refusal keeps this API's error body.
     bearer = HTTPBearer(auto_error=False, description="serve --token / $CLAP_LIGHTNING_TOKEN")
 
@@ -114,27 +113,13 @@ def create_app(
     def refuse(status: int, message: str) -> JSONResponse:
         return JSONResponse({"error": message}, status_code=status)
 
-    def unauthorized(request: Request) -> JSONResponse | None:
-        if token is None:
-            return None
-        header = request.headers.get("authorization", "")
-        scheme, _, value = header.partition(" ")
-        if scheme.lower() != "bearer" or not hmac.compare_digest(value.strip().encode(), token.encode()):
-            reason = "missing" if not header else "wrong"
-            return JSONResponse(
-                {"error": f"{reason} bearer token (send 'Authorization: Bearer <token>')"},
-                status_code=401,
-                headers={"WWW-Authenticate": "Bearer"},
-            )
-        return None
-
     @app.get("/health", response_model=Health)
     async def health() -> dict:
         return {"status": "ok", "queued": batches.queued, "served": batches.served}
 
     @app.get("/info", responses={401: ERRORS[401]}, dependencies=[Depends(bearer)])
     async def info(request: Request):
-        if (denied := unauthorized(request)) is not None:
+        if (denied := _unauthorized(request, token)) is not None:
             return denied
         return policy_info(policy, fingerprint)
 
@@ -152,26 +137,10 @@ def create_app(
     )
     async def act(request: Request):
         received = time.perf_counter()
-        if (denied := unauthorized(request)) is not None:
+        if (denied := _unauthorized(request, token)) is not None:
             return denied
-        declared = request.headers.get("content-length")
-        if declared is not None and declared.isdigit() and int(declared) > limit:
-            return refuse(413, f"request body of {int(declared)} bytes exceeds {limit} (serve --max_body_mb)")
-        body = b""
         try:
-            async for piece in request.stream():
-                body += piece
-                if len(body) > limit:
-                    return refuse(413, f"request body exceeds {limit} bytes (serve --max_body_mb)")
-        except ClientDisconnect:  # hung up mid-body: nobody reads an answer, and it is no server error
-            log.info("a client hung up after %d bytes of its /act body", len(body))
-            return refuse(400, "the client disconnected before its body ended")
-        try:
-            payload = json.loads(body)
-        except (json.JSONDecodeError, UnicodeDecodeError) as error:
-            return refuse(400, f"the body is not valid JSON ({error})")
-        try:
-            observation, stream = parse_request(payload, state_dim)
+            observation, stream = parse_request(await _read_json_body(request, limit), state_dim)
         except RequestError as error:
             return refuse(error.status, str(error))
         try:
@@ -185,3 +154,47 @@ def create_app(
         return result
 
     return app
+
+
+def _unauthorized(request, token: str | None):
+    """The 401 answer to a request without the bearer ``token`` (compared in constant time), None when it has it
+    or no token is set."""
+    from fastapi.responses import JSONResponse
+
+    if token is None:
+        return None
+    header = request.headers.get("authorization", "")
+    scheme, _, value = header.partition(" ")
+    if scheme.lower() != "bearer" or not hmac.compare_digest(value.strip().encode(), token.encode()):
+        reason = "missing" if not header else "wrong"
+        return JSONResponse(
+            {"error": f"{reason} bearer token (send 'Authorization: Bearer <token>')"},
+            status_code=401,
+            headers={"WWW-Authenticate": "Bearer"},
+        )
+    return None
+
+
+async def _read_json_body(request, limit: int):
+    """The request body parsed as JSON; ``RequestError`` 413 past ``limit`` bytes (declared or streamed), 400 when
+    the client hangs up mid-body or the body is not JSON."""
+    from starlette.requests import ClientDisconnect
+
+    declared = request.headers.get("content-length")
+    if declared is not None and declared.isdigit() and int(declared) > limit:
+        raise RequestError(
+            413, f"request body of {int(declared)} bytes exceeds {limit} (serve --max_body_mb)"
+        )
+    body = b""
+    try:
+        async for piece in request.stream():
+            body += piece
+            if len(body) > limit:
+                raise RequestError(413, f"request body exceeds {limit} bytes (serve --max_body_mb)")
+    except ClientDisconnect:  # hung up mid-body: nobody reads an answer, and it is no server error
+        log.info("a client hung up after %d bytes of its /act body", len(body))
+        raise RequestError(400, "the client disconnected before its body ended") from None
+    try:
+        return json.loads(body)
+    except (json.JSONDecodeError, UnicodeDecodeError) as error:
+        raise RequestError(400, f"the body is not valid JSON ({error})") from error
