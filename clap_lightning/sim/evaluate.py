@@ -111,28 +111,13 @@ def run_evaluation(
     if num_workers < 0:
         raise ValueError(f"num_workers must be >= 0, got {num_workers}")
     protocol = settle_protocol(protocol if protocol is not None else RolloutProtocol(), policy.declared)
-    renderer = None
-    if env_factory is None:
-        from clap_lightning.sim.env import select_renderer
-
-        renderer = select_renderer()  # workers inherit MUJOCO_GL
-        env_factory = libero_env
-    else:
-        renderer = getattr(env_factory, "renderer", "custom")
+    env_factory, renderer = _environment(env_factory)
     generated = {}
     if env_factory is libero_env:  # generated LIBERO-PRO suites: built and checked once, before any worker
         from clap_lightning.sim.validity import prepare_suites
 
         generated = prepare_suites(keys, protocol, progress=progress)
-    specs = {suite: entry["spec"] for suite, entry in generated.items()}
-    fingerprint = protocol_fingerprint(protocol, renderer, keys, specs)
-    header = {"policy": policy.record, "fingerprint": fingerprint}
-    if generated:
-        # task ids as strings, as the JSON file holds them
-        header["validity"] = {
-            suite: {str(task_id): check for task_id, check in entry["tasks"].items()}
-            for suite, entry in generated.items()
-        }
+    header = _results_header(policy, protocol, keys, renderer, generated)
     shards = Shards.from_environment()
     if shards.distributed:
         if overwrite and shards.rank == 0:
@@ -167,16 +152,51 @@ def run_evaluation(
 
             _run(policy, protocol, todo, shards, num_workers, env_factory, record_video, on_result)
     if shards.distributed:
-        shards.join()  # every shard is in its part file
-        if shards.rank == 0:
-            _read_parts(results, shards, output, header)
-            _finish(results, keys, output, progress)
-            for path in shards.part_paths(output):
-                path.unlink()
-        shards.join()  # the merged file is written
-        shards.leave()
-        return json.loads(Path(output).read_text())
+        return _merge_parts(results, shards, keys, output, header, progress)
     return _finish(results, keys, output, progress)
+
+
+def _environment(env_factory: EnvFactory | None) -> tuple[EnvFactory, str]:
+    """The env factory to run (None: the LIBERO env) and the renderer the fingerprint names: the one selected
+    for LIBERO (workers inherit its ``MUJOCO_GL``), else the factory's own ``renderer`` or ``"custom"``."""
+    if env_factory is None:
+        from clap_lightning.sim.env import select_renderer
+
+        return libero_env, select_renderer()
+    return env_factory, getattr(env_factory, "renderer", "custom")
+
+
+def _results_header(
+    policy: EvaluatedPolicy, protocol: RolloutProtocol, keys: list[Key], renderer: str, generated: dict
+) -> dict:
+    """The results file's header: the policy's record, the fingerprint of the protocol, renderer, selection and
+    generated suites' specs, and the generated suites' validity checks."""
+    specs = {suite: entry["spec"] for suite, entry in generated.items()}
+    fingerprint = protocol_fingerprint(protocol, renderer, keys, specs)
+    header = {"policy": policy.record, "fingerprint": fingerprint}
+    if generated:
+        # task ids as strings, as the JSON file holds them
+        header["validity"] = {
+            suite: {str(task_id): check for task_id, check in entry["tasks"].items()}
+            for suite, entry in generated.items()
+        }
+    return header
+
+
+def _merge_parts(
+    results: ResultsFile, shards: Shards, keys: list[Key], output: str, header: dict, progress: bool
+) -> dict:
+    """Once every rank has written its part file, rank 0 merges the parts into ``output`` and removes them;
+    every rank returns the merged file."""
+    shards.join()  # every shard is in its part file
+    if shards.rank == 0:
+        _read_parts(results, shards, output, header)
+        _finish(results, keys, output, progress)
+        for path in shards.part_paths(output):
+            path.unlink()
+    shards.join()  # the merged file is written
+    shards.leave()
+    return json.loads(Path(output).read_text())
 
 
 def _run(policy: EvaluatedPolicy, protocol, todo, shards, num_workers, env_factory, record_video, on_result):
