@@ -212,7 +212,7 @@ def episode_loop(
     with its message in ``error``.
     """
     start = time.perf_counter()
-    wait, per_query = protocol.num_wait_steps, protocol.steps_per_query
+    wait = protocol.num_wait_steps
     total = protocol.step_limit(env.suite) + wait
     wait_action = np.asarray(protocol.wait_action, dtype=np.float64)
     result = EpisodeResult(env.suite, env.task_id, episode, success=False, steps=0)
@@ -239,17 +239,8 @@ def episode_loop(
                         raw = {**raw, **env.render_observation()}
                     observation = env.to_observation(raw) if needs_images else None
                     answer = yield Query(observation, raw, t, succeeded=extra is not None)
-                    note = None
-                    if isinstance(answer, tuple):
-                        answer, note = answer
-                    chunk = _as_chunk(answer)
+                    queue, note = _queued_actions(answer, ensemble, protocol)
                     result.queries += 1
-                    if ensemble is not None:
-                        ensemble.add(chunk)
-                        chunk = ensemble.action()[None]
-                        if protocol.snap_gripper:
-                            chunk = snap_gripper(chunk)
-                    queue = list(chunk[:per_query])
                     if record_video:
                         result.notes.append({"step": t, "chunk": np.asarray(queue).tolist(), **(note or {})})
                 action = queue.pop(0)
@@ -285,6 +276,24 @@ def episode_loop(
     if record_video and frames:
         result.video = np.stack(frames)
     return result
+
+
+def _queued_actions(
+    answer: Any, ensemble: TemporalEnsemble | None, protocol: RolloutProtocol
+) -> tuple[list[np.ndarray], dict | None]:
+    """The actions one answer of the policy queues, and the note it came with (an answer may be a
+    ``(chunk, note)`` pair): its chunk checked, with ``protocol.ensemble`` the ensemble's action (its gripper
+    snapped with ``protocol.snap_gripper``), at most ``protocol.steps_per_query`` of them."""
+    note = None
+    if isinstance(answer, tuple):
+        answer, note = answer
+    chunk = _as_chunk(answer)
+    if ensemble is not None:
+        ensemble.add(chunk)
+        chunk = ensemble.action()[None]
+        if protocol.snap_gripper:
+            chunk = snap_gripper(chunk)
+    return list(chunk[: protocol.steps_per_query]), note
 
 
 def _video_frame(env: EnvLike, raw: dict) -> np.ndarray:
