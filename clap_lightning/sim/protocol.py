@@ -14,15 +14,20 @@ from typing import TYPE_CHECKING
 from clap_lightning.policy_interface import ChunkPolicy
 from clap_lightning.representations.base import HORIZON
 from clap_lightning.sim.instruction import TASK_LANGUAGE, check_convention
-from clap_lightning.sim.suites import SUITES, Suite, check_init_states, check_task_ids
+from clap_lightning.sim.suites import DEFAULT_SUITES, SUITES, Suite, check_init_states, check_task_ids
 
 if TYPE_CHECKING:
     from clap_lightning.spec import PolicySpec
+
+Key = tuple[str, int, int]
+"""An episode: ``(suite, task_id, init state)``; init state ``i`` with the ``i``-th placement of the seeded stream."""
 
 NUM_WAIT_STEPS = 10
 """Steps of :data:`WAIT_ACTION` the standard protocol runs after ``set_init_state`` before the policy acts."""
 WAIT_ACTION = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0)
 """Do nothing with the gripper open: lets the objects settle after the init state is set."""
+EPISODES_PER_TASK = 50
+"""Init states every task of the standard protocol runs (0 .. 49): what a selection without a count runs."""
 
 
 @dataclass
@@ -114,6 +119,52 @@ class RolloutProtocol:
         return dataclasses.asdict(self)
 
 
+@dataclass
+class EpisodeSelection:
+    """Which episodes run: the suites, their tasks and the init states of every task.
+
+    A None field means every task of each suite, or every init state (0 .. 49, the comparable protocol),
+    wherever the selection is used; a caller with a smaller default (the rollout callback) writes it out as a
+    whole selection.
+
+    Args:
+        suites: suites to run, e.g. libero_spatial, libero_goal_swap (LIBERO-PRO: <suite>_lan/_object/_swap/_task);
+            generated LIBERO-PRO suites: the environment dimension ``<suite>_env`` and combinations of env, swap,
+            object and lan such as ``libero_goal+env+swap``, built on first use from
+            ``protocol.perturbation_seed`` into the cache (``$CLAP_LIGHTNING_CACHE``, default
+            ``~/.cache/clap_lightning``), each task checked once with the scripted expert and a still robot;
+            the installed package's other suites with their files (``libero_spatial_with_mug``, ...).
+        task_ids: task indices to run in every suite; None runs all.
+        episodes_per_task: init states ``0 .. N - 1`` of every task; None: all 50, or ``init_states``.
+        init_states: the init states of every task instead, a list (``[30, 31]``) or a range ``"30:50"``
+            (30 .. 49; quoted in YAML, which reads a bare 30:50 as the number 1850); episode ``i`` is init state
+            ``i`` with the ``i``-th placement of the seeded stream whichever others run. A results file is
+            resumed only by a selection holding all its init states.
+
+    ``evaluate`` and ``LiberoRolloutCallback`` take it whole (``--selection.suites '[libero_goal]'``, or a
+    ``selection:`` mapping in YAML); it is checked against the suite table when it is made, before any env is
+    built.
+    """
+
+    suites: list[str] = field(default_factory=lambda: list(DEFAULT_SUITES))
+    task_ids: list[int] | None = None
+    episodes_per_task: int | None = None
+    init_states: list[int] | str | int | None = None
+
+    def __post_init__(self) -> None:
+        self.suites = list(self.suites)
+        self.task_ids = None if self.task_ids is None else list(self.task_ids)
+        validate_selection(self.suites, self.task_ids, self.selected_init_states())
+
+    def selected_init_states(self) -> list[int]:
+        """The init states every task runs (``select_init_states``)."""
+        return select_init_states(self.init_states, self.episodes_per_task)
+
+    def keys(self) -> list[Key]:
+        """Every episode of the selection, grouped by task (``episode_keys``)."""
+        return episode_keys(self.suites, self.task_ids, self.selected_init_states())
+
+
 def settle_protocol(
     protocol: RolloutProtocol, policy: ChunkPolicy | PolicySpec | None = None
 ) -> RolloutProtocol:
@@ -158,7 +209,9 @@ def settle_protocol(
 
 
 def select_init_states(
-    init_states: list[int] | str | int | None = None, episodes_per_task: int | None = None, default: int = 50
+    init_states: list[int] | str | int | None = None,
+    episodes_per_task: int | None = None,
+    default: int = EPISODES_PER_TASK,
 ) -> list[int]:
     """The init states a selection runs in every task: ``init_states`` (a list, or a range ``"start:stop"``:
     ``"30:50"`` is 30 .. 49), else ``0 .. episodes_per_task - 1``, else ``0 .. default - 1``. Episode ``i``
@@ -217,9 +270,7 @@ def validate_selection(suites: list[str], task_ids: list[int] | None, init_state
         entry.check_available(task_ids if task_ids is not None else range(entry.num_tasks))
 
 
-def episode_keys(
-    suites: list[str], task_ids: list[int] | None, init_states: list[int]
-) -> list[tuple[str, int, int]]:
+def episode_keys(suites: list[str], task_ids: list[int] | None, init_states: list[int]) -> list[Key]:
     """All ``(suite, task_id, init state)`` of a selection, grouped by task (one env per task); the third entry
     is the episode: init state ``i`` with the ``i``-th placement of the seeded stream."""
     validate_selection(suites, task_ids, init_states)

@@ -1,10 +1,11 @@
-"""``evaluate`` across processes (``torchrun``, ``srun``): each rank runs its shard, rank 0 merges one file.
+"""Episodes across processes (``torchrun``, ``srun``, a DDP trainer): each rank runs its shard, then every rank's
+records are gathered (``Shards.gather``).
 
-Each rank writes its episodes to its own resumable part file beside the output (``<stem>.part<rank>.json``);
-after a barrier (a ``gloo`` process group, so it works on CPUs and GPUs alike) rank 0 merges every part file
-into the output and removes them. An interrupted run resumes from the output and any part files left, whatever
-the number of ranks the next run has. Sharding is the rollout callback's: rank ``r`` of ``W`` takes episodes
-``r, r + W, ...``.
+``evaluate``'s ranks meet in a ``gloo`` process group (so it works on CPUs and GPUs alike); each writes its
+episodes to its own resumable part file beside the output (``<stem>.part<rank>.json``), and rank 0 merges the
+gathered records into the output and removes the part files. An interrupted run resumes from the output and any
+part files left, whatever the number of ranks the next run has. Rank ``r`` of ``W`` takes episodes
+``r, r + W, ...`` (``protocol.shard``), in ``evaluate`` and in the rollout callback alike.
 """
 
 from __future__ import annotations
@@ -63,6 +64,24 @@ class Shards:
         """Meet the other ranks (the first call sets up the ``gloo`` group from ``MASTER_ADDR`` / ``MASTER_PORT``)."""
         import torch.distributed as dist
 
+        self._group()
+        dist.barrier()
+
+    def gather(self, items: list) -> list:
+        """Every rank's ``items``, on every rank, rank by rank (this process's alone when it is alone); over the
+        caller's process group (a DDP trainer's) when there is one, else the ``gloo`` group ``join`` sets up."""
+        if not self.distributed:
+            return list(items)
+        import torch.distributed as dist
+
+        self._group()
+        gathered: list = [None] * self.size
+        dist.all_gather_object(gathered, items)
+        return [item for part in gathered for item in part]
+
+    def _group(self) -> None:
+        import torch.distributed as dist
+
         if not dist.is_initialized():
             missing = [name for name in ("MASTER_ADDR", "MASTER_PORT") if name not in os.environ]
             if missing:
@@ -74,7 +93,6 @@ class Shards:
                 "gloo", init_method="env://", rank=self.rank, world_size=self.size, timeout=BARRIER_TIMEOUT
             )
             _OWN_GROUP.append(True)
-        dist.barrier()
 
     def leave(self) -> None:
         """Tear down the process group if ``join`` set it up (a caller's own group stays)."""

@@ -8,9 +8,9 @@ A worker that dies or stops making progress is replaced and its episode retried 
 every wait has a timeout. Evaluation, the rollout callback and recording all run on this one pool.
 
 A pool made with ``keep_workers=True`` keeps its processes, and each one's env, alive between ``run`` calls
-until ``close()`` (or the ``with`` block's end): the rollout callback's second and later rollouts then start no
-process and build no env (the ≈ 20 s a worker's imports and first scene cost here). A worker that died while
-idle is replaced at the next ``run``.
+until ``close()`` (or the ``with`` block's end); `EpisodeWorkers` keeps one while its settings stay the same. The
+rollout callback's second and later rollouts then start no process and build no env (the ≈ 20 s a worker's
+imports and first scene cost here). A worker that died while idle is replaced at the next ``run``.
 
 Each worker's BLAS / OpenMP thread pools are sized to its share of the cores (``threads_per_worker``), and so is
 Mesa's software rasteriser where the workers render only the frames a policy reads: on a 2-core machine two
@@ -432,6 +432,69 @@ def run_episodes(
         if env is not None:
             env.close()
     return results
+
+
+class EpisodeWorkers:
+    """Where a selection's episodes run: ``num_workers`` simulator processes per rank (a `WorkerPool`), or this
+    process (0). With ``keep`` one pool is kept from run to run, its processes and envs alive, while its
+    protocol, env factory, step policy and videos stay the same (the rollout callback's, between epochs), until
+    ``close()``; without it each run starts its processes and stops them at its end.
+
+    Args:
+        num_workers: simulator processes (≈ 2 GB RAM each); 0 runs in this process.
+        keep: keep the processes between runs.
+        worker_timeout_s: a worker silent this long while working is killed and its episode retried once.
+    """
+
+    def __init__(self, num_workers: int = 1, keep: bool = False, worker_timeout_s: float = 600.0):
+        if num_workers < 0:
+            raise ValueError(f"num_workers must be >= 0, got {num_workers}")
+        self.num_workers, self.keep, self.worker_timeout_s = num_workers, keep, worker_timeout_s
+        self.pool: WorkerPool | None = None  # the kept pool
+        self._settings = None
+
+    def run(
+        self,
+        keys: list[Key],
+        protocol: RolloutProtocol,
+        policy: ChunkPolicy | None = None,
+        step_policy_factory: StepPolicyFactory | None = None,
+        env_factory: EnvFactory = libero_env,
+        record_video: bool = False,
+        video_keys: set[Key] | None = None,
+        on_result: Callable[[EpisodeResult], None] | None = None,
+    ) -> list[EpisodeResult]:
+        """``run_episodes`` on these workers: ``record_video`` records every episode, or only ``video_keys``."""
+        if not (self.keep and self.num_workers):
+            return run_episodes(
+                keys,
+                protocol,
+                policy=policy,
+                step_policy_factory=step_policy_factory,
+                num_workers=self.num_workers,
+                env_factory=env_factory,
+                record_video=record_video,
+                video_keys=video_keys,
+                on_result=on_result,
+                worker_timeout_s=self.worker_timeout_s,
+            )
+        videos = None if video_keys is None else frozenset(video_keys)
+        settings = (protocol, env_factory, step_policy_factory, record_video, videos)
+        if self.pool is None or self._settings != settings:
+            self.close()
+            runner = None if step_policy_factory is None else StepPolicyRunner(step_policy_factory)
+            self.pool = WorkerPool(
+                self.num_workers, protocol, env_factory, runner, record_video, video_keys,
+                worker_timeout_s=self.worker_timeout_s, keep_workers=True,
+            )  # fmt: skip
+            self._settings = settings
+        return self.pool.run(keys, policy, on_result)
+
+    def close(self) -> None:
+        """Stop the kept processes (the next run starts new ones)."""
+        if self.pool is not None:
+            self.pool.close()
+        self.pool, self._settings = None, None
 
 
 class _Session:
