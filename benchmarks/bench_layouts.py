@@ -80,7 +80,7 @@ def bench_layouts(
     """
     from clap_lightning.commands.evaluate import evaluate
     from clap_lightning.data import LiberoHdf5Source
-    from clap_lightning.sim.protocol import RolloutProtocol
+    from clap_lightning.sim.protocol import EpisodeSelection, RolloutProtocol
     from clap_lightning.sim.record import record_demos
     from clap_lightning.sim.recording import DemoRecording
     from clap_lightning.sim.suites import Suite
@@ -106,9 +106,7 @@ def bench_layouts(
 
     def episodes(init_states: list[int], protocol: RolloutProtocol) -> dict:
         return {
-            "suites": layouts,
-            "task_ids": [task_id],
-            "init_states": init_states,
+            "selection": EpisodeSelection(layouts, [task_id], init_states=init_states),
             "num_workers": num_workers,
             "protocol": protocol,
             "progress": False,

@@ -82,7 +82,7 @@ def bench_learning(
     from clap_lightning.data import LiberoHdf5Source
     from clap_lightning.inference.open_loop import chunk_error, mean_chunk_error
     from clap_lightning.policy import Policy
-    from clap_lightning.sim.protocol import RolloutProtocol
+    from clap_lightning.sim.protocol import EpisodeSelection, RolloutProtocol
     from clap_lightning.sim.record import record_demos
     from clap_lightning.sim.recording import DemoRecording
 
@@ -107,9 +107,7 @@ def bench_learning(
 
     def episodes(init_states: list[int], protocol: RolloutProtocol) -> dict:
         return {
-            "suites": [SUITE],
-            "task_ids": [task_id],
-            "init_states": init_states,
+            "selection": EpisodeSelection([SUITE], [task_id], init_states=init_states),
             "num_workers": num_workers,
             "protocol": protocol,
             "progress": False,

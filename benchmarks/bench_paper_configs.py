@@ -75,9 +75,7 @@ def bench_paper_configs(
     rollout = {
         "class_path": "callbacks.LiberoRolloutCallback",
         "init_args": {
-            "suites": ["libero_spatial"],
-            "task_ids": [0],
-            "episodes_per_task": 1,
+            "selection": {"suites": ["libero_spatial"], "task_ids": [0], "episodes_per_task": 1},
             "num_workers": 0,
             "protocol": {"camera_size": camera_size, "max_steps": rollout_steps},
         },

@@ -176,7 +176,7 @@ def _evaluate(size, device, dtype, workers, episodes, max_steps) -> list[dict]:
         print("[evaluate] skipped: the simulator is not installed (pip install '.[sim]')", flush=True)
         return []
     from clap_lightning.commands.evaluate import evaluate
-    from clap_lightning.sim.protocol import RolloutProtocol
+    from clap_lightning.sim.protocol import EpisodeSelection, RolloutProtocol
 
     policy = _policy(size, device, dtype, False)
     rows = []
@@ -185,8 +185,9 @@ def _evaluate(size, device, dtype, workers, episodes, max_steps) -> list[dict]:
         with tempfile.TemporaryDirectory() as folder:
             start = time.perf_counter()
             results = evaluate(
-                output=str(Path(folder) / "eval.json"), suites=["libero_spatial"], task_ids=[0],
-                episodes_per_task=episodes, num_workers=n, protocol=RolloutProtocol(max_steps=max_steps),
+                output=str(Path(folder) / "eval.json"),
+                selection=EpisodeSelection(["libero_spatial"], [0], episodes_per_task=episodes),
+                num_workers=n, protocol=RolloutProtocol(max_steps=max_steps),
                 progress=False, policy_factory=lambda: policy,
             )  # fmt: skip
             seconds = time.perf_counter() - start

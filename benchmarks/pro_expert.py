@@ -40,7 +40,7 @@ def pro_expert(
         num_workers: simulator processes.
     """
     from clap_lightning.commands.evaluate import evaluate
-    from clap_lightning.sim.protocol import RolloutProtocol
+    from clap_lightning.sim.protocol import EpisodeSelection, RolloutProtocol
     from clap_lightning.sim.summary import table_columns
 
     names = {"original": "{b}", "env": "{b}_env"} | {d: "{b}_" + d for d in ("object", "swap", "lan", "task")}
@@ -50,9 +50,7 @@ def pro_expert(
     data = evaluate(
         policy="expert",
         output=str(out / "expert.json"),
-        suites=suites,
-        task_ids=list(range(tasks)),
-        episodes_per_task=episodes,
+        selection=EpisodeSelection(suites, list(range(tasks)), episodes_per_task=episodes),
         num_workers=num_workers,
         protocol=RolloutProtocol(camera_size=32),
         progress=True,

@@ -91,15 +91,30 @@ def function_parser(function, prog: str):
     return parser
 
 
+# evaluate's selection options also spelt flat: --suites is --selection.suites, ...
+FLAT_SELECTION = {
+    f"--{name}": f"--selection.{name}" for name in ("suites", "task_ids", "episodes_per_task", "init_states")
+}
+
+
 def command_parser(command: str):
     """(function, parser) of a plain command: the parser reads its options without running anything."""
     function = _load(COMMANDS[command][0])
-    return function, function_parser(function, f"{PROG} {command}")
+    parser = function_parser(function, f"{PROG} {command}")
+    if command == "evaluate":
+        parser.spellings = tuple(FLAT_SELECTION)
+    return function, parser
 
 
 def command_arguments(command: str, args: list[str]) -> list[str]:
     """``args`` with the accepted other spellings made canonical: ``--ckpt_path`` for ``--checkpoint``; for
-    ``show-data`` repeated ``--config FILE`` (as ``fit`` takes them) and the deprecated ``--configs``."""
+    ``evaluate`` the flat ``--suites`` etc. for ``--selection.suites`` etc.; for ``show-data`` repeated
+    ``--config FILE`` (as ``fit`` takes them) and the deprecated ``--configs``."""
+    if command == "evaluate":
+        args = [
+            FLAT_SELECTION.get(name, name) + eq + value
+            for name, eq, value in (a.partition("=") for a in args)
+        ]
     out, configs = [], []
     pending = None
     for arg in args if command == "show-data" else checkpoint_spelling(args, "--checkpoint"):

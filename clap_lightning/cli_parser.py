@@ -46,11 +46,15 @@ class OneLineErrors:
     """A jsonargparse parser mixin: a parse error is one line naming the bad key and, for a misspelt one, the
     option meant, instead of the usage dump (which ``CLAP_LIGHTNING_DEBUG=1`` brings back)."""
 
+    spellings: tuple[str, ...] = ()
+    """Other option names the command accepts (made canonical before parsing), offered as a misspelling's match."""
+
     def error(self, message: str, ex: Exception | None = None):
         if not self.exit_on_error or os.environ.get(DEBUG_ENV):
             return super().error(message, ex)  # nested parses raise; debugging wants the whole story
         parser = getattr(ex, "subcommand_parser", None) or self
         options = [s for action in parser._actions for s in action.option_strings if s.startswith("--")]
+        options += list(parser.spellings) if isinstance(parser, OneLineErrors) else []
         hint = ""
         for word in re.findall(
             r"(?<![\w-])--?[A-Za-z_][\w.]*|(?<=['\"])[A-Za-z_][\w]*\.[\w.]+(?=['\"])", message

@@ -66,9 +66,10 @@ trainer:
         logging_interval: step
     - class_path: callbacks.LiberoRolloutCallback
       init_args:
-        suites: [libero_spatial, libero_object, libero_goal, libero_10]
-        task_ids: [0, 5]
-        episodes_per_task: 2
+        selection:
+          suites: [libero_spatial, libero_object, libero_goal, libero_10]
+          task_ids: [0, 5]
+          episodes_per_task: 2
         every_n_epochs: 1
         num_workers: 4
         protocol:

@@ -249,6 +249,12 @@ def test_one_spelling_per_option_across_commands(capsys):
         "1",
     ]
     assert command_arguments("bench", ["--ckpt_path=a.ckpt"]) == ["--checkpoint=a.ckpt"]
+    # evaluate's selection, nested or flat
+    assert command_arguments("evaluate", ["--suites", "[libero_goal]", "--init_states=30:50"]) == [
+        "--selection.suites",
+        "[libero_goal]",
+        "--selection.init_states=30:50",
+    ]
     # and Lightning's commands take --checkpoint for their --ckpt_path
     assert checkpoint_spelling(["--config", "c.yaml", "--checkpoint=last"], "--ckpt_path") == [
         "--config",
@@ -286,31 +292,35 @@ def test_device_none_means_cuda_when_available_in_every_command(monkeypatch):
 def test_a_large_evaluation_says_how_many_episodes_before_it_starts(monkeypatch, capsys):
     from clap_lightning.commands.evaluate import evaluate
     from clap_lightning.sim import evaluate as sim_evaluate
+    from clap_lightning.sim.protocol import EpisodeSelection
 
-    monkeypatch.setattr(sim_evaluate, "run_evaluation", lambda *args: {"ran": len(args[1])})
+    monkeypatch.setattr(sim_evaluate, "run_evaluation", lambda *args: {"ran": len(args[1].keys())})
     assert evaluate(policy="expert", progress=False) == {"ran": 2000}
     assert capsys.readouterr().out == (
         "evaluate: 2000 episodes (4 suites, 50 init states per task) into eval_results.json; --suites, "
         "--task_ids and --episodes_per_task narrow it, a rerun resumes it\n"
     )
-    assert evaluate(policy="expert", suites=["libero_spatial"], episodes_per_task=20) == {"ran": 200}
+    assert evaluate(
+        policy="expert", selection=EpisodeSelection(["libero_spatial"], episodes_per_task=20)
+    ) == {"ran": 200}
     assert capsys.readouterr().out == ""
 
 
 def test_an_unquoted_yaml_range_of_init_states_is_refused_with_the_fix(tmp_path):
     from clap_lightning.cli import command_parser
-    from clap_lightning.sim.protocol import select_init_states
 
     config = tmp_path / "evaluate.yaml"
-    config.write_text("init_states: 30:50\n")
+    config.write_text("selection:\n  init_states: 30:50\n")
     _, parser = command_parser("evaluate")
-    assert parser.parse_args(["--config", str(config)]).init_states == 1850  # YAML 1.1's base-60 integer
+    parsed = parser.parse_args(["--config", str(config)])
+    assert parsed.selection.init_states == 1850  # YAML 1.1's base-60 integer
     with pytest.raises(
         ValueError, match=r"init_states 1850 is one number.*quote the range \(init_states: '30:50'\)"
     ):
-        select_init_states(1850)
-    config.write_text("init_states: '30:50'\n")
-    assert select_init_states(parser.parse_args(["--config", str(config)]).init_states) == list(range(30, 50))
+        parser.instantiate_classes(parsed)
+    config.write_text("selection:\n  init_states: '30:50'\n")
+    selection = parser.instantiate_classes(parser.parse_args(["--config", str(config)])).selection
+    assert selection.selected_init_states() == list(range(30, 50))
 
 
 def test_replay_bins_that_differ_from_the_representation_fail_before_recording(tmp_path, monkeypatch):

@@ -10,16 +10,14 @@ import pytest
 from clap_lightning.cli import main
 from clap_lightning.commands.evaluate import evaluate
 from clap_lightning.sim.compare import compare_results, mcnemar_exact, paired_difference_interval
-from clap_lightning.sim.protocol import RolloutProtocol
+from clap_lightning.sim.protocol import EpisodeSelection, RolloutProtocol
 from tests.fake_env import FakeChunkPolicy, fake_env_factory
 
 
 def _run(path, speed: float, episodes: int, max_steps: int, seed: int = 7) -> str:
     evaluate(
         output=str(path),
-        suites=["libero_goal"],
-        task_ids=[0],
-        episodes_per_task=episodes,
+        selection=EpisodeSelection(suites=["libero_goal"], task_ids=[0], episodes_per_task=episodes),
         protocol=RolloutProtocol(max_steps=max_steps, seed=seed),
         num_workers=0,
         progress=False,
@@ -78,9 +76,7 @@ def test_compare_names_the_bad_file(tmp_path):
     other = tmp_path / "other.json"
     evaluate(
         output=str(other),
-        suites=["libero_spatial"],
-        task_ids=[0],
-        episodes_per_task=1,
+        selection=EpisodeSelection(suites=["libero_spatial"], task_ids=[0], episodes_per_task=1),
         num_workers=0,
         progress=False,
         env_factory=fake_env_factory(),

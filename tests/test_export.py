@@ -58,15 +58,14 @@ def test_export_refuses_a_non_empty_folder_and_a_folder_checkpoint(checkpoint, t
 def test_export_writes_a_model_card_with_statistics_training_and_the_evaluation_table(checkpoint, tmp_path):
     from clap_lightning.commands.evaluate import evaluate
     from clap_lightning.commands.export import export
+    from clap_lightning.sim.protocol import EpisodeSelection
     from tests.fake_env import FakeChunkPolicy, fake_env_factory
 
     results = tmp_path / "eval.json"
     evaluate(
         checkpoint=checkpoint,  # its digest goes into the file (the fake policy acts)
         output=str(results),
-        suites=["libero_goal"],
-        task_ids=[0],
-        episodes_per_task=2,
+        selection=EpisodeSelection(suites=["libero_goal"], task_ids=[0], episodes_per_task=2),
         num_workers=0,
         progress=False,
         env_factory=fake_env_factory(),
@@ -155,12 +154,13 @@ def test_a_results_file_is_keyed_on_the_checkpoints_digest_not_its_path(checkpoi
     import shutil
 
     from clap_lightning.commands.evaluate import evaluate
+    from clap_lightning.sim.protocol import EpisodeSelection
     from tests.fake_env import FakeChunkPolicy, fake_env_factory
 
     here = tmp_path / "last.ckpt"
     shutil.copy(checkpoint, here)
     common = dict(
-        suites=["libero_goal"], task_ids=[0], episodes_per_task=1, num_workers=0, progress=False,
+        selection=EpisodeSelection(suites=["libero_goal"], task_ids=[0], episodes_per_task=1), num_workers=0, progress=False,
         output=str(tmp_path / "eval.json"), env_factory=fake_env_factory(), policy_factory=FakeChunkPolicy,
     )  # fmt: skip
     first = evaluate(checkpoint=str(here), **common)

@@ -118,13 +118,12 @@ EPISODE_FIELDS = ("suite", "task_id", "episode", "success", "steps", "queries", 
 def run_fake_evaluation(output: str, num_workers: int, step_delay: float = 0.0) -> dict:
     """``evaluate`` of 8 episodes (libero_goal tasks 0, 1; init states 0..3) with the fake env and chunk policy."""
     from clap_lightning.commands.evaluate import evaluate
+    from clap_lightning.sim.protocol import EpisodeSelection
     from tests.fake_env import FakeChunkPolicy, fake_env_factory
 
     return evaluate(
         output=output,
-        suites=["libero_goal"],
-        task_ids=[0, 1],
-        episodes_per_task=4,
+        selection=EpisodeSelection(suites=["libero_goal"], task_ids=[0, 1], episodes_per_task=4),
         num_workers=num_workers,
         env_factory=fake_env_factory(step_delay=step_delay),
         policy_factory=FakeChunkPolicy,

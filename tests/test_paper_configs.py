@@ -48,8 +48,8 @@ def test_paper_configs_train_on_all_demos_and_roll_out_at_epoch_ends(
     assert data.splits() == ([0, 3], [1, 2, 4, 5])  # the last 2 demonstrations of each task validate
     assert data.metadata().instruction == "task_language"
     (rollout,) = [c for c in cli.trainer.callbacks if type(c).__name__ == "LiberoRolloutCallback"]
-    assert rollout.suites == ["libero_spatial", "libero_object", "libero_goal", "libero_10"]
-    assert 0 < len(rollout.task_ids) <= 3 and rollout.every_n_epochs == 1
+    assert rollout.selection.suites == ["libero_spatial", "libero_object", "libero_goal", "libero_10"]
+    assert 0 < len(rollout.selection.task_ids) <= 3 and rollout.every_n_epochs == 1
     assert rollout.protocol.instruction == "task_language" and rollout.protocol.seed == 7
     assert rollout.protocol.hard_reset is True  # the paper configs roll out under the standard reset
 

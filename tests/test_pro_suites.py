@@ -177,7 +177,7 @@ def test_demos_are_not_recorded_from_generated_suites():
 def test_the_rollout_callback_builds_and_checks_generated_suites_at_setup(monkeypatch):
     import clap_lightning.sim.validity as validity
     from callbacks import LiberoRolloutCallback
-    from clap_lightning.sim.protocol import RolloutProtocol
+    from clap_lightning.sim.protocol import EpisodeSelection, RolloutProtocol
 
     calls = []
 
@@ -189,9 +189,7 @@ def test_the_rollout_callback_builds_and_checks_generated_suites_at_setup(monkey
 
     monkeypatch.setattr(validity, "prepare_suites", prepare)
     callback = LiberoRolloutCallback(
-        suites=["libero_goal+env+swap"],
-        task_ids=[0],
-        episodes_per_task=1,
+        selection=EpisodeSelection(suites=["libero_goal+env+swap"], task_ids=[0], episodes_per_task=1),
         protocol=RolloutProtocol(perturbation_seed=5),
     )
 

@@ -7,7 +7,7 @@ import pytest
 
 from clap_lightning.commands.evaluate import evaluate
 from clap_lightning.data.source import EpisodeInfo, EpisodeSource
-from clap_lightning.sim.protocol import RolloutProtocol
+from clap_lightning.sim.protocol import EpisodeSelection, RolloutProtocol
 from clap_lightning.sim.replay import ReplayFactory, mean_action_sequences
 from clap_lightning.template import ActionUnits
 from tests.fake_env import fake_env_factory
@@ -52,16 +52,26 @@ def test_bad_demos_name_the_culprit():
     with pytest.raises(ValueError, match=r"mem:0 has actions of shape \(3, 6\)"):
         mean_action_sequences(ActionsOnly([("a", np.zeros((3, 6), np.float32))]))
     with pytest.raises(ValueError, match="needs --demos"):
-        evaluate(policy="replay", suites=["libero_goal"], env_factory=fake_env_factory(), progress=False)
+        evaluate(
+            policy="replay",
+            selection=EpisodeSelection(suites=["libero_goal"]),
+            env_factory=fake_env_factory(),
+            progress=False,
+        )
     with pytest.raises(ValueError, match="--demos is read by --policy replay only; got --policy expert"):
-        evaluate(policy="expert", demos=["d.hdf5"], suites=["libero_goal"], env_factory=fake_env_factory())
+        evaluate(
+            policy="expert",
+            demos=["d.hdf5"],
+            selection=EpisodeSelection(suites=["libero_goal"]),
+            env_factory=fake_env_factory(),
+        )
 
 
 def test_replay_runs_through_evaluate(tmp_path, libero_file):
     # the fake env moves 0.05 per unit of action x and succeeds at 0.5 + 0.05 (episode % 5)
     forward = _actions([[1.0, 0, 0, 0, 0, 0, -1]] * 4 + [[0.5, 0, 0, 0, 0, 0, -1]])
     common = dict(
-        policy="replay", suites=["libero_goal"], task_ids=[0], episodes_per_task=3, num_workers=0,
+        policy="replay", selection=EpisodeSelection(suites=["libero_goal"], task_ids=[0], episodes_per_task=3), num_workers=0,
         protocol=RolloutProtocol(num_wait_steps=2), env_factory=fake_env_factory(), progress=False,
     )  # fmt: skip
     data = evaluate(output=str(tmp_path / "ok.json"), policy_factory=ReplayFactory({FAKE: forward}), **common)

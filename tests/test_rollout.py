@@ -18,6 +18,7 @@ from callbacks import LiberoRolloutCallback
 from clap_lightning.commands.evaluate import evaluate
 from clap_lightning.policy_interface import ChunkPolicy
 from clap_lightning.sim.protocol import (
+    EpisodeSelection,
     RolloutProtocol,
     episode_keys,
     select_init_states,
@@ -25,6 +26,7 @@ from clap_lightning.sim.protocol import (
     validate_selection,
 )
 from clap_lightning.sim.rollout import run_episode
+from clap_lightning.sim.shards import Shards
 from clap_lightning.sim.suites import Suite
 from clap_lightning.sim.summary import summarize, wilson_interval
 from clap_lightning.sim.workers import WorkerPool, run_episodes
@@ -226,11 +228,21 @@ def _never_built(suite, task_id, protocol):
 
 def test_bad_input_fails_before_any_env(tmp_path):
     with pytest.raises(FileNotFoundError, match="nope.ckpt"):
-        evaluate(checkpoint=str(tmp_path / "nope.ckpt"), suites=["libero_goal"], env_factory=_never_built)
+        evaluate(
+            checkpoint=str(tmp_path / "nope.ckpt"),
+            selection=EpisodeSelection(suites=["libero_goal"]),
+            env_factory=_never_built,
+        )
     with pytest.raises(ValueError, match="not a supported suite"):
-        evaluate(policy="expert", suites=["libero_nope"], env_factory=_never_built)
+        evaluate(
+            policy="expert", selection=EpisodeSelection(suites=["libero_nope"]), env_factory=_never_built
+        )
     with pytest.raises(ValueError, match="out of range"):
-        evaluate(policy="expert", suites=["libero_goal"], task_ids=[12], env_factory=_never_built)
+        evaluate(
+            policy="expert",
+            selection=EpisodeSelection(suites=["libero_goal"], task_ids=[12]),
+            env_factory=_never_built,
+        )
 
 
 def test_evaluate_writes_results_and_resumes(tmp_path):
@@ -242,10 +254,14 @@ def test_evaluate_writes_results_and_resumes(tmp_path):
         calls.append(policy)
         return policy
 
-    common = dict(suites=["libero_goal", "libero_goal_lan"], task_ids=[0, 1], num_workers=0, progress=False)
+    common = dict(num_workers=0, progress=False)
+
+    def selection(**count) -> EpisodeSelection:
+        return EpisodeSelection(["libero_goal", "libero_goal_lan"], [0, 1], **count)
+
     data = evaluate(
         output=str(output),
-        episodes_per_task=2,
+        selection=selection(episodes_per_task=2),
         env_factory=fake_env_factory(),
         policy_factory=policy_factory,
         **common,
@@ -266,7 +282,7 @@ def test_evaluate_writes_results_and_resumes(tmp_path):
     # resume: only the new episodes run
     data = evaluate(
         output=str(output),
-        episodes_per_task=3,
+        selection=selection(episodes_per_task=3),
         env_factory=fake_env_factory(),
         policy_factory=policy_factory,
         **common,
@@ -277,7 +293,7 @@ def test_evaluate_writes_results_and_resumes(tmp_path):
     # everything done: no policy is even built
     evaluate(
         output=str(output),
-        episodes_per_task=3,
+        selection=selection(episodes_per_task=3),
         env_factory=fake_env_factory(),
         policy_factory=policy_factory,
         **common,
@@ -286,6 +302,7 @@ def test_evaluate_writes_results_and_resumes(tmp_path):
     with pytest.raises(ValueError, match="different protocol"):
         evaluate(
             output=str(output),
+            selection=selection(),
             protocol=RolloutProtocol(seed=8),
             env_factory=fake_env_factory(),
             policy_factory=policy_factory,
@@ -295,7 +312,7 @@ def test_evaluate_writes_results_and_resumes(tmp_path):
         output=str(output),
         protocol=RolloutProtocol(seed=8),
         overwrite=True,
-        episodes_per_task=1,
+        selection=selection(episodes_per_task=1),
         env_factory=fake_env_factory(),
         policy_factory=policy_factory,
         **common,
@@ -387,9 +404,7 @@ def test_callback_keeps_its_workers_across_rollouts_until_teardown(monkeypatch):
     from types import SimpleNamespace
 
     callback = LiberoRolloutCallback(
-        suites=["libero_goal"],
-        task_ids=[0],
-        episodes_per_task=2,
+        selection=EpisodeSelection(suites=["libero_goal"], task_ids=[0], episodes_per_task=2),
         num_workers=1,
         env_factory=fake_env_factory(),
     )
@@ -399,13 +414,13 @@ def test_callback_keeps_its_workers_across_rollouts_until_teardown(monkeypatch):
         training=True, eval=lambda: None, train=lambda mode: None, as_policy=FakeChunkPolicy
     )
     callback.on_train_epoch_end(trainer, module)
-    pool = callback._pool
+    pool = callback.workers.pool
     trainer.current_epoch = 1
     callback.on_train_epoch_end(trainer, module)
-    assert callback._pool is pool and pool.started == 1 and pool.live_workers == 1
+    assert callback.workers.pool is pool and pool.started == 1 and pool.live_workers == 1
     assert len(callback.last_results) == 2 and all(r.error is None for r in callback.last_results)
     callback.teardown(trainer, module, "fit")
-    assert callback._pool is None and pool.live_workers == 0
+    assert callback.workers.pool is None and pool.live_workers == 0
 
 
 def test_killed_worker_is_retried_then_counted_failed_without_hanging(tmp_path):
@@ -464,9 +479,9 @@ def test_callback_logs_success_and_restores_train_mode(tmp_path):
             return FakeChunkPolicy()
 
     callback = LiberoRolloutCallback(
-        suites=["libero_spatial", "libero_spatial_object"],
-        task_ids=[0, 1],
-        episodes_per_task=2,
+        selection=EpisodeSelection(
+            suites=["libero_spatial", "libero_spatial_object"], task_ids=[0, 1], episodes_per_task=2
+        ),
         num_workers=0,
         every_n_epochs=2,
         env_factory=fake_env_factory(),
@@ -494,9 +509,7 @@ def test_callback_shards_by_rank(monkeypatch):
     from types import SimpleNamespace
 
     callback = LiberoRolloutCallback(
-        suites=["libero_goal"],
-        task_ids=[0, 1],
-        episodes_per_task=3,
+        selection=EpisodeSelection(suites=["libero_goal"], task_ids=[0, 1], episodes_per_task=3),
         num_workers=0,
         env_factory=fake_env_factory(),
     )
@@ -508,47 +521,57 @@ def test_callback_shards_by_rank(monkeypatch):
 
     monkeypatch.setattr("clap_lightning.sim.workers.run_episodes", fake_run)
     monkeypatch.setattr(LiberoRolloutCallback, "_log", lambda *args: None)
+    monkeypatch.setattr(Shards, "gather", lambda self, items: items)  # no process group: one rank's alone
     trainer = SimpleNamespace(sanity_checking=False, current_epoch=0, global_rank=1, world_size=2)
     module = SimpleNamespace(
         training=True, eval=lambda: None, train=lambda mode: None, as_policy=FakeChunkPolicy
     )
     callback.on_train_epoch_end(trainer, module)
     assert seen["keys"] == [("libero_goal", 0, 1), ("libero_goal", 1, 0), ("libero_goal", 1, 2)]
-    callback = LiberoRolloutCallback(suites=["libero_goal"], task_ids=[0], init_states="30:33", num_workers=0)
+    callback = LiberoRolloutCallback(
+        selection=EpisodeSelection(suites=["libero_goal"], task_ids=[0], init_states="30:33"), num_workers=0
+    )
     trainer.global_rank = 0
     callback.on_train_epoch_end(trainer, module)
     assert seen["keys"] == [("libero_goal", 0, 30), ("libero_goal", 0, 32)]
     with pytest.raises(ValueError, match=r"init states \[50\] are out of range for suite 'libero_goal'"):
-        LiberoRolloutCallback(suites=["libero_goal"], init_states=[49, 50], env_factory=_never_built)
+        LiberoRolloutCallback(
+            selection=EpisodeSelection(suites=["libero_goal"], init_states=[49, 50]), env_factory=_never_built
+        )
 
 
 def test_evaluate_on_chosen_init_states_keys_results_and_resume_on_them(tmp_path):
     output = tmp_path / "results.json"
     common = dict(
-        suites=["libero_goal"], task_ids=[0], num_workers=0, progress=False, output=str(output),
-        env_factory=fake_env_factory(), policy_factory=FakeChunkPolicy,
+        num_workers=0, progress=False, output=str(output), env_factory=fake_env_factory(),
+        policy_factory=FakeChunkPolicy,
     )  # fmt: skip
-    data = evaluate(init_states="31:33", **common)
+    data = evaluate(selection=EpisodeSelection(["libero_goal"], [0], init_states="31:33"), **common)
     # episode i is init state i: the fake goal depends on it (0.5 + 0.05 * (i % 5)), so the step counts do too
     assert [(e["episode"], e["steps"]) for e in data["episodes"]] == [(31, 10 + 11), (32, 10 + 12)]
     assert data["fingerprint"]["selection"]["init_states"] == [31, 32] and data["complete"]
     with pytest.raises(
         ValueError, match=r"init states \[31, 32\] that this run does not select \(init states 0..1\)"
     ):
-        evaluate(episodes_per_task=2, **common)  # 0 .. 1 never resumes a file of 31 .. 32
-    data = evaluate(init_states=[30, 31, 32], **common)  # a selection holding the file's episodes resumes it
+        evaluate(
+            selection=EpisodeSelection(["libero_goal"], [0], episodes_per_task=2), **common
+        )  # 0 .. 1: not 31 .. 32
+    # a selection holding the file's episodes resumes it
+    data = evaluate(selection=EpisodeSelection(["libero_goal"], [0], init_states=[30, 31, 32]), **common)
     assert [e["episode"] for e in data["episodes"]] == [30, 31, 32] and data["overall"]["episodes"] == 3
     with pytest.raises(
         ValueError,
         match=r"init states \[50, 51\] are out of range for suite 'libero_goal' \(init states 0..49\)",
     ):
-        evaluate(policy="expert", suites=["libero_goal"], init_states="48:52", env_factory=_never_built)
+        evaluate(
+            policy="expert",
+            selection=EpisodeSelection(suites=["libero_goal"], init_states="48:52"),
+            env_factory=_never_built,
+        )
     with pytest.raises(ValueError, match="not both"):
         evaluate(
             policy="expert",
-            suites=["libero_goal"],
-            init_states=[1],
-            episodes_per_task=2,
+            selection=EpisodeSelection(suites=["libero_goal"], init_states=[1], episodes_per_task=2),
             env_factory=_never_built,
         )
 
@@ -559,7 +582,9 @@ def test_a_results_file_resumes_only_under_a_selection_naming_all_its_episodes(t
         num_workers=0, progress=False, output=str(output), env_factory=fake_env_factory(),
         policy_factory=FakeChunkPolicy,
     )  # fmt: skip
-    data = evaluate(suites=["libero_goal"], task_ids=[0, 1], episodes_per_task=2, **common)
+    data = evaluate(
+        selection=EpisodeSelection(suites=["libero_goal"], task_ids=[0, 1], episodes_per_task=2), **common
+    )
     assert data["fingerprint"]["selection"] == {
         "suites": ["libero_goal"],
         "task_ids": {"libero_goal": [0, 1]},
@@ -574,18 +599,26 @@ def test_a_results_file_resumes_only_under_a_selection_naming_all_its_episodes(t
     ]
     for selection, message in refused:
         with pytest.raises(ValueError, match=f"{file} holds episodes from {message}"):
-            evaluate(suites=["libero_goal"], **selection, **common)
+            evaluate(selection=EpisodeSelection(["libero_goal"], **selection), **common)
         assert output.read_text() == written  # refused before anything is rewritten
     with pytest.raises(ValueError, match=r"suites \['libero_goal'\] .* \(--suites \['libero_spatial'\]\)"):
-        evaluate(suites=["libero_spatial"], task_ids=[0, 1], episodes_per_task=2, **common)
+        evaluate(
+            selection=EpisodeSelection(suites=["libero_spatial"], task_ids=[0, 1], episodes_per_task=2),
+            **common,
+        )
     # a selection naming every episode of the file resumes it: only task 2 runs, and the summary is the selection's
-    data = evaluate(suites=["libero_goal"], task_ids=[0, 1, 2], episodes_per_task=2, **common)
+    data = evaluate(
+        selection=EpisodeSelection(suites=["libero_goal"], task_ids=[0, 1, 2], episodes_per_task=2), **common
+    )
     assert [t["task_id"] for t in data["tasks"]] == [0, 1, 2] and data["overall"]["episodes"] == 6
     assert data["complete"] and data["fingerprint"]["selection"]["task_ids"] == {"libero_goal": [0, 1, 2]}
     assert data["episodes"][:4] == json.loads(written)["episodes"]  # the file's episodes, not run again
     # the same selection resumes with nothing to run
     assert (
-        evaluate(suites=["libero_goal"], task_ids=[0, 1, 2], episodes_per_task=2, **common)["episodes"]
+        evaluate(
+            selection=EpisodeSelection(suites=["libero_goal"], task_ids=[0, 1, 2], episodes_per_task=2),
+            **common,
+        )["episodes"]
         == data["episodes"]
     )
 
@@ -601,7 +634,9 @@ def test_evaluate_refuses_a_checkpoint_trained_on_another_instruction_convention
 
         return factory
 
-    common = dict(suites=["libero_goal"], task_ids=[0], episodes_per_task=1, num_workers=0, progress=False)
+    common = dict(
+        selection=EpisodeSelection(["libero_goal"], [0], episodes_per_task=1), num_workers=0, progress=False
+    )
     with pytest.raises(
         ValueError,
         match="trained on instructions following the 'bddl' convention but the "
@@ -634,22 +669,36 @@ def test_evaluate_refuses_a_checkpoint_trained_on_another_instruction_convention
         RolloutProtocol(instruction="BDDL")
 
 
-def test_callback_prompts_with_the_training_datas_convention():
+def test_callback_prompts_with_the_training_datas_convention(monkeypatch):
     from types import SimpleNamespace
 
     policy = FakeChunkPolicy()
     policy.metadata = SimpleNamespace(instruction="bddl")
-    callback = LiberoRolloutCallback(suites=["libero_goal"], task_ids=[0], num_workers=0)
-    callback._settle_protocol(policy)
-    assert callback.protocol.instruction == "bddl"
+    prompted = []
+
+    def fake_run(keys, protocol, **kwargs):
+        prompted.append(protocol.instruction)
+        return []
+
+    monkeypatch.setattr("clap_lightning.sim.workers.run_episodes", fake_run)
+    monkeypatch.setattr(LiberoRolloutCallback, "_log", lambda *args: None)
+    trainer = SimpleNamespace(sanity_checking=False, current_epoch=0, global_rank=0, world_size=1)
+    module = SimpleNamespace(
+        training=True, eval=lambda: None, train=lambda mode: None, as_policy=lambda: policy
+    )
+    selection = EpisodeSelection(["libero_goal"], [0], episodes_per_task=1)
+    callback = LiberoRolloutCallback(selection, num_workers=0, env_factory=fake_env_factory())
+    assert callback.protocol.instruction == "task_language"  # until a policy declares its convention
+    callback.on_train_epoch_end(trainer, module)
+    assert callback.protocol.instruction == "bddl" and prompted == ["bddl"]
     pinned = LiberoRolloutCallback(
-        suites=["libero_goal"],
-        task_ids=[0],
+        selection,
         num_workers=0,
         protocol=RolloutProtocol(instruction="task_language"),
+        env_factory=fake_env_factory(),
     )
     with pytest.raises(ValueError, match="'bddl' convention"):
-        pinned._settle_protocol(policy)
+        pinned.on_train_epoch_end(trainer, module)
 
 
 def test_checkpoint_metadata_records_instruction_tiling_and_state_and_reads_old_orientation_flags():
@@ -689,9 +738,9 @@ def test_evaluate_writes_the_success_chart_beside_the_results(tmp_path):
     output = tmp_path / "run" / "results.json"
     evaluate(
         output=str(output),
-        suites=["libero_goal", "libero_spatial_swap"],
-        task_ids=[0, 1, 2],
-        episodes_per_task=2,
+        selection=EpisodeSelection(
+            suites=["libero_goal", "libero_spatial_swap"], task_ids=[0, 1, 2], episodes_per_task=2
+        ),
         num_workers=0,
         progress=False,
         env_factory=fake_env_factory(),
@@ -710,9 +759,7 @@ def test_evaluate_record_video_writes_one_captioned_mp4_per_episode(tmp_path):
     output = tmp_path / "results.json"
     data = evaluate(
         output=str(output),
-        suites=["libero_goal"],
-        task_ids=[0],
-        episodes_per_task=2,
+        selection=EpisodeSelection(suites=["libero_goal"], task_ids=[0], episodes_per_task=2),
         num_workers=0,
         progress=False,
         record_video=True,

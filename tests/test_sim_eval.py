@@ -20,7 +20,7 @@ pytest.importorskip("libero.libero")
 
 from clap_lightning.commands.evaluate import evaluate  # noqa: E402
 from clap_lightning.policy_interface import ChunkPolicy  # noqa: E402
-from clap_lightning.sim.protocol import RolloutProtocol  # noqa: E402
+from clap_lightning.sim.protocol import EpisodeSelection, RolloutProtocol  # noqa: E402
 
 torch.set_num_threads(1)
 STILL = np.array([0, 0, 0, 0, 0, 0, -1], dtype=np.float64)
@@ -50,13 +50,15 @@ def test_still_policy_step_count_distinct_init_states_and_resume(tmp_path):
     policy = StillPolicy()
     common = dict(
         output=str(output),
-        suites=["libero_spatial"],
-        task_ids=[0],
         protocol=RolloutProtocol(max_steps=LIMIT, camera_size=128, hard_reset=False),
         num_workers=0,  # in this process (the workers' runs are tested below)
         progress=False,
     )
-    data = evaluate(policy_factory=lambda: policy, episodes_per_task=2, **common)
+    data = evaluate(
+        policy_factory=lambda: policy,
+        selection=EpisodeSelection(["libero_spatial"], [0], episodes_per_task=2),
+        **common,
+    )
     assert [(e["steps"], e["success"], e["error"]) for e in data["episodes"]] == [
         (LIMIT + 10, False, None)
     ] * 2
@@ -66,13 +68,19 @@ def test_still_policy_step_count_distinct_init_states_and_resume(tmp_path):
     assert not np.array_equal(*first_frames), "episodes 0 and 1 should start from different init states"
     # resume: only episode 2 runs
     resumed = StillPolicy()
-    data = evaluate(policy_factory=lambda: resumed, episodes_per_task=3, **common)
+    data = evaluate(
+        policy_factory=lambda: resumed,
+        selection=EpisodeSelection(["libero_spatial"], [0], episodes_per_task=3),
+        **common,
+    )
     assert [e["episode"] for e in data["episodes"]] == [0, 1, 2] and len(resumed.observations) == 2
     assert json.loads(output.read_text())["fingerprint"]["versions"]["mujoco"]
     # init state 1 chosen alone starts from the scene episode 1 of the sequential run started from
     alone = StillPolicy()
     data = evaluate(
-        policy_factory=lambda: alone, init_states=[1], **{**common, "output": str(tmp_path / "alone.json")}
+        policy_factory=lambda: alone,
+        selection=EpisodeSelection(["libero_spatial"], [0], init_states=[1]),
+        **{**common, "output": str(tmp_path / "alone.json")},
     )
     assert [e["episode"] for e in data["episodes"]] == [1]
     assert data["fingerprint"]["selection"]["init_states"] == [1]
@@ -86,9 +94,7 @@ def test_pro_suite_uses_env_instruction(tmp_path):
     data = evaluate(
         policy_factory=lambda: policy,
         output=str(tmp_path / "pro.json"),
-        suites=["libero_goal_lan"],
-        task_ids=[0],
-        episodes_per_task=1,
+        selection=EpisodeSelection(suites=["libero_goal_lan"], task_ids=[0], episodes_per_task=1),
         protocol=RolloutProtocol(max_steps=8, camera_size=128, hard_reset=False),
         num_workers=0,
         progress=False,
@@ -110,9 +116,7 @@ def test_killed_worker_is_retried_and_the_run_finishes(tmp_path):
     data = evaluate(
         policy_factory=lambda: policy,
         output=str(tmp_path / "killed.json"),
-        suites=["libero_spatial"],
-        task_ids=[1],
-        episodes_per_task=1,
+        selection=EpisodeSelection(suites=["libero_spatial"], task_ids=[1], episodes_per_task=1),
         protocol=RolloutProtocol(max_steps=LIMIT, camera_size=128, hard_reset=False),
         progress=False,
     )
@@ -125,9 +129,7 @@ def test_scripted_expert_runs_inside_the_workers(tmp_path):
     data = evaluate(
         policy="expert",
         output=str(tmp_path / "expert.json"),
-        suites=["libero_spatial"],
-        task_ids=[0],
-        episodes_per_task=1,
+        selection=EpisodeSelection(suites=["libero_spatial"], task_ids=[0], episodes_per_task=1),
         protocol=RolloutProtocol(camera_size=64, hard_reset=False),  # the expert renders nothing
         progress=False,
     )

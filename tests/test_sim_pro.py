@@ -17,7 +17,7 @@ pytest.importorskip("libero.libero")
 from clap_lightning.commands.evaluate import evaluate  # noqa: E402
 from clap_lightning.policy_interface import ChunkPolicy  # noqa: E402
 from clap_lightning.sim.generated import CACHE_VARIABLE, GeneratedSuite  # noqa: E402
-from clap_lightning.sim.protocol import RolloutProtocol  # noqa: E402
+from clap_lightning.sim.protocol import EpisodeSelection, RolloutProtocol  # noqa: E402
 
 SUITE = "libero_spatial+env+swap"
 LIMIT = 8
@@ -35,7 +35,7 @@ def test_generated_combination_is_built_once_checked_and_tabled(tmp_path, monkey
     cache = tmp_path / "cache"
     monkeypatch.setenv(CACHE_VARIABLE, str(cache))  # the spawned workers read it too
     protocol = RolloutProtocol(camera_size=32, hard_reset=False)
-    common = dict(suites=[SUITE], task_ids=[0], init_states=[0, 1])
+    common = dict(selection=EpisodeSelection([SUITE], [0], init_states=[0, 1]))
     # in this process (the still run below has the workers)
     expert = evaluate(
         policy="expert", output=str(tmp_path / "expert.json"), protocol=protocol, num_workers=0, **common

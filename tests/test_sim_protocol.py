@@ -16,7 +16,12 @@ from clap_lightning.commands.evaluate import evaluate  # noqa: E402
 from clap_lightning.policy_interface import ChunkPolicy  # noqa: E402
 from clap_lightning.sim import hard_reset as rebuild  # noqa: E402
 from clap_lightning.sim.env import LiberoEnv  # noqa: E402
-from clap_lightning.sim.protocol import NUM_WAIT_STEPS, WAIT_ACTION, RolloutProtocol  # noqa: E402
+from clap_lightning.sim.protocol import (  # noqa: E402
+    NUM_WAIT_STEPS,
+    WAIT_ACTION,
+    EpisodeSelection,
+    RolloutProtocol,
+)
 
 torch.set_num_threads(1)
 SIZE = 64
@@ -161,9 +166,7 @@ def _first_frames(tmp_path, name: str, episodes: int, num_workers: int, output=N
     evaluate(
         policy_factory=lambda: policy,
         output=str(output or tmp_path / f"{name}.json"),
-        suites=["libero_goal"],
-        task_ids=[0],
-        episodes_per_task=episodes,
+        selection=EpisodeSelection(suites=["libero_goal"], task_ids=[0], episodes_per_task=episodes),
         num_workers=num_workers,
         # the fast reset: the same placements and first frames as the hard one (tested above), and cheaper
         protocol=RolloutProtocol(max_steps=1, camera_size=SIZE, hard_reset=False),

@@ -6,9 +6,8 @@ from __future__ import annotations
 from collections.abc import Callable
 from pathlib import Path
 
-from clap_lightning.sim.protocol import RolloutProtocol
+from clap_lightning.sim.protocol import EpisodeSelection, RolloutProtocol
 from clap_lightning.sim.rollout import EnvFactory
-from clap_lightning.sim.suites import DEFAULT_SUITES
 
 POLICIES = ("model", "expert", "replay")
 ANNOUNCED_RUN = (
@@ -20,10 +19,7 @@ def evaluate(
     checkpoint: str | None = None,
     policy: str = "model",
     output: str = "eval_results.json",
-    suites: list[str] = DEFAULT_SUITES,
-    task_ids: list[int] | None = None,
-    episodes_per_task: int | None = None,
-    init_states: list[int] | str | int | None = None,
+    selection: EpisodeSelection | None = None,
     num_workers: int = 1,
     protocol: RolloutProtocol | None = None,
     record_video: bool = False,
@@ -49,18 +45,10 @@ def evaluate(
         output: JSON results file (per-episode records, per-task success with 95 % Wilson intervals,
             per-suite summary, LIBERO-PRO table, protocol fingerprint); the per-task success chart goes beside
             it as ``<output stem>.png``.
-        suites: suites to run, e.g. libero_spatial, libero_goal_swap (LIBERO-PRO: <suite>_lan/_object/_swap/_task);
-            generated LIBERO-PRO suites: the environment dimension ``<suite>_env`` and combinations of env, swap,
-            object and lan such as ``libero_goal+env+swap``, built on first use from
-            ``--protocol.perturbation_seed`` into the cache (``$CLAP_LIGHTNING_CACHE``, default
-            ``~/.cache/clap_lightning``), each task checked once with the scripted expert and a still robot;
-            the installed package's other suites with their files (``libero_spatial_with_mug``, ...).
-        task_ids: task indices to run in every suite; None runs all.
-        episodes_per_task: init states ``0 .. N - 1`` of every task; None: all 50 (the comparable protocol), or
-            ``init_states``.
-        init_states: the init states of every task instead, a list (``[30, 31]``) or a range ``"30:50"``
-            (30 .. 49; quoted in YAML, which reads a bare 30:50 as the number 1850); episode ``i`` is init state
-            ``i`` with the ``i``-th placement of the seeded stream whichever others run. A results file is resumed only by a selection holding all its init states.
+        selection: the episodes (``EpisodeSelection``: suites, task ids, episodes per task or init states),
+            given as ``--selection.suites '[libero_goal]' --selection.episodes_per_task 10`` etc. (the flat
+            ``--suites``, ``--task_ids``, ``--episodes_per_task``, ``--init_states`` are the same options); None:
+            ``EpisodeSelection()``, every task and init state (0 .. 49) of the four standard suites.
         num_workers: parallel simulator processes (≈ 2 GB RAM each); 0 runs in this process.
         protocol: how episodes are run and judged (``RolloutProtocol``: seed, wait steps, step limits, chunk
             execution or temporal ensembling, camera size, hard reset, instruction convention), given as
@@ -85,7 +73,6 @@ def evaluate(
         The results file content (with ``compare``: the comparison).
     """
     from clap_lightning.sim.evaluate import EvaluatedPolicy, checkpoint_policy, model_record, run_evaluation
-    from clap_lightning.sim.protocol import episode_keys, select_init_states
 
     if compare is not None:
         from clap_lightning.commands.compare import compare as compare_files
@@ -99,9 +86,9 @@ def evaluate(
         raise ValueError(f"policy must be one of {POLICIES}, got {policy!r}")
     if demos is not None and policy != "replay":
         raise ValueError(f"--demos is read by --policy replay only; got --policy {policy}")
-    # the selection is checked against the suite table before a checkpoint or a demo is read
-    selected = select_init_states(init_states, episodes_per_task)
-    keys = episode_keys(list(suites), task_ids, selected)
+    # the selection was checked against the suite table when it was made, before a checkpoint or a demo is read
+    selection = selection if selection is not None else EpisodeSelection()
+    keys = selection.keys()
     record = {"kind": policy, "checkpoint": str(Path(checkpoint).resolve()) if checkpoint else None}
     if policy == "model" and policy_factory is None:
         if checkpoint is None:
@@ -118,11 +105,12 @@ def evaluate(
         )
     if len(keys) > ANNOUNCED_RUN:
         print(
-            f"evaluate: {len(keys)} episodes ({len(suites)} suites, {len(selected)} init states per task) into "
+            f"evaluate: {len(keys)} episodes ({len(selection.suites)} suites, "
+            f"{len(selection.selected_init_states())} init states per task) into "
             f"{output}; --suites, --task_ids and --episodes_per_task narrow it, a rerun resumes it"
         )
     return run_evaluation(
-        evaluated, keys, output, protocol, num_workers, record_video, overwrite, progress, env_factory
+        evaluated, selection, output, protocol, num_workers, record_video, overwrite, progress, env_factory
     )
 
 

@@ -1,44 +1,45 @@
-"""Closed-loop evaluation of one policy on a selection of LIBERO / LIBERO-PRO episodes, into a resumable results
-file (the library under the ``evaluate`` command)."""
+"""Closed-loop evaluation of one policy on a selection of LIBERO / LIBERO-PRO episodes: the one driver
+(`run_selection`) of ``evaluate``, the rollout callback and the benchmarks, and the resumable results file
+``evaluate`` writes with it (`run_evaluation`)."""
 
 from __future__ import annotations
 
 import functools
 import json
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 from clap_lightning.policy_interface import ChunkPolicy, check_chunk_policy
 from clap_lightning.progress import EpisodeProgress
-from clap_lightning.sim.protocol import RolloutProtocol, settle_protocol, shard
+from clap_lightning.sim.protocol import EpisodeSelection, Key, RolloutProtocol, settle_protocol, shard
 from clap_lightning.sim.results import ResultsFile, protocol_fingerprint
 from clap_lightning.sim.rollout import EnvFactory, EpisodeResult, StepPolicyFactory, libero_env
 from clap_lightning.sim.shards import Shards
 
 if TYPE_CHECKING:
+    from clap_lightning.sim.workers import EpisodeWorkers
     from clap_lightning.spec import PolicySpec
-
-Key = tuple[str, int, int]
 
 
 @dataclass(frozen=True)
 class EvaluatedPolicy:
-    """The policy `run_evaluation` runs, and how the results file names it.
+    """The policy `run_selection` runs, and how the results file names it.
 
     Args:
         record: the results file's ``policy`` entry (``kind``, ``checkpoint``, its ``digest``, ...); a file is
             resumed only by the same policy (a checkpoint: the same digest, wherever it lies).
         declared: what the policy declares before it is loaded, to settle the protocol with
-            (``settle_protocol``): a checkpoint's ``PolicySpec``; None when it declares nothing.
+            (``settle_protocol``): a checkpoint's ``PolicySpec``, the `ChunkPolicy` itself when it is loaded
+            already (the rollout callback's); None when it declares nothing.
         load: ``(local_rank) -> ChunkPolicy``, called only in a process that has episodes to run (the model).
         step_policy_factory: picklable ``() -> StepPolicy``, run inside the simulator workers (the scripted
             expert, a blind replay).
     """
 
     record: dict
-    declared: PolicySpec | None = None
+    declared: ChunkPolicy | PolicySpec | None = None
     load: Callable[[int], ChunkPolicy] | None = None
     step_policy_factory: StepPolicyFactory | None = None
 
@@ -78,9 +79,105 @@ def _load_checkpoint(checkpoint: str, device: str | None, local_rank: int) -> Ch
     return Policy.from_checkpoint(checkpoint, device=Policy.default_device(device, local_rank))
 
 
+@dataclass
+class SelectionRun:
+    """What `run_selection` ran.
+
+    Args:
+        protocol: the protocol the episodes ran under (settled with the policy).
+        results: this process's episodes, in completion order.
+        records: every rank's records of the episodes run now (``EpisodeResult.record()``), rank by rank.
+    """
+
+    protocol: RolloutProtocol
+    results: list[EpisodeResult]
+    records: list[dict]
+
+
+def run_selection(
+    policy: EvaluatedPolicy,
+    selection: EpisodeSelection,
+    protocol: RolloutProtocol,
+    workers: EpisodeWorkers,
+    shards: Shards | None = None,
+    env_factory: EnvFactory = libero_env,
+    record_video: bool = False,
+    max_videos: int | None = None,
+    done: Mapping[Key, dict] | None = None,
+    title: str = "LIBERO eval",
+    progress: bool = True,
+    on_result: Callable[[EpisodeResult], None] | None = None,
+) -> SelectionRun:
+    """Run a selection's episodes: the one driver of ``evaluate`` (`run_evaluation`), the rollout callback and
+    the benchmarks. This process takes its shard (rank ``r`` of ``W``: episodes ``r, r + W, ...``), less those
+    ``done``; the policy is loaded (only where there are episodes to run) and the protocol settled with it
+    (``settle_protocol``); ``workers`` run them behind one progress bar (rank 0's); then every rank's records are
+    gathered (``Shards.gather``).
+
+    Args:
+        policy: what runs (`EvaluatedPolicy`).
+        selection: the episodes.
+        protocol: the configured protocol.
+        workers: where the episodes run (`EpisodeWorkers`).
+        shards: this process's rank among those that share the selection; None: alone.
+        env_factory: ``(suite, task_id, protocol) -> env``.
+        record_video: render every step and return each episode's frames with its result.
+        max_videos: with ``record_video``, only rank 0's first episodes of this many distinct tasks (a logger's
+            sample); None: every episode on every rank.
+        done: records of episodes already run (a resumed results file): skipped, counted in the bar.
+        title: the progress bar's.
+        progress: show the progress bar (on rank 0).
+        on_result: called with each result as it comes (before the bar advances).
+    """
+    shards = shards if shards is not None else Shards()
+    done = done if done is not None else {}
+    protocol = settle_protocol(protocol, policy.declared)
+    here = shard(selection.keys(), shards.rank, shards.size)
+    todo = [key for key in here if key not in done]
+    results: list[EpisodeResult] = []
+    if todo:
+        chunk_policy = None
+        if policy.load is not None:
+            chunk_policy = check_chunk_policy(policy.load(shards.local_rank), "the evaluated policy's loader")
+            # the loaded policy must agree with the protocol it was settled to
+            settle_protocol(protocol, chunk_policy)
+        video_keys = None  # every episode
+        if record_video and max_videos is not None:
+            video_keys = _video_keys(todo, max_videos) if shards.rank == 0 else set()
+        resumed = sum(bool(done[key]["success"]) for key in here if key in done)
+        shown = progress and shards.rank == 0
+        with EpisodeProgress(len(here), title, len(here) - len(todo), resumed, enabled=shown) as bar:
+
+            def on_each(result: EpisodeResult) -> None:
+                if on_result is not None:
+                    on_result(result)
+                bar.update(result.success)
+
+            results = workers.run(
+                todo,
+                protocol,
+                policy=chunk_policy,
+                step_policy_factory=policy.step_policy_factory,
+                env_factory=env_factory,
+                record_video=record_video and video_keys != set(),
+                video_keys=video_keys,
+                on_result=on_each,
+            )
+    return SelectionRun(protocol, results, shards.gather([result.record() for result in results]))
+
+
+def _video_keys(keys: list[Key], tasks: int) -> set[Key]:
+    """The first episode of each of the first ``tasks`` distinct tasks in ``keys``."""
+    chosen: dict[tuple[str, int], Key] = {}
+    for key in keys:
+        if len(chosen) < tasks and key[:2] not in chosen:
+            chosen[key[:2]] = key
+    return set(chosen.values())
+
+
 def run_evaluation(
     policy: EvaluatedPolicy,
-    keys: list[Key],
+    selection: EpisodeSelection,
     output: str,
     protocol: RolloutProtocol | None = None,
     num_workers: int = 1,
@@ -89,17 +186,18 @@ def run_evaluation(
     progress: bool = True,
     env_factory: EnvFactory | None = None,
 ) -> dict:
-    """Run ``policy`` on the episodes ``keys`` (``protocol.episode_keys``) into the results file ``output``.
+    """Run ``policy`` on the episodes of ``selection`` into the results file ``output`` (`run_selection`).
 
     Episode ``i`` of every task starts from init state ``i`` and the fixture placement the standard sequential
     run gives it, whichever worker runs it and in whatever order. The file is rewritten after every episode;
     running again with the same ``output`` resumes it (finished episodes are skipped). Under ``torchrun`` /
-    ``srun`` every rank runs its shard into a part file that rank 0 merges (``shards``). The per-task success
-    chart goes beside the file (``<output stem>.png``), videos (``record_video``) into ``<output stem>_videos/``.
+    ``srun`` every rank runs its shard into a part file; rank 0 merges the gathered records (``shards``). The
+    per-task success chart goes beside the file (``<output stem>.png``), videos (``record_video``) into
+    ``<output stem>_videos/``.
 
     Args:
         policy: what runs (`EvaluatedPolicy`).
-        keys: the ``(suite, task_id, episode)`` to run.
+        selection: the episodes.
         output: the JSON results file.
         protocol: how episodes are run and judged; None is the standard protocol. It is settled with what the
             policy declares (``settle_protocol``) and goes into the file's fingerprint.
@@ -112,8 +210,10 @@ def run_evaluation(
     Returns:
         The results file content.
     """
-    if num_workers < 0:
-        raise ValueError(f"num_workers must be >= 0, got {num_workers}")
+    from clap_lightning.sim.workers import EpisodeWorkers
+
+    workers = EpisodeWorkers(num_workers)  # checks num_workers before anything is built
+    keys = selection.keys()
     protocol = settle_protocol(protocol if protocol is not None else RolloutProtocol(), policy.declared)
     renderer = None
     if env_factory is None:
@@ -148,61 +248,29 @@ def run_evaluation(
     if shards.distributed:  # this rank's shard goes to its own part file; rank 0 merges them at the end
         writer = ResultsFile(shards.part_path(output), header, overwrite=overwrite)
         _read_parts(results, shards, output, header)  # earlier runs' parts, whatever their rank count
-        keys_here = shard(keys, shards.rank, shards.size)
     else:
-        keys_here = keys
-    todo = [key for key in keys_here if key not in results.episodes]
+        results.write(complete=all(key in results.episodes for key in keys))
+
+    def on_result(result: EpisodeResult) -> None:
+        if result.video is not None:
+            _write_video(result, output)
+        writer.add(result)
+
+    title = f"LIBERO eval (rank {shards.rank} of {shards.size})" if shards.distributed else "LIBERO eval"
+    ran = run_selection(
+        policy, selection, protocol, workers, shards, env_factory, record_video,
+        done=results.episodes, title=title, progress=progress, on_result=on_result,
+    )  # fmt: skip
     if not shards.distributed:
-        results.write(complete=not todo)
-        if not todo:
-            return _finish(results, keys, output, progress)
-    if todo:
-        shown = progress and shards.rank == 0
-        done = [results.episodes[key] for key in keys_here if key in results.episodes]
-        resumed = sum(bool(r["success"]) for r in done)
-        title = f"LIBERO eval (rank {shards.rank} of {shards.size})" if shards.distributed else "LIBERO eval"
-        with EpisodeProgress(len(keys_here), title, len(done), resumed, enabled=shown) as bar:
-
-            def on_result(result: EpisodeResult) -> None:
-                if result.video is not None:
-                    _write_video(result, output)
-                writer.add(result)
-                bar.update(result.success)
-
-            _run(policy, protocol, todo, shards, num_workers, env_factory, record_video, on_result)
-    if shards.distributed:
-        shards.join()  # every shard is in its part file
-        if shards.rank == 0:
-            _read_parts(results, shards, output, header)
-            _finish(results, keys, output, progress)
-            for path in shards.part_paths(output):
-                path.unlink()
-        shards.join()  # the merged file is written
-        shards.leave()
-        return json.loads(Path(output).read_text())
-    return _finish(results, keys, output, progress)
-
-
-def _run(policy: EvaluatedPolicy, protocol, todo, shards, num_workers, env_factory, record_video, on_result):
-    """Load the policy (checked against the settled protocol) and run this process's episodes ``todo``."""
-    from clap_lightning.sim.workers import run_episodes
-
-    chunk_policy = None
-    if policy.load is not None:
-        chunk_policy = check_chunk_policy(policy.load(shards.local_rank), "the evaluated policy's loader")
-        settle_protocol(
-            protocol, chunk_policy
-        )  # the loaded policy must agree with the protocol it was settled to
-    run_episodes(
-        todo,
-        protocol,
-        policy=chunk_policy,
-        step_policy_factory=policy.step_policy_factory,
-        num_workers=num_workers,
-        env_factory=env_factory,
-        record_video=record_video,
-        on_result=on_result,
-    )
+        return _finish(results, keys, output, progress)
+    if shards.rank == 0:
+        results.episodes.update({(r["suite"], r["task_id"], r["episode"]): r for r in ran.records})
+        _finish(results, keys, output, progress)
+        for path in shards.part_paths(output):
+            path.unlink()
+    shards.join()  # the merged file is written
+    shards.leave()
+    return json.loads(Path(output).read_text())
 
 
 def _write_video(result: EpisodeResult, output: str) -> None:

@@ -209,12 +209,10 @@ def settle_protocol(
 
 
 def select_init_states(
-    init_states: list[int] | str | int | None = None,
-    episodes_per_task: int | None = None,
-    default: int = EPISODES_PER_TASK,
+    init_states: list[int] | str | int | None = None, episodes_per_task: int | None = None
 ) -> list[int]:
     """The init states a selection runs in every task: ``init_states`` (a list, or a range ``"start:stop"``:
-    ``"30:50"`` is 30 .. 49), else ``0 .. episodes_per_task - 1``, else ``0 .. default - 1``. Episode ``i``
+    ``"30:50"`` is 30 .. 49), else ``0 .. episodes_per_task - 1``, else all: ``0 .. 49``. Episode ``i``
     starts from init state ``i`` (and the ``i``-th placement of the seeded stream), whichever others run.
 
     Raises:
@@ -226,7 +224,7 @@ def select_init_states(
             f"give init_states ({init_states!r}) or episodes_per_task ({episodes_per_task}), not both"
         )
     if init_states is None:
-        count = default if episodes_per_task is None else episodes_per_task
+        count = EPISODES_PER_TASK if episodes_per_task is None else episodes_per_task
         if count < 1:
             raise ValueError(f"episodes_per_task must be >= 1 (init states 0 .. n - 1), got {count}")
         return list(range(count))

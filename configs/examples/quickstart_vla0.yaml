@@ -19,9 +19,10 @@ trainer:
         save_top_k: -1
     - class_path: callbacks.LiberoRolloutCallback
       init_args:
-        suites: [libero_spatial]
-        task_ids: [0]
-        episodes_per_task: 3
+        selection:
+          suites: [libero_spatial]
+          task_ids: [0]
+          episodes_per_task: 3
         every_n_epochs: 60
         num_workers: 0
         protocol:
