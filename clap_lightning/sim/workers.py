@@ -441,7 +441,7 @@ class EpisodeWorkers:
     ``close()``; without it each run starts its processes and stops them at its end.
 
     Args:
-        num_workers: simulator processes (≈ 2 GB RAM each); 0 runs in this process.
+        num_workers: simulator processes (each holds one rendering env); 0 runs in this process.
         keep: keep the processes between runs.
         worker_timeout_s: a worker silent this long while working is killed and its episode retried once.
     """
