@@ -93,9 +93,10 @@ trainer:
     - class_path: callbacks.LiberoRolloutCallback
       init_args:
         # the training init states 0-2 of both layouts
-        suites: [libero_spatial, libero_spatial_swap]
-        task_ids: [0]
-        episodes_per_task: 3
+        selection:
+          suites: [libero_spatial, libero_spatial_swap]
+          task_ids: [0]
+          episodes_per_task: 3
         every_n_epochs: 60
         num_workers: 0
         # the demos' camera size; the fast reset (same placements and first frames) for a cheap signal

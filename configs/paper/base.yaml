@@ -53,8 +53,9 @@ trainer:
         logging_interval: step
     - class_path: callbacks.LiberoRolloutCallback
       init_args:
-        suites: [libero_spatial, libero_object, libero_goal, libero_10]
-        task_ids: [0, 5]
-        episodes_per_task: 2
+        selection:
+          suites: [libero_spatial, libero_object, libero_goal, libero_10]
+          task_ids: [0, 5]
+          episodes_per_task: 2
         num_workers: 4
         protocol: {}  # the standard protocol (RolloutProtocol's defaults), written out in the saved config
