@@ -16,7 +16,7 @@ from clap_lightning.observation import ImagePreprocessing
 from clap_lightning.plugins import spec
 from clap_lightning.representations import ClapRepresentation, Vla0Representation
 from clap_lightning.sim.evaluate import EvaluatedPolicy, run_evaluation
-from clap_lightning.sim.protocol import CAMERA_SIZE, RolloutProtocol, episode_keys, settle_protocol
+from clap_lightning.sim.protocol import CAMERA_SIZE, EpisodeSelection, RolloutProtocol, settle_protocol
 from clap_lightning.spec import CHECKPOINT_KEY, DataMetadata, PolicySpec, read_spec
 from clap_lightning.template import ActionUnits
 from tests.conftest import random_episode, write_libero_hdf5
@@ -117,7 +117,7 @@ def test_evaluate_renders_at_the_checkpoints_camera_size_and_executes_its_whole_
     )
     results = run_evaluation(
         policy,
-        episode_keys(["libero_goal"], [0], [0]),
+        EpisodeSelection(["libero_goal"], [0], init_states=[0]),
         str(tmp_path / "results.json"),
         num_workers=0,
         progress=False,
