@@ -100,9 +100,7 @@ def test_expert_chunks_through_the_representation_text_keep_the_expert_success(w
         policy="model",
         policy_factory=lambda: replay,
         output=str(tmp_path / "replay.json"),
-        selection=EpisodeSelection(
-            suites=LAYOUTS, task_ids=[0], episodes_per_task=len(TRAIN_INIT_STATES)
-        ),
+        selection=EpisodeSelection(suites=LAYOUTS, task_ids=[0], episodes_per_task=len(TRAIN_INIT_STATES)),
         num_workers=0,
         protocol=RolloutProtocol(camera_size=CAMERA, hard_reset=False),  # as the demos were recorded
         progress=False,
@@ -146,9 +144,7 @@ def test_the_quickstart_recipe_learns_a_policy_that_succeeds_from_its_init_state
     results = evaluate(
         checkpoint=str(run / "checkpoints" / "last.ckpt"),
         output=str(run / "eval.json"),
-        selection=EpisodeSelection(
-            suites=LAYOUTS, task_ids=[0], episodes_per_task=len(TRAIN_INIT_STATES)
-        ),
+        selection=EpisodeSelection(suites=LAYOUTS, task_ids=[0], episodes_per_task=len(TRAIN_INIT_STATES)),
         num_workers=0,
         protocol=RolloutProtocol(camera_size=CAMERA),
         progress=False,
