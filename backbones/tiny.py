@@ -51,7 +51,7 @@ class TinyBackbone(HFBackbone):
         from clap_lightning.tiny.real_sizes import REAL_SIZES
 
         # A released size's random weights are drawn where they will run: on a GPU that takes seconds, on
-        # the CPU minutes (0.8B: ≈ 100 s here).
+        # the CPU minutes.
         real = size in REAL_SIZES
         place = torch.device("cuda") if real and torch.cuda.is_available() else contextlib.nullcontext()
         shown = hf_logging.is_progress_bar_enabled()

@@ -62,7 +62,7 @@ class PromptBuilder:
         """The rendered template's text before and after the user turn, when the template copies a text without
         outer whitespace verbatim (checked on probes like the prompts it will see; texts with outer whitespace,
         which templates may trim, are always rendered); None renders every prompt (a template that escapes or
-        rewrites its content). Rendering costs ≈ 1 ms of Jinja per prompt; the frame, a concatenation."""
+        rewrites its content). Rendering runs Jinja per prompt; the frame is a concatenation."""
         sentinel = "\x00user\x00"
         rendered = self._render(sentinel)
         if rendered.count(sentinel) != 1:

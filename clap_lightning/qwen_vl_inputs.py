@@ -2,8 +2,8 @@
 
 transformers' Qwen2-VL image processor (which Qwen2.5-VL, Qwen3-VL and Qwen3.5 use) converts each image to
 numpy, resizes it to ``smart_resize``'s size, rescales, normalises and cuts it into patches; the processor then
-expands ``<|image_pad|>`` to one token per merged patch and tokenizes the whole prompt. On a CPU that is ≈ 6 ms
-per sample, the largest stage of the training data path (``benchmarks/bench_data.py``). Here:
+expands ``<|image_pad|>`` to one token per merged patch and tokenizes the whole prompt. On a CPU that was the
+largest stage of the training data path (``benchmarks/bench_data.py`` measures it). Here:
 
 - pixels: frames whose size ``smart_resize`` keeps (the quickstart's 128 px with the small tiny model) are
   normalised and patched with one reshape and permute for the whole batch; frames it resizes (the paper configs'

@@ -224,7 +224,7 @@ class LiberoHdf5Source(EpisodeSource):
 
         self.episodes()
         path, demo = self._index[episode]
-        # opened lazily in each DataLoader worker and kept: h5py's path lookups cost ≈ 1 ms a sample
+        # opened lazily in each DataLoader worker and kept: h5py's path lookups are a cost per sample
         cameras = self._cameras.get(episode)
         if cameras is None:
             handle = self._handles.get(path)

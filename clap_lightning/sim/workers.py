@@ -9,8 +9,8 @@ every wait has a timeout. Evaluation, the rollout callback and recording all run
 
 A pool made with ``keep_workers=True`` keeps its processes, and each one's env, alive between ``run`` calls
 until ``close()`` (or the ``with`` block's end); `EpisodeWorkers` keeps one while its settings stay the same. The
-rollout callback's second and later rollouts then start no process and build no env (the ≈ 20 s a worker's
-imports and first scene cost here). A worker that died while idle is replaced at the next ``run``.
+rollout callback's second and later rollouts then start no process and build no env (what a worker's imports
+and first scene cost). A worker that died while idle is replaced at the next ``run``.
 
 Each worker's BLAS / OpenMP thread pools are sized to its share of the cores (``threads_per_worker``), and so is
 Mesa's software rasteriser where the workers render only the frames a policy reads: on a 2-core machine two

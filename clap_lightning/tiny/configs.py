@@ -47,9 +47,9 @@ SIZES: dict[str, TinySize] = {
     "micro": TinySize(hidden=128, layers=4, vision_hidden=32, vision_depth=2, vision_heads=2),
     # The smallest that learns to act in the simulator on a CPU (the quickstart; see the README). One gated-
     # DeltaNet layer then full attention (the hybrid cache stays exercised; DeltaNet's CPU reference kernel costs
-    # ≈ 0.7 s per layer and batch of 8 here, full attention a fraction), 16 image tokens at 128 px, and fully
-    # rotary heads: with 4 frequencies it memorised its demos' 56-integer chunks slower and lost its place in
-    # them when generating (train token accuracy 0.97 after 500 steps, 1.0 with 16).
+    # several times a full-attention layer), 16 image tokens at 128 px, and fully rotary heads: with 4 frequencies
+    # it memorised its demos' 56-integer chunks slower and lost its place in them when generating
+    # (docs/learning.md).
     "small": TinySize(
         hidden=128,
         layers=4,
