@@ -17,12 +17,7 @@ model:
       # no system message: a constant prefix teaches a model trained from scratch nothing, and is a large share of
       # a sample's tokens (docs/learning.md, "Where a training step's time goes")
       system_message: false
-  # the tiny vocabulary's logits fit in one piece: no chunks recomputed in the backward
-  loss_chunk_size: null
-  # the quickstart's AdamW, its fused kernel
-  optimizer:
-    init_args:
-      fused: true
+  # the loss in one piece and fused AdamW: the quickstart's
   # the quickstart's one cycle, over this run's steps (bench_learning.py sets both to its largest --steps)
   lr_scheduler:
     class_path: torch.optim.lr_scheduler.OneCycleLR
