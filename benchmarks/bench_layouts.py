@@ -43,6 +43,8 @@ def bench_layouts(
     max_steps: int | None = None,
     baselines_only: bool = False,
     videos: bool = True,
+    recipe: list[str] = [],  # noqa: B006
+    test_run: bool = True,
     resume: str | None = None,
 ) -> dict:
     """Train one policy on one task's demos in its base and ``_swap`` layouts; report it beside the layout-blind
@@ -68,6 +70,13 @@ def bench_layouts(
             The blind replays execute their actions as they are.
         max_steps: the rollouts' step limit (None: the suite's); a smaller one only for a quick check.
         baselines_only: stop after the checks, the recordings and the blind baselines (no training).
+        recipe: ``fit`` arguments layered on the benchmark's recipe, e.g.
+            ``'["--model.representation=clap_lightning.representations.Vla0Representation"]'`` or
+            ``'["--data.batch_size=8"]'``; stored in ``results.json`` (a try is named by what it changed).
+        test_run: false for a validation try: every checkpoint (even a single one) is validated beside the blind
+            baselines on the validation init states, and the test range is left untouched; the final choice's
+            test is the same call with ``--test_run true --resume <run folder>`` (validation resumes from its
+            files).
         videos: write one captioned mp4 per test episode of the chosen checkpoint (``<run>/test_videos/``).
             Ensembled, every step is rendered anyway; executing whole chunks, it renders the steps between.
         resume: an interrupted call's run folder (printed as ``run`` and named ``run_<demos>-<date>-<time>``):
@@ -149,16 +158,26 @@ def bench_layouts(
     if read != {instruction}:  # the all-demos mean and the training data need one instruction
         raise RuntimeError(f"the demo files {files} read as instructions {sorted(read)}, not {instruction!r}")
     run = fresh_folder(out, f"run_{demos}") if resume is None else Path(resume)
-    baselines = {}
-    for name, blind_files in (
+    blind = (
         ("mean of all demos", files),
         *((f"mean of {layout}'s demos", [f]) for layout, f in zip(layouts, files, strict=True)),
-    ):
-        data = evaluate(
-            policy="replay", demos=blind_files, output=str(run / f"replay_{len(baselines)}_test.json"),
-            **episodes(split["test"], blind_protocol),
-        )  # fmt: skip
-        baselines[name] = _per_layout(data, layouts)
+    )
+
+    def blind_replays(phase: str) -> dict:
+        """Every layout-blind replay on the ``phase`` init states of both layouts."""
+        baselines = {}
+        for name, blind_files in blind:
+            data = evaluate(
+                policy="replay", demos=blind_files, output=str(run / f"replay_{len(baselines)}_{phase}.json"),
+                **episodes(split[phase], blind_protocol),
+            )  # fmt: skip
+            baselines[name] = _per_layout(data, layouts)
+        return baselines
+
+    if resume is not None and (run / "results.json").is_file():
+        trained_recipe = json.loads((run / "results.json").read_text()).get("recipe", [])
+        if trained_recipe != list(recipe):
+            raise ValueError(f"--recipe {recipe} is not the recipe {trained_recipe} the run {run} trained")
     report = {
         "suite": suite,
         "task_id": task_id,
@@ -169,7 +188,9 @@ def bench_layouts(
         "test_init_states": split["test"],
         "run": str(run),
         "expert": _per_layout(expert, layouts),
-        "blind_replays_test": baselines,
+        "blind_replays_test": blind_replays("test") if test_run else None,
+        "blind_replays_validation": None if baselines_only else blind_replays("validation"),
+        "recipe": list(recipe),
         "ensemble": ensemble,
         "max_steps": max_steps,
     }
@@ -186,7 +207,8 @@ def bench_layouts(
         else:
             last = run / "checkpoints" / "last.ckpt"
             start = _global_step(last) if last.is_file() else 0  # a resumed training's first step
-            train_s, _ = fit(run, steps, data_args)
+            _save(report, run, out)  # the recipe, before hours of training
+            train_s, _ = fit(run, steps, data_args, list(recipe))
             if start:  # this call trained steps start..max(steps) only: the whole run's time at its rate
                 train_s *= max(steps) / (max(steps) - start)
             trained.write_text(json.dumps({"seconds": train_s, "steps": steps, "resumed_from_step": start}))
@@ -206,12 +228,16 @@ def bench_layouts(
                 "per_layout": per_layout,
             }
 
-        if len(steps) > 1:
+        if len(steps) > 1 or not test_run:
             rows = [validated(s) for s in sorted(steps)]
             chosen = choose(rows)["steps"]
         else:  # one checkpoint: validation chooses nothing, so the test runs first and validation last
             rows, chosen = [], steps[0]
         report |= {"checkpoints": rows, "chosen_steps": chosen}
+        if not test_run:
+            _print(report, layouts)
+            _save(report, run, out)
+            return report
         chosen_checkpoint = str(run / "checkpoints" / f"step={chosen}.ckpt")
         tested = evaluate(
             checkpoint=chosen_checkpoint,
@@ -305,8 +331,11 @@ def _print(report: dict, layouts: list[str]) -> None:
         print(f"{name:44}" + "".join(f"{fraction(per_layout[c]):>24}" for c in columns))
 
     line("scripted expert (validation + test)", report["expert"])
-    for name, per_layout in report["blind_replays_test"].items():
-        line(f"test, blind: {name}", per_layout)
+    for phase in ("validation", "test"):
+        for name, per_layout in (report.get(f"blind_replays_{phase}") or {}).items():
+            line(f"{phase}, blind: {name}", per_layout)
+    if report.get("recipe"):
+        print(f"recipe: the benchmark's plus {' '.join(report['recipe'])}")
     rows = report.get("checkpoints", [])
     for row in rows:
         mark = " <- chosen" if len(rows) > 1 and row["steps"] == report["chosen_steps"] else ""
