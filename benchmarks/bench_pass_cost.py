@@ -4,12 +4,12 @@
 on them), prefills a text prompt of ``--context`` tokens, then times passes that feed k tokens over the cache
 with transformers' past recording on (what the fast decoder's verification does, so that rejected tokens can be
 rolled back), rolling each back so that every pass sees the same cache length; and the one-token step without
-recording (what ``generate`` runs); and the same verification passes with the closed head (``decoding.py``: the
+recording (what ``generate`` runs); and the same verification passes with the closed head (``policy/decoding.py``: the
 final hidden states times ``--closed`` vocabulary rows instead of the LM head over the whole vocabulary, what a
 pass that reads no free-text position runs). Best of ``--repeats`` passes each; printed as seconds and as a
 ratio to the one-token step. Two rows explain the cost: the closed-head passes without past recording, and one
 linear layer (the first MLP projection) at each width alone. The fast decoder's draft length trades exactly this cost against its drafts' acceptance
-(``clap_lightning/pass_costs.py``).
+(``clap_lightning/policy/pass_costs.py``).
 """
 
 from __future__ import annotations

@@ -14,7 +14,7 @@ import time
 
 import numpy as np
 
-from clap_lightning.policy_interface import ChunkPolicy
+from clap_lightning.policy.interface import ChunkPolicy
 
 
 class _StillPolicy(ChunkPolicy):

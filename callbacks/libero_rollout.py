@@ -13,7 +13,7 @@ import logging
 import lightning.pytorch as pl
 from lightning.pytorch.callbacks import Callback
 
-from clap_lightning.policy_interface import check_chunk_policy
+from clap_lightning.policy.interface import check_chunk_policy
 from clap_lightning.sim.protocol import EpisodeSelection, RolloutProtocol, settle_protocol
 from clap_lightning.sim.rollout import EnvFactory, EpisodeResult, libero_env
 from clap_lightning.sim.workers import EpisodeWorkers
@@ -29,7 +29,7 @@ class LiberoRolloutCallback(Callback):
 
     Logs ``rollout/success`` (all episodes), ``rollout/success/<suite>`` and
     ``rollout/success/<suite>/task_<id>``; with a ``WandbLogger`` also a per-task table and episode videos.
-    The module must provide ``as_policy()`` (a ``policy_interface.ChunkPolicy`` sharing its weights).
+    The module must provide ``as_policy()`` (a ``policy.interface.ChunkPolicy`` sharing its weights).
 
     Args:
         selection: the episodes (``EpisodeSelection``, the one ``evaluate`` takes: suites, task ids, episodes per

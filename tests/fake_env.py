@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from clap_lightning.observation import Observation
-from clap_lightning.policy_interface import ChunkPolicy, StepPolicy
+from clap_lightning.policy.interface import ChunkPolicy, StepPolicy
 from clap_lightning.sim.protocol import RolloutProtocol, settle_protocol
 from clap_lightning.sim.rollout import EnvLike
 from clap_lightning.sim.suites import Suite

@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from clap_lightning import decoding
+from clap_lightning.policy import decoding
 from tests.test_decoding import _observations, _policy
 
 
@@ -60,16 +60,16 @@ def test_torch_compile_decodes_the_same_tokens(clap_checkpoint, monkeypatch):
     """Real ``torch.compile`` (inductor on CPU) against the eager fast path on a trained checkpoint's stream.
 
     One graph, as small as the path allows (one draft token, no grammar-forced tokens fed, so every chunk is one
-    pending token and at most one draft, padded to width 2; about two minutes of compilation on a small CPU, where
-    the widest chunk took four): the KV length grows every pass and must not recompile. Forced tokens and wider
+    pending token and at most one draft, padded to width 2: compiling is the test's cost, and a wider chunk costs
+    more): the KV length grows every pass and must not recompile. Forced tokens and wider
     chunks go through the same padding code, run eagerly in the test above.
     """
     import functools
 
     from torch._dynamo.utils import counters
 
-    from clap_lightning import policy as policy_module
     from clap_lightning.policy import Policy
+    from clap_lightning.policy import model as policy_module
     from tests.inference_helpers import stream_observations
 
     checkpoint = clap_checkpoint

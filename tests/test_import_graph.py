@@ -119,7 +119,7 @@ def cycles(graph: dict[str, set[str]]) -> list[list[str]]:
 def test_no_modules_import_each_other_directly_or_in_a_circle():
     graph = import_graph()
     assert len(graph) > 50
-    assert "clap_lightning.representations.base" in graph["clap_lightning.policy"]  # a top-level import
+    assert "clap_lightning.representations.base" in graph["clap_lightning.policy.model"]  # a top-level import
     assert "clap_lightning.policy" in graph["clap_lightning.commands.serve"]  # one inside a function
     assert (
         "clap_lightning.representations.tokens" in graph["clap_lightning.representations.drafts"]

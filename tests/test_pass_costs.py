@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from clap_lightning.pass_costs import PassCosts, worth_drafting
+from clap_lightning.policy.pass_costs import PassCosts, worth_drafting
 
 
 def costs_of(seconds: dict[int, float]) -> PassCosts:

@@ -4,7 +4,7 @@ that does not implement the interface is refused before any episode runs."""
 import numpy as np
 import pytest
 
-from clap_lightning.policy_interface import ChunkPolicy, check_chunk_policy
+from clap_lightning.policy.interface import ChunkPolicy, check_chunk_policy
 from clap_lightning.sim.protocol import RolloutProtocol
 from clap_lightning.sim.rollout import act_on_batch, run_episode
 from tests.fake_env import FakeChunkPolicy, FakeLiberoEnv

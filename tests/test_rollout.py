@@ -16,7 +16,7 @@ import torch
 
 from callbacks import LiberoRolloutCallback
 from clap_lightning.commands.evaluate import evaluate
-from clap_lightning.policy_interface import ChunkPolicy
+from clap_lightning.policy.interface import ChunkPolicy
 from clap_lightning.sim.protocol import (
     EpisodeSelection,
     RolloutProtocol,

@@ -15,7 +15,7 @@ pytestmark = pytest.mark.sim
 pytest.importorskip("libero.libero")
 
 from clap_lightning.commands.evaluate import evaluate  # noqa: E402
-from clap_lightning.policy_interface import ChunkPolicy  # noqa: E402
+from clap_lightning.policy.interface import ChunkPolicy  # noqa: E402
 from clap_lightning.sim.generated import CACHE_VARIABLE, GeneratedSuite  # noqa: E402
 from clap_lightning.sim.protocol import EpisodeSelection, RolloutProtocol  # noqa: E402
 

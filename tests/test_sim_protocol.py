@@ -13,7 +13,7 @@ pytestmark = pytest.mark.sim
 pytest.importorskip("libero.libero")
 
 from clap_lightning.commands.evaluate import evaluate  # noqa: E402
-from clap_lightning.policy_interface import ChunkPolicy  # noqa: E402
+from clap_lightning.policy.interface import ChunkPolicy  # noqa: E402
 from clap_lightning.sim import hard_reset as rebuild  # noqa: E402
 from clap_lightning.sim.env import LiberoEnv  # noqa: E402
 from clap_lightning.sim.protocol import (  # noqa: E402

@@ -115,7 +115,7 @@ def _decoding_paths(policy, equal_lengths: bool) -> dict[str, Callable]:
     lengths. Plain ``generate`` reports its longest row's length as its passes (one per token)."""
     from transformers import LogitsProcessorList
 
-    from clap_lightning.decoding import greedy_generate
+    from clap_lightning.policy.decoding import greedy_generate
 
     ids = policy.ids
     digits = DigitsOnlyProcessor([*ids.digits, ids.space, ids.eos])

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from clap_lightning.policy_interface import ChunkPolicy, check_chunk_policy
+from clap_lightning.policy.interface import ChunkPolicy, check_chunk_policy
 from clap_lightning.progress import EpisodeProgress
 from clap_lightning.sim.protocol import EpisodeSelection, Key, RolloutProtocol, settle_protocol, shard
 from clap_lightning.sim.results import ResultsFile, protocol_fingerprint

@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from clap_lightning.policy_interface import StepPolicy
+from clap_lightning.policy.interface import StepPolicy
 
 POSITION_UNIT = 0.05
 """Metres of translation per OSC_POSE action unit."""
@@ -215,7 +215,7 @@ def pick_place_tasks(env) -> list[PickPlaceTask]:
 
 @dataclass
 class ScriptedExpert(StepPolicy):
-    """Waypoint controller (a ``policy_interface.StepPolicy``): above the object, descend, grasp, lift, above the
+    """Waypoint controller (a ``policy.interface.StepPolicy``): above the object, descend, grasp, lift, above the
     target, lower, release, retreat (then the next pick-and-place goal, if the task has several).
 
     Stateful per episode and independent of rendering: call :meth:`reset` with the env after each

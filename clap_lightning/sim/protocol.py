@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 from clap_lightning.actions import HORIZON
-from clap_lightning.policy_interface import ChunkPolicy
+from clap_lightning.policy.interface import ChunkPolicy
 from clap_lightning.sim.instruction import TASK_LANGUAGE, check_convention
 from clap_lightning.sim.suites import DEFAULT_SUITES, SUITES, Suite, check_init_states, check_task_ids
 

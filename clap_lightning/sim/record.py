@@ -8,7 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from clap_lightning.policy_interface import StepPolicy
+from clap_lightning.policy.interface import StepPolicy
 from clap_lightning.progress import EpisodeProgress
 from clap_lightning.sim.demo_file import cached_config, task_attrs, write_demo_file
 from clap_lightning.sim.env import LiberoEnv

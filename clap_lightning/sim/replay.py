@@ -14,7 +14,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from clap_lightning.policy_interface import StepPolicy
+from clap_lightning.policy.interface import StepPolicy
 from clap_lightning.sim.rollout import snap_gripper
 
 
@@ -51,7 +51,7 @@ def mean_action_sequences(source: Demos) -> dict[str, np.ndarray]:
 
 
 class ReplayPolicy(StepPolicy):
-    """Step policy (``policy_interface.StepPolicy``) executing a fixed action sequence open-loop, then holding its
+    """Step policy (``policy.interface.StepPolicy``) executing a fixed action sequence open-loop, then holding its
     last action.
 
     Args:

@@ -17,7 +17,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from clap_lightning.observation import Observation
-from clap_lightning.policy_interface import ChunkPolicy, StepPolicy, check_chunk_policy
+from clap_lightning.policy.interface import ChunkPolicy, StepPolicy, check_chunk_policy
 from clap_lightning.sim.expert import GRIPPER_CLOSE, GRIPPER_OPEN, ScriptedExpert
 from clap_lightning.sim.protocol import RolloutProtocol
 

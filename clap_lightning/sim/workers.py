@@ -30,7 +30,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from multiprocessing.connection import Connection, wait
 
-from clap_lightning.policy_interface import ChunkPolicy, check_chunk_policy
+from clap_lightning.policy.interface import ChunkPolicy, check_chunk_policy
 from clap_lightning.sim.protocol import RolloutProtocol
 from clap_lightning.sim.rollout import (
     EnvFactory,

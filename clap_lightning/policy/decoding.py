@@ -46,7 +46,7 @@ from dataclasses import dataclass
 
 import torch
 
-from clap_lightning.pass_costs import PassCosts, worth_drafting
+from clap_lightning.policy.pass_costs import PassCosts, worth_drafting
 from clap_lightning.representations.drafts import RowHistory
 from clap_lightning.representations.grammar import ActionGrammar
 from clap_lightning.representations.segments import Free

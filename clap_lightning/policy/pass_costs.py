@@ -4,9 +4,8 @@ draft length that pays for itself.
 A draft of ``d`` tokens is worth feeding when the tokens it is expected to confirm per second beat those of a
 shorter one. On a GPU a pass costs about the same whatever a few more tokens it feeds (memory-bound), so long
 drafts pay even at modest acceptance. On a CPU at real size each fed token costs a sizeable part of a pass
-(Qwen3.5 0.8B, fp32, one thread, ``benchmarks/bench_pass_cost.py --size 0.8B``: a one-token pass with the closed
-head 0.17 s, eight tokens 0.48 s, against ``generate``'s one-token step 0.22 s: MKL's float32 GEMM at 2–8 rows
-costs 1.9–4.7× its one-row time on that CPU), so long drafts pay only when they are mostly right.
+(the linear layers' matmuls grow with the rows fed; ``benchmarks/bench_pass_cost.py --size 0.8B`` measures it,
+docs/performance.md has the numbers), so long drafts pay only when they are mostly right.
 
 The costs are kept per model and batch size for the model's lifetime (measured once, then used by every decoder
 of that model): the median of each width's recent passes (a pass slowed by another process, or a compiled

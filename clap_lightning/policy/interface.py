@@ -90,7 +90,7 @@ def check_chunk_policy(policy: object, where: str) -> ChunkPolicy:
     """
     if not isinstance(policy, ChunkPolicy):
         raise TypeError(
-            f"{where}: {type(policy).__name__} is not a clap_lightning.policy_interface.ChunkPolicy; subclass it "
+            f"{where}: {type(policy).__name__} is not a clap_lightning.policy.interface.ChunkPolicy; subclass it "
             "and implement act(observations) -> (B, horizon, 7) chunks (act_with_details has a default)"
         )
     return policy

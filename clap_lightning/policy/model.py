@@ -12,19 +12,19 @@ from transformers import LogitsProcessorList
 
 from backbones.base import Backbone
 from clap_lightning.collate import PromptBuilder, pad_rows
-from clap_lightning.decoding import GREEDY, ConstrainedDecoder, DecodeStats, greedy_generate
 from clap_lightning.observation import Observation
-from clap_lightning.policy_interface import ChunkPolicy
+from clap_lightning.policy.decoding import GREEDY, ConstrainedDecoder, DecodeStats, greedy_generate
+from clap_lightning.policy.interface import ChunkPolicy
 from clap_lightning.representations.base import ParsedChunk, Representation, TokenIds
 from clap_lightning.representations.grammar import ActionGrammar, bind_segments
 from clap_lightning.spec import DataMetadata, PolicySpec, read_checkpoint, read_export_config
 
 
 class Policy(ChunkPolicy):
-    """A trained VLA policy (a ``policy_interface.ChunkPolicy`` that writes text and drafts from its streams).
+    """A trained VLA policy (a ``policy.interface.ChunkPolicy`` that writes text and drafts from its streams).
 
     Decoding is constrained greedy (``ActionGrammar``). With ``fast_decoding`` (the default) it runs through
-    ``clap_lightning.decoding.ConstrainedDecoder``: the same tokens as ``generate`` with the grammar
+    ``clap_lightning.policy.decoding.ConstrainedDecoder``: the same tokens as ``generate`` with the grammar
     as logits processor, in fewer forward passes (grammar-forced tokens are not decoded one by one; drafts are
     verified several tokens per pass). The previous query's output of each observation stream is the best draft
     (actions are smooth); a single observation is stream 0, a batch names its streams with ``streams=``.
@@ -37,11 +37,11 @@ class Policy(ChunkPolicy):
         max_draft: draft tokens verified per row and forward pass (fast decoding).
         stream_drafts: use each stream's previous output as a draft (fast decoding).
         compile: run fast decoding's verification forwards through ``torch.compile`` (compiled once per model, on
-            first use; token-identical; see ``clap_lightning.decoding``). Ignored by ``generate``.
+            first use; token-identical; see ``clap_lightning.policy.decoding``). Ignored by ``generate``.
         cost_aware_drafts: feed only the part of each draft that pays for itself, judged from this model's
-            measured pass costs and draft acceptance (``clap_lightning.pass_costs``); False feeds whole drafts.
+            measured pass costs and draft acceptance (``clap_lightning.policy.pass_costs``); False feeds whole drafts.
         closed_head: in passes that read only grammar-closed positions, compute the logits of the grammar's closed
-            ids only (37 for CLAP, 12 for VLA-0) instead of the whole vocabulary's (``clap_lightning.decoding``);
+            ids only (37 for CLAP, 12 for VLA-0) instead of the whole vocabulary's (``clap_lightning.policy.decoding``);
             False keeps the full head.
     """
 
