@@ -114,7 +114,7 @@ def _policy(size: str, device: str, dtype: str, compile: bool):
 
 
 def _decode(size, device, dtype, batch_sizes, compiles, queries) -> list[dict]:
-    from clap_lightning.inference.bench import bench_policy
+    from clap_lightning.tools.bench import bench_policy
 
     rows, policy = [], None
     for compiled in compiles:

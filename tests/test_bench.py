@@ -8,8 +8,8 @@ import pytest
 import torch
 
 from clap_lightning.commands.bench import bench
-from clap_lightning.inference.bench import bench_policy
 from clap_lightning.policy import Policy
+from clap_lightning.tools.bench import bench_policy
 
 torch.set_num_threads(1)
 
@@ -61,7 +61,7 @@ def test_bench_gives_a_state_prompted_policy_the_episodes_states(checkpoint):
     """A policy trained with the robot state in its prompt (the quickstart's) is benched on the recorded
     states of the episode (random frames: the middle of the state range)."""
     from clap_lightning.actions import ActionStats
-    from clap_lightning.inference.bench import _observations
+    from clap_lightning.tools.bench import _observations
     from tests.inference_helpers import write_smooth_data
 
     policy = Policy.from_checkpoint(checkpoint)
@@ -100,8 +100,8 @@ def test_integer_predictability_counts_exact_draft_hits():
     first); with the previous query's identical chunk as reference, all 55."""
     from types import SimpleNamespace
 
-    from clap_lightning.inference.bench import integer_predictability
     from clap_lightning.representations import Vla0Representation
+    from clap_lightning.tools.bench import integer_predictability
 
     chunk = [100, 200, 300, 400, 500, 600, 1000] * 8
     policy = SimpleNamespace(
@@ -118,11 +118,11 @@ def test_integer_predictability_counts_exact_draft_hits():
 def test_bench_reports_how_well_the_description_predicts_a_chunks_first_step():
     from backbones import TinyBackbone
     from clap_lightning.actions import ActionStats
-    from clap_lightning.inference.bench import integer_predictability
     from clap_lightning.observation import ImagePreprocessing
     from clap_lightning.representations import ClapRepresentation
     from clap_lightning.spec import DataMetadata
     from clap_lightning.template import ActionUnits
+    from clap_lightning.tools.bench import integer_predictability
 
     stats = ActionStats((-0.9375,) * 3 + (-0.375,) * 3 + (-1.0,), (0.9375,) * 3 + (0.375,) * 3 + (1.0,))
     metadata = DataMetadata(stats, ActionUnits(), ImagePreprocessing(image_size=64))
@@ -144,7 +144,7 @@ def test_bench_reports_how_well_the_description_predicts_a_chunks_first_step():
 
 
 def test_bench_names_the_strides_target_and_what_decides_it():
-    from clap_lightning.inference.bench import target_lines
+    from clap_lightning.tools.bench import target_lines
 
     def method(latency, passes, tokens=200):
         return {"latency_s": latency, "forward_passes": passes, "generated_tokens": tokens,

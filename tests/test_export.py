@@ -43,7 +43,7 @@ def test_export_loads_with_plain_from_pretrained_and_acts_identically(checkpoint
 
 def test_export_refuses_a_non_empty_folder_and_a_folder_checkpoint(checkpoint, tmp_path):
     from clap_lightning.commands.export import export
-    from clap_lightning.inference.export import load_action_config
+    from clap_lightning.tools.export import load_action_config
 
     (tmp_path / "taken").mkdir()
     (tmp_path / "taken" / "x").write_text("")
@@ -104,7 +104,7 @@ def test_export_writes_a_model_card_with_statistics_training_and_the_evaluation_
         {"param_groups": [{"initial_lr": 1.2e-4, "max_lr": 3e-3, "weight_decay": 0.0}]}
     ]
     lightning["lr_schedulers"] = [{"total_steps": 600}]
-    from clap_lightning.inference.model_card import _args, _training
+    from clap_lightning.tools.model_card import _args, _training
 
     assert _args({"model_name_or_path": "/models/Qwen3.5-0.8B", "lora_r": 8}) == (
         "`model_name_or_path=Qwen3.5-0.8B`, `lora_r=8`"

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from clap_lightning.data import LiberoHdf5Source
-from clap_lightning.inference.open_loop import chunk_error, mean_chunk_error
+from clap_lightning.tools.open_loop import chunk_error, mean_chunk_error
 from tests.inference_helpers import write_smooth_data
 
 

@@ -42,8 +42,8 @@ def bench(
     """
     import torch
 
-    from clap_lightning.inference.bench import bench_policy
     from clap_lightning.policy import Policy
+    from clap_lightning.tools.bench import bench_policy
 
     if threads is not None:
         torch.set_num_threads(threads)

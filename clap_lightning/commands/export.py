@@ -28,8 +28,8 @@ def export(
     Returns:
         The output folder.
     """
-    from clap_lightning.inference.export import DTYPES, export_policy
     from clap_lightning.policy import Policy
+    from clap_lightning.tools.export import DTYPES, export_policy
 
     out = Path(output)
     if out.exists() and any(out.iterdir()) and not overwrite:

@@ -41,7 +41,7 @@ def export_policy(
     """
     import torch
 
-    from clap_lightning.inference.model_card import model_card
+    from clap_lightning.tools.model_card import model_card
 
     if dtype is not None and dtype not in DTYPES:
         raise ValueError(f"export dtype {dtype!r} is not one of {list(DTYPES)}")
