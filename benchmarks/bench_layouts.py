@@ -89,9 +89,9 @@ def bench_layouts(
     """
     from clap_lightning.commands.evaluate import evaluate
     from clap_lightning.data import LiberoHdf5Source
+    from clap_lightning.recording.config import DemoRecording
+    from clap_lightning.recording.record import record_demos
     from clap_lightning.sim.protocol import EpisodeSelection, RolloutProtocol
-    from clap_lightning.sim.record import record_demos
-    from clap_lightning.sim.recording import DemoRecording
     from clap_lightning.sim.suites import Suite
     from clap_lightning.sim.summary import summarize
 

@@ -81,9 +81,9 @@ def bench_learning(
     from clap_lightning.commands.evaluate import evaluate
     from clap_lightning.data import LiberoHdf5Source
     from clap_lightning.policy import Policy
+    from clap_lightning.recording.config import DemoRecording
+    from clap_lightning.recording.record import record_demos
     from clap_lightning.sim.protocol import EpisodeSelection, RolloutProtocol
-    from clap_lightning.sim.record import record_demos
-    from clap_lightning.sim.recording import DemoRecording
     from clap_lightning.tools.open_loop import chunk_error, mean_chunk_error
 
     split = splits({"train": train, "validation": validation, "test": test}, [SUITE], task_id)

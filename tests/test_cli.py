@@ -325,7 +325,7 @@ def test_an_unquoted_yaml_range_of_init_states_is_refused_with_the_fix(tmp_path)
 
 def test_replay_bins_that_differ_from_the_representation_fail_before_recording(tmp_path, monkeypatch):
     pytest.importorskip("libero.libero", reason="the source's check validates the suite with LIBERO")
-    from clap_lightning.sim import record
+    from clap_lightning.recording import record
 
     monkeypatch.setattr(record, "LiberoEnv", lambda *a, **k: pytest.fail("an env was built"))
     with pytest.raises(

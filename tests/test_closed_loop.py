@@ -36,8 +36,8 @@ def workdir(tmp_path_factory) -> Path:
     """The quickstart's demos, recorded once per run as its config says (libero_spatial task 0 in its base and
     swap layouts, init states 0–3, 128 px, actions on one 1000-bin grid; two processes), under a folder that its
     relative paths then resolve against."""
-    from clap_lightning.sim.record import record_demos
-    from clap_lightning.sim.recording import DemoRecording
+    from clap_lightning.recording.config import DemoRecording
+    from clap_lightning.recording.record import record_demos
 
     return shared_artifact(
         tmp_path_factory,
@@ -84,9 +84,9 @@ def test_expert_chunks_through_the_representation_text_keep_the_expert_success(w
     from clap_lightning.actions import ActionStats, Discretizer
     from clap_lightning.commands.evaluate import evaluate
     from clap_lightning.data import SimulatorDemoSource
+    from clap_lightning.recording.config import DemoRecording
     from clap_lightning.representations import ClapRepresentation
     from clap_lightning.representations.base import TokenIds
-    from clap_lightning.sim.recording import DemoRecording
 
     source = SimulatorDemoSource(str(workdir / SOURCE["root"]), DemoRecording(**RECORDING))
     actions = np.concatenate([source.actions(e) for e in range(len(source.episodes()))])

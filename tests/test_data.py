@@ -389,7 +389,7 @@ def test_state_noise_perturbs_training_states_by_a_share_of_their_range(tmp_path
 
 def test_simulator_demos_refuse_negative_after_success_before_any_env():
     from clap_lightning.data import SimulatorDemoSource
-    from clap_lightning.sim.recording import DemoRecording
+    from clap_lightning.recording.config import DemoRecording
 
     with pytest.raises(ValueError, match="after_success must be >= 0 .*got -1"):
         SimulatorDemoSource(recording=DemoRecording(after_success=-1)).check()
@@ -403,7 +403,7 @@ def test_a_recording_of_two_layouts_reads_both_folders_and_shares_one_grid_in_it
     from pathlib import Path
 
     from clap_lightning.data import SimulatorDemoSource
-    from clap_lightning.sim.recording import DemoRecording
+    from clap_lightning.recording.config import DemoRecording
 
     both = DemoRecording(layouts=["libero_spatial_swap"], replay_bins=1000)
     assert both.suites == ["libero_spatial", "libero_spatial_swap"]

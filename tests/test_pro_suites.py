@@ -165,7 +165,7 @@ def test_compare_pairs_the_pro_table_only_where_the_generated_scenes_agree(tmp_p
 
 
 def test_demos_are_not_recorded_from_generated_suites():
-    from clap_lightning.sim.recording import DemoRecording
+    from clap_lightning.recording.config import DemoRecording
 
     for suite in ("libero_goal_env", "libero_goal+env+swap"):
         with pytest.raises(

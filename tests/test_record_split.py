@@ -11,8 +11,9 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from clap_lightning.sim import record, workers
-from clap_lightning.sim.recording import DemoRecording
+from clap_lightning.recording import record
+from clap_lightning.recording.config import DemoRecording
+from clap_lightning.sim import workers
 from clap_lightning.sim.rollout import EpisodeResult
 
 RECORDING = DemoRecording(init_states=[10, 11, 12, 11], camera_size=64, max_steps=100, action_noise=0.3)

@@ -1,9 +1,9 @@
 """``python -m clap_lightning record``: scripted-expert demonstrations recorded in LIBERO as LIBERO-format HDF5
-files (``clap_lightning.sim.record``)."""
+files (``clap_lightning.recording.record``)."""
 
 from __future__ import annotations
 
-from clap_lightning.sim.recording import DemoRecording
+from clap_lightning.recording.config import DemoRecording
 
 
 def record(
@@ -22,6 +22,6 @@ def record(
     Returns:
         The paths of the files, one per task.
     """
-    from clap_lightning.sim.record import record_demos
+    from clap_lightning.recording.record import record_demos
 
     return record_demos(output, recording, overwrite=overwrite, progress=progress)

@@ -6,8 +6,8 @@ from pathlib import Path
 
 from clap_lightning.data.libero_hdf5 import LiberoHdf5Source
 from clap_lightning.plugins import records_init_args
+from clap_lightning.recording.config import DemoRecording
 from clap_lightning.sim.instruction import TASK_LANGUAGE
-from clap_lightning.sim.recording import DemoRecording
 from clap_lightning.template import ActionUnits
 
 
@@ -52,7 +52,7 @@ class SimulatorDemoSource(LiberoHdf5Source):
 
     def resolved_files(self) -> list[Path]:
         if getattr(self, "_recorded", None) is None:
-            from clap_lightning.sim.record import record_demos
+            from clap_lightning.recording.record import record_demos
 
             self._recorded = [Path(p) for p in record_demos(self.root, self.recording)]
         return self._recorded

@@ -10,10 +10,10 @@ import numpy as np
 
 from clap_lightning.policy.interface import StepPolicy
 from clap_lightning.progress import EpisodeProgress
-from clap_lightning.sim.demo_file import cached_config, task_attrs, write_demo_file
+from clap_lightning.recording.config import DemoRecording
+from clap_lightning.recording.demo_file import cached_config, task_attrs, write_demo_file
 from clap_lightning.sim.env import LiberoEnv
 from clap_lightning.sim.protocol import RolloutProtocol
-from clap_lightning.sim.recording import DemoRecording
 from clap_lightning.sim.rollout import EpisodeResult
 
 
