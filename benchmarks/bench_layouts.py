@@ -91,9 +91,9 @@ def bench_layouts(
     from clap_lightning.data import LiberoHdf5Source
     from clap_lightning.recording.config import DemoRecording
     from clap_lightning.recording.record import record_demos
+    from clap_lightning.results.summary import summarize
     from clap_lightning.sim.protocol import EpisodeSelection, RolloutProtocol
     from clap_lightning.sim.suites import Suite
-    from clap_lightning.sim.summary import summarize
 
     swap = f"{suite}_swap"
     if Suite.of(suite).perturbation is not None or Suite.of(swap).perturbation != "swap":

@@ -40,8 +40,8 @@ def pro_expert(
         num_workers: simulator processes.
     """
     from clap_lightning.commands.evaluate import evaluate
+    from clap_lightning.results.summary import table_columns
     from clap_lightning.sim.protocol import EpisodeSelection, RolloutProtocol
-    from clap_lightning.sim.summary import table_columns
 
     names = {"original": "{b}", "env": "{b}_env"} | {d: "{b}_" + d for d in ("object", "swap", "lan", "task")}
     names |= {c: "{b}+" + c for c in combinations}

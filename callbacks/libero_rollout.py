@@ -3,7 +3,7 @@
 Configured under ``trainer.callbacks`` with ``class_path: callbacks.LiberoRolloutCallback``. The episodes run
 through ``evaluate``'s driver (``sim.evaluate.run_selection``): under DDP each rank runs its shard (rank r takes
 episodes r, r + W, ...), and the gathered records are summarized as ``evaluate`` summarizes its results file
-(``clap_lightning.sim.summary``).
+(``clap_lightning.results.summary``).
 """
 
 from __future__ import annotations
@@ -134,7 +134,7 @@ class LiberoRolloutCallback(Callback):
         """Log the success of every rank's episode ``records`` (every rank has them all)."""
         from lightning.pytorch.utilities import rank_zero_info
 
-        from clap_lightning.sim.summary import summarize
+        from clap_lightning.results.summary import summarize
 
         validity = {suite: entry["tasks"] for suite, entry in self.generated.items()}
         summary = summarize(records, validity)

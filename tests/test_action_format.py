@@ -15,7 +15,8 @@ from clap_lightning.data import ActionChunkDataModule, LiberoHdf5Source
 from clap_lightning.observation import ImagePreprocessing
 from clap_lightning.plugins import spec
 from clap_lightning.representations import ClapRepresentation, Vla0Representation
-from clap_lightning.sim.evaluate import EvaluatedPolicy, run_evaluation
+from clap_lightning.results.evaluation import run_evaluation
+from clap_lightning.sim.evaluate import EvaluatedPolicy
 from clap_lightning.sim.protocol import CAMERA_SIZE, EpisodeSelection, RolloutProtocol, settle_protocol
 from clap_lightning.spec import CHECKPOINT_KEY, DataMetadata, PolicySpec, read_spec
 from clap_lightning.template import ActionUnits

@@ -291,10 +291,10 @@ def test_device_none_means_cuda_when_available_in_every_command(monkeypatch):
 
 def test_a_large_evaluation_says_how_many_episodes_before_it_starts(monkeypatch, capsys):
     from clap_lightning.commands.evaluate import evaluate
-    from clap_lightning.sim import evaluate as sim_evaluate
+    from clap_lightning.results import evaluation
     from clap_lightning.sim.protocol import EpisodeSelection
 
-    monkeypatch.setattr(sim_evaluate, "run_evaluation", lambda *args: {"ran": len(args[1].keys())})
+    monkeypatch.setattr(evaluation, "run_evaluation", lambda *args: {"ran": len(args[1].keys())})
     assert evaluate(policy="expert", progress=False) == {"ran": 2000}
     assert capsys.readouterr().out == (
         "evaluate: 2000 episodes (4 suites, 50 init states per task) into eval_results.json; --suites, "

@@ -9,7 +9,7 @@ import pytest
 
 from clap_lightning.cli import main
 from clap_lightning.commands.evaluate import evaluate
-from clap_lightning.sim.compare import compare_results, mcnemar_exact, paired_difference_interval
+from clap_lightning.results.compare import compare_results, mcnemar_exact, paired_difference_interval
 from clap_lightning.sim.protocol import EpisodeSelection, RolloutProtocol
 from tests.fake_env import FakeChunkPolicy, fake_env_factory
 

@@ -214,7 +214,7 @@ def test_a_truncated_checkpoint_is_one_error_naming_it(tmp_path):
 
 
 def test_a_truncated_results_file_is_one_error_naming_it(tmp_path):
-    from clap_lightning.sim.results import ResultsFile
+    from clap_lightning.results.file import ResultsFile
     from clap_lightning.unreadable import UnreadableFileError
 
     path = tmp_path / "run.json"

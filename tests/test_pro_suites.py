@@ -8,10 +8,10 @@ import re
 
 import pytest
 
+from clap_lightning.results.summary import summarize, table_columns
 from clap_lightning.sim.instruction import uses_bddl_text
 from clap_lightning.sim.protocol import episode_keys
 from clap_lightning.sim.suites import BDDL_TEXT, TASK_NAME, Suite
-from clap_lightning.sim.summary import summarize, table_columns
 
 
 def test_generated_suite_names():
@@ -141,7 +141,7 @@ def test_pro_table_cells_carry_intervals_and_the_expert_validity():
 
 
 def test_compare_pairs_the_pro_table_only_where_the_generated_scenes_agree(tmp_path):
-    from clap_lightning.sim.compare import compare_results, print_comparison
+    from clap_lightning.results.compare import compare_results, print_comparison
 
     def write(name, outcomes, seed):
         episodes = _records("libero_goal", 0, outcomes) + _records("libero_goal+env+swap", 0, outcomes)
@@ -204,8 +204,8 @@ def test_the_rollout_callback_builds_and_checks_generated_suites_at_setup(monkey
 
 
 def test_the_perturbation_seed_is_in_the_fingerprint_only_with_generated_suites():
+    from clap_lightning.results.file import protocol_fingerprint
     from clap_lightning.sim.protocol import RolloutProtocol
-    from clap_lightning.sim.results import protocol_fingerprint
 
     protocol = RolloutProtocol(perturbation_seed=3)
     plain = protocol_fingerprint(protocol, "egl", [("libero_goal", 0, 0)])

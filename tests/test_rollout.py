@@ -17,6 +17,7 @@ import torch
 from callbacks import LiberoRolloutCallback
 from clap_lightning.commands.evaluate import evaluate
 from clap_lightning.policy.interface import ChunkPolicy
+from clap_lightning.results.summary import summarize, wilson_interval
 from clap_lightning.sim.protocol import (
     EpisodeSelection,
     RolloutProtocol,
@@ -29,7 +30,6 @@ from clap_lightning.sim.protocol import (
 from clap_lightning.sim.rollout import run_episode
 from clap_lightning.sim.shards import Shards
 from clap_lightning.sim.suites import Suite
-from clap_lightning.sim.summary import summarize, wilson_interval
 from clap_lightning.sim.workers import WorkerPool, run_episodes
 from tests.fake_env import FakeChunkPolicy, FakeExpert, FakeLiberoEnv, fake_env_factory
 

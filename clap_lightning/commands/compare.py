@@ -14,9 +14,9 @@ def compare(a: str, b: str, quiet: bool = False) -> dict:
         quiet: print nothing; only return the comparison.
 
     Returns:
-        The comparison (``clap_lightning.sim.compare.compare_results``).
+        The comparison (``clap_lightning.results.compare.compare_results``).
     """
-    from clap_lightning.sim.compare import compare_results, print_comparison
+    from clap_lightning.results.compare import compare_results, print_comparison
 
     comparison = compare_results(a, b)
     if not quiet:

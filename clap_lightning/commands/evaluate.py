@@ -1,5 +1,5 @@
 """``python -m clap_lightning evaluate``: a checkpoint, the scripted expert or a blind replay of demos, closed-loop
-on LIBERO / LIBERO-PRO, into a resumable JSON results file (``clap_lightning.sim.evaluate``)."""
+on LIBERO / LIBERO-PRO, into a resumable JSON results file (``clap_lightning.results.evaluation``)."""
 
 from __future__ import annotations
 
@@ -72,7 +72,8 @@ def evaluate(
     Returns:
         The results file content (with ``compare``: the comparison).
     """
-    from clap_lightning.sim.evaluate import EvaluatedPolicy, checkpoint_policy, model_record, run_evaluation
+    from clap_lightning.results.evaluation import run_evaluation
+    from clap_lightning.sim.evaluate import EvaluatedPolicy, checkpoint_policy, model_record
 
     if compare is not None:
         from clap_lightning.commands.compare import compare as compare_files

@@ -81,7 +81,7 @@ def success_chart(data: dict, path: str | Path) -> Path:
 def _pro_table(axis, pro_table: dict) -> None:
     """The LIBERO-PRO table as a heat map: a cell's colour is its success rate, its text the rate, the 95 %
     Wilson interval and (generated suites) the scripted expert's successes on the tasks run."""
-    from clap_lightning.sim.summary import table_columns
+    from clap_lightning.results.summary import table_columns
 
     columns = table_columns(pro_table)
     bases = list(pro_table)

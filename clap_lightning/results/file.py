@@ -9,10 +9,10 @@ import tempfile
 from datetime import datetime, timezone
 from pathlib import Path
 
+from clap_lightning.results.summary import summarize
 from clap_lightning.sim.generated import same_generation
 from clap_lightning.sim.protocol import RolloutProtocol
 from clap_lightning.sim.rollout import EpisodeResult
-from clap_lightning.sim.summary import summarize
 from clap_lightning.unreadable import UnreadableFileError
 
 RESULTS_VERSION = 1

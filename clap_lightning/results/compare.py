@@ -202,7 +202,7 @@ def print_comparison(comparison: dict) -> None:
     console.print(table)
     pro_table = comparison.get("pro_table") or {}
     if any(column != "original" for row in pro_table.values() for column in row):
-        from clap_lightning.sim.summary import table_columns
+        from clap_lightning.results.summary import table_columns
 
         columns = table_columns(pro_table)
         pro = Table(title="LIBERO-PRO table: A − B (%) [95 % CI], paired")
