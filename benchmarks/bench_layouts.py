@@ -24,7 +24,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from bench_learning import choose, fit, fraction, fresh_folder, rate, splits
+from benchmarks.bench_learning import choose, fit, fraction, fresh_folder, rate, splits
 
 
 def bench_layouts(
@@ -276,7 +276,7 @@ def vision_gap(checkpoint: str, train_files: list[str], demo_files: list[str], r
     layouts): teacher-forced loss and action-token accuracy, ``val/vision_gap`` (the loss with each row given
     another row's different picture, minus the true loss: ≈ 0 for a model that ignores its images) and the
     decoded chunks' L1 on the first batch. Targets outside the checkpoint's action range are clipped to it."""
-    from bench_learning import CONFIGS, project_cli
+    from benchmarks.bench_learning import CONFIGS, project_cli
 
     args = ["validate", *(a for c in CONFIGS for a in ("--config", str(c)))]
     args += [

@@ -30,8 +30,7 @@ import time
 
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # flops.py beside this file
-from flops import peak_tflops  # noqa: E402
+from benchmarks.flops import peak_tflops
 
 
 def random_batch(module, batch_size: int, image_size: int = 224, seed: int = 0):
@@ -132,7 +131,7 @@ def run_variant(
     seconds = (time.perf_counter() - start) / steps
     tokens = int(batch["attention_mask"].sum())
     supervised = int((batch["labels"] != -100).sum())
-    from flops import step_flops
+    from benchmarks.flops import step_flops
 
     head_positions = supervised if variant in ("supervised", "chunked") else int(inputs["input_ids"].numel())
     counted = step_flops(module.backbone.model, inputs, head_positions, gradient_checkpointing)

@@ -11,12 +11,8 @@ the target of 1.05::
 
 from __future__ import annotations
 
-import sys
 import tempfile
 import time
-from pathlib import Path
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))  # bench_logits' batches
 
 TARGET = 1.05
 """Lightning's step time over the bare loop's, at most."""
@@ -36,9 +32,9 @@ def bench_overhead(
     """
     import lightning as L
     import torch
-    from bench_logits import random_batch
 
     from backbones import TinyBackbone
+    from benchmarks.bench_logits import random_batch
     from clap_lightning.module import VLAModule
     from clap_lightning.representations import ClapRepresentation
 

@@ -57,7 +57,7 @@ def bench_paper_configs(
     Returns:
         The measurements (also written to ``<output>/results.json``).
     """
-    from bench_learning import project_cli
+    from benchmarks.bench_learning import project_cli
 
     path = ROOT / config if not Path(config).is_absolute() and not Path(config).is_file() else Path(config)
     if not path.is_file():

@@ -25,12 +25,9 @@ from __future__ import annotations
 
 import functools
 import statistics
-import sys
 import time
 from contextlib import contextmanager
 from pathlib import Path
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))  # bench_learning's LightningCLI call
 
 RECIPE = ["--config", "configs/quickstart.yaml", "--config", "configs/examples/learning_benchmark.yaml"]
 """The learning benchmark's recipe, as ``bench_learning.py`` and ``bench_layouts.py`` train it."""
@@ -75,7 +72,7 @@ VARIANTS: dict[str, list[str]] = {
 
 def build(data: str, batch_size: int, overrides: list[str]):
     """(module, datamodule) of the recipe with ``overrides``, the datamodule set up on ``data``'s demos."""
-    from bench_learning import project_cli
+    from benchmarks.bench_learning import project_cli
 
     cli = project_cli(
         [
@@ -361,7 +358,8 @@ def fit_rate(data: str, overrides: list[str], steps: int, warmup: int = 3) -> fl
     """Samples/s of ``Trainer.fit`` on the recipe with ``overrides`` (the data loader, collation and logging
     included; checkpointing off), timed from the first step after ``warmup`` to the last."""
     import lightning as L
-    from bench_learning import project_cli
+
+    from benchmarks.bench_learning import project_cli
 
     class Clock(L.Callback):
         def on_train_batch_start(self, trainer, pl_module, batch, batch_idx):

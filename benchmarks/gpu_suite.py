@@ -25,12 +25,9 @@ Prints one table and writes every row as JSON (``--output``).
 from __future__ import annotations
 
 import json
-import sys
 import tempfile
 import time
 from pathlib import Path
-
-HERE = Path(__file__).resolve().parent
 
 
 def gpu_suite(
@@ -145,8 +142,7 @@ def _decode(size, device, dtype, batch_sizes, compiles, queries) -> list[dict]:
 
 
 def _train(size, dtype, batch, steps) -> list[dict]:
-    sys.path.insert(0, str(HERE))
-    from bench_logits import compare
+    from benchmarks.bench_logits import compare
 
     rows = []
     settings = [(False, ("full", "chunked")), (True, ("chunked",))]

@@ -3,14 +3,9 @@ never reads the test range, and a fresh run folder per call."""
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-
-from bench_learning import choose, fresh_folder, splits  # noqa: E402
+from benchmarks.bench_learning import choose, fresh_folder, splits
 
 
 def test_ranges_are_parsed_checked_against_the_suite_and_disjoint():
@@ -37,9 +32,8 @@ def test_the_choice_reads_validation_alone_and_run_folders_are_fresh(tmp_path):
 
 
 def test_the_two_layout_benchmark_refuses_bad_arguments_before_any_episode(tmp_path, monkeypatch):
-    from bench_layouts import bench_layouts
-
     import clap_lightning.commands.evaluate as evaluate_command
+    from benchmarks.bench_layouts import bench_layouts
 
     monkeypatch.setattr(evaluate_command, "evaluate", lambda **kwargs: pytest.fail("an episode ran"))
     out = str(tmp_path)
@@ -63,8 +57,8 @@ def test_an_interrupted_benchmark_training_resumes_from_last_ckpt_to_the_same_we
     import json
 
     import torch
-    from bench_learning import fit
 
+    from benchmarks.bench_learning import fit
     from tests.conftest import random_episode, write_libero_hdf5
 
     demo = tmp_path / "KITCHEN_SCENE1_put_the_black_bowl_on_the_plate_demo.hdf5"

@@ -2,20 +2,14 @@
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
 import pytest
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-
-from bench_logits import random_batch  # noqa: E402
-from bench_train import Trainee, attention_flops, breakdown, step_flops  # noqa: E402
-
-from backbones import TinyBackbone  # noqa: E402
-from clap_lightning.module import VLAModule  # noqa: E402
-from clap_lightning.representations import ClapRepresentation  # noqa: E402
+from backbones import TinyBackbone
+from benchmarks.bench_logits import random_batch
+from benchmarks.bench_train import Trainee, attention_flops, breakdown, step_flops
+from clap_lightning.module import VLAModule
+from clap_lightning.representations import ClapRepresentation
 
 
 @pytest.fixture(scope="module")

@@ -102,16 +102,16 @@ COMMAND_LINES = shown_commands()
 
 
 def load_script(path: str):
+    """A shown script's module: a benchmark from the ``benchmarks`` package (its siblings import it as
+    ``benchmarks.<name>``), an example from its file."""
     name = Path(path).stem
-    sys.path.insert(0, str(ROOT / Path(path).parent))  # the scripts import their siblings by name
-    try:
-        spec = importlib.util.spec_from_file_location(name, ROOT / path)
-        module = importlib.util.module_from_spec(spec)
-        sys.modules[name] = module  # dataclasses look their module up
-        spec.loader.exec_module(module)
-        return module
-    finally:
-        sys.path.remove(str(ROOT / Path(path).parent))
+    if Path(path).parent.name == "benchmarks":
+        return importlib.import_module(f"benchmarks.{name}")
+    spec = importlib.util.spec_from_file_location(name, ROOT / path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module  # dataclasses look their module up
+    spec.loader.exec_module(module)
+    return module
 
 
 def parse_only(program: str, args: list[str]) -> None:

@@ -2,14 +2,9 @@
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-
-from flops import peak_tflops, step_flops  # noqa: E402
+from benchmarks.flops import peak_tflops, step_flops
 
 
 def test_each_part_is_counted_over_its_own_rows(tiny_backbone):
