@@ -14,11 +14,11 @@ if command -v apt-get >/dev/null 2>&1 && [ "$(id -u)" = 0 ]; then
   if [ ${#missing[@]} -gt 0 ]; then
     apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "${missing[@]}" >/dev/null
   fi
-  # A headless Chromium and a font for the test that looks at show-data's page (tests/test_show.py); optional:
+  # A headless Chromium and a font for the test that looks at show-data's page (tests/data/test_show.py); optional:
   # without them that test skips.
   if ! command -v chromium >/dev/null 2>&1; then
     { apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium fonts-dejavu-core >/dev/null; } ||
-      echo "install.sh: no chromium package here; tests/test_show.py will skip"
+      echo "install.sh: no chromium package here; tests/data/test_show.py will skip"
   fi
 fi
 

@@ -102,7 +102,7 @@ def tiny_paper_config(tiny_model_dir: str, data_dir: Path, root: Path) -> list[s
         "--trainer.enable_model_summary=false",
         f"--trainer.default_root_dir={root}",
         # the last callback of the list is the rollout: one short episode in the fake env, in this process
-        "--trainer.callbacks.init_args.env_factory=tests.fake_env.fake_libero_env",
+        "--trainer.callbacks.init_args.env_factory=tests.sim.fake_env.fake_libero_env",
         "--trainer.callbacks.init_args.selection.suites=[libero_spatial]",
         "--trainer.callbacks.init_args.selection.task_ids=[0]",
         "--trainer.callbacks.init_args.selection.episodes_per_task=1",

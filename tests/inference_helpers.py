@@ -1,4 +1,5 @@
-"""Shared by the inference tests: a small checkpoint trained to reproduce smooth demonstrations, and its observations.
+"""Shared by the policy, tools and serving tests: a small checkpoint trained to reproduce smooth demonstrations,
+its observations, and a live server on a free port.
 
 A random-weight model's output degenerates into repeats, so decoding speed-ups are measured on a model that has
 learnt its (smooth, robot-like) training chunks. Training is a plain loop over ``VLAModule.forward_loss`` (no

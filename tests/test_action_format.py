@@ -21,7 +21,7 @@ from clap_lightning.sim.protocol import CAMERA_SIZE, EpisodeSelection, RolloutPr
 from clap_lightning.spec import CHECKPOINT_KEY, DataMetadata, PolicySpec, read_spec
 from clap_lightning.template import ActionUnits
 from tests.conftest import random_episode, write_libero_hdf5
-from tests.fake_env import FakeChunkPolicy, make_fake_env
+from tests.sim.fake_env import FakeChunkPolicy, make_fake_env
 
 STATS = ActionStats((-1.0,) * 7, (1.0,) * 7)
 

@@ -136,7 +136,13 @@ def test_the_cycle_check_finds_circles():
 def test_no_folders_import_each_other_in_a_circle():
     graph, found = import_graph(), packages()
     folded = folder_graph(graph, found)
-    assert {"backbones", "callbacks", "clap_lightning.sim", "clap_lightning.policy"} <= set(folded)
+    rooms = {
+        "clap_lightning.policy",
+        "clap_lightning.tools",
+        "clap_lightning.recording",
+        "clap_lightning.results",
+    }
+    assert {"backbones", "callbacks", "clap_lightning.sim"} | rooms <= set(folded)
     circles = cycles(folded)
     crossing = [  # the module imports that make the circles, to say what to move
         f"{module} -> {imported}"

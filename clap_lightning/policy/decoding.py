@@ -23,7 +23,7 @@ checked once per model on a prefill (the logits it computed anyway), else the fu
 
 Identity holds in exact arithmetic; in floating point a multi-token forward may round differently from a
 one-token one (different matmul shapes), which can flip a near-tie between two tokens. The tests check identity
-on real inputs (``tests/test_decoding.py``) and ``bench`` reports whether both paths wrote the same tokens.
+on real inputs (``tests/policy/test_decoding.py``) and ``bench`` reports whether both paths wrote the same tokens.
 
 ``compile=True`` runs the verification forwards (not the prefill) through ``torch.compile`` (inductor,
 ``dynamic=True``), compiled once per model and shared by every decoder of it. transformers' past recording

@@ -28,7 +28,7 @@ log = logging.getLogger(__name__)
 # two reasons (openpi-client 0.1.2): its ``unpack_array`` builds an array of whatever dtype the message names
 # from the message's bytes, object dtype included, so a crafted observation makes the server read arbitrary
 # pointers (it segfaults); and openpi-client requires ``numpy<2``, which the ``serve`` extra should not impose.
-# ``tests/test_openpi.py`` drives this server with openpi-client's own client, so the formats stay the same.
+# ``tests/serving/test_openpi.py`` drives this server with openpi-client's own client, so the formats stay the same.
 
 
 def _encode(value):

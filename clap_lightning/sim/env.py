@@ -223,7 +223,7 @@ class LiberoEnv:
             ``seed`` (it places the fixtures), ``hard_reset`` (a new simulation on every reset, the
             protocol's default, rebuilt as ``sim.hard_reset`` describes: about 1.9 s here against robosuite's 11 s;
             ``False`` resets the simulation in place, 0.8 s, with the same placements and first frames,
-            but the contact solver's warm start may differ in its last bits, see ``tests/test_sim_protocol.py``) and
+            but the contact solver's warm start may differ in its last bits, see ``tests/sim/test_sim_protocol.py``) and
             ``instruction`` (``task_language``: the standard scripts' ``task.language``, the BDDL text for
             LIBERO-PRO suites that perturb the instruction; ``bddl``: the BDDL text, ``env.language_instruction``;
             None: ``task_language``); its unset fields settled as for a policy that declares nothing

@@ -11,7 +11,7 @@ to a new GL context. Here, per process:
   before robosuite destroys the simulation (a hard reset, an env closed), and the next simulation of the same
   scene built inside :func:`cached_compilation` gets it instead of a new one.
 
-The new simulation's physics and frames are those of a fresh build: ``tests/test_sim_protocol.py`` compares
+The new simulation's physics and frames are those of a fresh build: ``tests/sim/test_sim_protocol.py`` compares
 them, bit for bit, with LIBERO's own sequential run, and ``benchmarks/bench_reset.py`` measures the saving.
 The last :data:`KEEP` compiled scenes (≈ 260 MB each) and one render context are kept.
 """
