@@ -1,4 +1,6 @@
-"""Shared fixtures: one CPU thread, the tiny offline model, small LIBERO-format files and in-memory episodes.
+"""Shared fixtures: one CPU thread, the tiny offline model, small LIBERO-format files and in-memory episodes. Each
+folder of tests mirrors a folder of the package (``tests/ops/``: the user journeys); one folder's own fixtures are
+in its ``conftest.py``.
 
 The suite runs on every core (pytest-xdist, `addopts` in pyproject.toml). Expensive artefacts (recorded demos, a
 trained checkpoint) are built once per run for all workers: `shared_artifact` builds into a folder every worker
