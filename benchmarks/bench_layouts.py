@@ -325,10 +325,10 @@ def _print(report: dict, layouts: list[str]) -> None:
         f"{report['demos_per_layout']} demos per layout (init states {report['train_init_states']}), "
         f"validation {report['validation_init_states']}, test {report['test_init_states']}"
     )
-    print(f"{'':44}" + "".join(f"{c:>24}" for c in columns))
+    print(f"{'':52}" + "".join(f"{c:>24}" for c in columns))
 
     def line(name: str, per_layout: dict) -> None:
-        print(f"{name:44}" + "".join(f"{fraction(per_layout[c]):>24}" for c in columns))
+        print(f"{name:52}" + "".join(f"{fraction(per_layout[c]):>24}" for c in columns))
 
     line("scripted expert (validation + test)", report["expert"])
     for phase in ("validation", "test"):
