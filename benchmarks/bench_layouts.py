@@ -21,6 +21,7 @@ Success per layout and over both, with 95 % Wilson intervals, printed and writte
 
 from __future__ import annotations
 
+import hashlib
 import json
 from pathlib import Path
 
@@ -60,7 +61,8 @@ def bench_layouts(
         train: the training init states of each layout, a range ``start:stop`` or a list.
         validation: the init states (of each layout) that choose the checkpoint.
         test: the init states (of each layout) the chosen checkpoint and the blind baselines are reported on.
-        output: folder of the demos, the expert check, the runs (a fresh one per call) and ``results.json``.
+        output: folder of the demos, the expert check, the blind replays (shared by the calls on the same demos),
+            the runs (a fresh one per call) and ``results.json``.
         camera_size: camera resolution of the recordings and the rollouts (the expert's and the replays' actions
             do not depend on it: ``--baselines_only`` may record smaller).
         replay_bins: ``record``'s binned replays (each layout's demos on the grid of its own recording); 0 stores
@@ -164,13 +166,16 @@ def bench_layouts(
     )
 
     def blind_replays(phase: str) -> dict:
-        """Every layout-blind replay on the ``phase`` init states of both layouts."""
+        """Every layout-blind replay on the ``phase`` init states of both layouts; their results files are
+        shared by every call on the same demos, init states and protocol (a later try reads them)."""
+        states = split[phase]
+        key = hashlib.sha256(json.dumps([states, camera_size, max_steps]).encode()).hexdigest()[:10]
         baselines = {}
         for name, blind_files in blind:
+            output = out / f"demos_{demos}" / "blind" / f"replay_{len(baselines)}_{phase}_{key}.json"
             data = evaluate(
-                policy="replay", demos=blind_files, output=str(run / f"replay_{len(baselines)}_{phase}.json"),
-                **episodes(split[phase], blind_protocol),
-            )  # fmt: skip
+                policy="replay", demos=blind_files, output=str(output), **episodes(states, blind_protocol)
+            )
             baselines[name] = _per_layout(data, layouts)
         return baselines
 

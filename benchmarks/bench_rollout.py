@@ -153,7 +153,7 @@ def bench_rollout(
         f"the kept workers (start excluded); the fastest of {repeats} rounds; × against {workers[0]} worker(s); "
         f"wall s/step: the cold wall time over the episodes' executed steps (a model's episodes end at a success)"
     )
-    if len(workers) > 1:
+    if len(workers) > 1 and checkpoint is None:  # the still policy's target
         for render in renders:
             second = next(r for r in rows if r["render"] == render and r["workers"] == workers[1])
             verdict = "met" if second["cold_speedup"] >= target else "not met"
