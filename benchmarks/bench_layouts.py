@@ -110,6 +110,12 @@ def bench_layouts(
         raise FileNotFoundError(
             f"--resume {resume!r} is not a run folder of this benchmark (no checkpoints/)"
         )
+    if resume is not None and (Path(resume) / "results.json").is_file():
+        trained_recipe = json.loads((Path(resume) / "results.json").read_text()).get("recipe", [])
+        if trained_recipe != list(recipe):
+            raise ValueError(
+                f"--recipe {list(recipe)} is not the recipe {trained_recipe} the run {resume} trained"
+            )
     instruction = _one_instruction(layouts, task_id)
     out = Path(output)
     policy_protocol = RolloutProtocol(camera_size=camera_size, ensemble=ensemble, max_steps=max_steps)
@@ -179,10 +185,6 @@ def bench_layouts(
             baselines[name] = _per_layout(data, layouts)
         return baselines
 
-    if resume is not None and (run / "results.json").is_file():
-        trained_recipe = json.loads((run / "results.json").read_text()).get("recipe", [])
-        if trained_recipe != list(recipe):
-            raise ValueError(f"--recipe {recipe} is not the recipe {trained_recipe} the run {run} trained")
     report = {
         "suite": suite,
         "task_id": task_id,

@@ -49,6 +49,15 @@ def test_the_two_layout_benchmark_refuses_bad_arguments_before_any_episode(tmp_p
         bench_layouts(steps=[], output=out)
     with pytest.raises(FileNotFoundError, match="--resume '.*nowhere' is not a run folder of this benchmark"):
         bench_layouts(resume=str(tmp_path / "nowhere"), output=out)
+    run = tmp_path / "run_20-trained"  # a try trained with another recipe: resumed only with its own
+    (run / "checkpoints").mkdir(parents=True)
+    (run / "results.json").write_text('{"recipe": ["--data.batch_size=8"]}')
+    with pytest.raises(
+        ValueError, match=r"--recipe \['--trainer.max_steps=9'\] is not the recipe \['--data.batch_size=8'\]"
+    ):
+        bench_layouts(resume=str(run), recipe=["--trainer.max_steps=9"], output=out)
+    with pytest.raises(ValueError, match=r"--recipe \[\] is not the recipe"):
+        bench_layouts(resume=str(run), output=out)
 
 
 def test_an_interrupted_benchmark_training_resumes_from_last_ckpt_to_the_same_weights(tmp_path):
