@@ -220,6 +220,8 @@ def bench_layouts(
                 train_s *= max(steps) / (max(steps) - start)
             trained.write_text(json.dumps({"seconds": train_s, "steps": steps, "resumed_from_step": start}))
         report["train_minutes"] = None if train_s is None else round(train_s / 60, 1)
+        fitted = run / "fit_metrics.json"
+        report["train_end"] = json.loads(fitted.read_text()) if fitted.is_file() else None
 
         def validated(s: int) -> dict:
             checkpoint = run / "checkpoints" / f"step={s}.ckpt"

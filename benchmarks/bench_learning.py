@@ -242,6 +242,7 @@ def fit(
     ``max(steps)`` steps, saving ``checkpoints/step=<s>.ckpt`` at every ``s`` of ``steps``; returns the seconds
     and ``val/vision_gap``.
 
+    The last logged metrics (the train loss and action-token accuracy at the end) go to ``fit_metrics.json``.
     ``checkpoints/last.ckpt`` is written every ``last_every`` steps, and an interrupted run's is resumed
     (weights, optimizer, schedule and data order): a call cut off after hours loses at most those steps."""
     every = 0
@@ -274,8 +275,12 @@ def fit(
     missing = [s for s in steps if not (run / "checkpoints" / f"step={s}.ckpt").is_file()]
     if missing:
         raise RuntimeError(f"training in {run} saved no checkpoint at steps {missing}")
-    gap = cli.trainer.callback_metrics.get("val/vision_gap")
-    return time.perf_counter() - start, None if gap is None else float(gap)
+    seconds = time.perf_counter() - start
+    # the last logged metrics (train loss and action-token accuracy at the run's end): how well it fitted
+    metrics = {k: round(float(v), 4) for k, v in cli.trainer.callback_metrics.items() if v.numel() == 1}
+    (run / "fit_metrics.json").write_text(json.dumps({"global_step": cli.trainer.global_step, **metrics}))
+    gap = metrics.get("val/vision_gap")
+    return seconds, gap
 
 
 def project_cli(args: list[str], run: bool = True):

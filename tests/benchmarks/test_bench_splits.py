@@ -93,5 +93,7 @@ def test_an_interrupted_benchmark_training_resumes_from_last_ckpt_to_the_same_we
     fit(whole, [4, 8], data_args, last_every=2)
     resumed, straight = checkpoint(cut, "step=8.ckpt"), checkpoint(whole, "step=8.ckpt")
     assert resumed["global_step"] == straight["global_step"] == 8
+    ended = json.loads((whole / "fit_metrics.json").read_text())  # how well the run fitted, at its end
+    assert ended["global_step"] == 8 and 0 <= ended["train/action_token_acc"] <= 1 and ended["train/loss"] > 0
     for key, value in straight["state_dict"].items():
         torch.testing.assert_close(resumed["state_dict"][key], value, msg=key)
