@@ -80,7 +80,7 @@ def bench_rollout(
     if unknown:
         raise ValueError(f"renders: unknown {sorted(unknown)}; use 'at query' and / or 'every step'")
     if checkpoint is None:
-        torch.set_num_threads(1)  # the model's decoding, in this process, keeps every core
+        torch.set_num_threads(1)  # the still policy computes nothing; a model's decoding keeps every core
     renderer = select_renderer()
     if checkpoint is None:
         # the still policy declares no instruction convention: the base suites' standard one
@@ -133,7 +133,8 @@ def bench_rollout(
             rows.append(row)
     threads = ", ".join(f"{n}={os.environ[n]}" for n in THREAD_VARIABLES if n in os.environ)
     print(
-        f"\npolicy={checkpoint or 'still'} ensemble={protocol.ensemble} renderer={renderer} camera={camera_size}px suite={suite} task={task_id} episodes={len(keys)} "
+        f"\npolicy={checkpoint or 'still'} ensemble={protocol.ensemble} renderer={renderer} camera={camera_size}px "
+        f"suite={suite} task={task_id} episodes={len(keys)} "
         f"steps/episode={max_steps + 10} cores={available_cores()} native threads per worker: "
         f"{threads or 'cores / workers (Mesa: its default when rendering every step)'}"
     )
