@@ -92,6 +92,7 @@ def bench_layouts(
     from clap_lightning.commands.evaluate import evaluate
     from clap_lightning.data import LiberoHdf5Source
     from clap_lightning.recording.config import DemoRecording
+    from clap_lightning.recording.demo_file import cached_config
     from clap_lightning.recording.record import record_demos
     from clap_lightning.results.summary import summarize
     from clap_lightning.sim.protocol import EpisodeSelection, RolloutProtocol
@@ -154,10 +155,10 @@ def bench_layouts(
             f"{[i for i in split['test'] if i not in failed]}) or another task (its results: {expert_file})"
         )
     expert = summarize(ran)
-    roots = {}
+    roots, recorded = {}, []
     for layout in layouts:
         roots[layout] = out / f"demos_{demos}" / layout
-        record_demos(str(roots[layout]), DemoRecording(
+        recorded += record_demos(str(roots[layout]), DemoRecording(
             layout, [task_id], split["train"][:demos], camera_size=camera_size, replay_bins=replay_bins,
             num_workers=num_workers,
         ))  # fmt: skip
@@ -173,9 +174,10 @@ def bench_layouts(
 
     def blind_replays(phase: str) -> dict:
         """Every layout-blind replay on the ``phase`` init states of both layouts; their results files are
-        shared by every call on the same demos, init states and protocol (a later try reads them)."""
+        shared by every call on the same demos (the recording configs their files store: demos recorded again
+        from other init states are other demos), init states and protocol (a later try reads them)."""
         states = split[phase]
-        key = hashlib.sha256(json.dumps([states, camera_size, max_steps]).encode()).hexdigest()[:10]
+        key = blind_key(states, camera_size, max_steps, [cached_config(f) for f in recorded])
         baselines = {}
         for name, blind_files in blind:
             output = out / f"demos_{demos}" / "blind" / f"replay_{len(baselines)}_{phase}_{key}.json"
@@ -325,6 +327,15 @@ def _one_instruction(layouts: list[str], task_id: int) -> str:
 def _per_layout(results: dict, layouts: list[str]) -> dict:
     """Success in each layout and over both (an ``evaluate`` results file)."""
     return {layout: rate(results, layout) for layout in layouts} | {"both": rate(results)}
+
+
+def blind_key(
+    states: list[int], camera_size: int, max_steps: int | None, recordings: list[dict | None]
+) -> str:
+    """The name a blind replay's results file carries: what its episodes depend on (the init states, the
+    protocol's camera size and step limit, and the recording config stored in each demo file)."""
+    identity = [states, camera_size, max_steps, recordings]
+    return hashlib.sha256(json.dumps(identity, sort_keys=True).encode()).hexdigest()[:10]
 
 
 def _print(report: dict, layouts: list[str]) -> None:

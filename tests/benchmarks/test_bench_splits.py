@@ -97,3 +97,24 @@ def test_an_interrupted_benchmark_training_resumes_from_last_ckpt_to_the_same_we
     assert ended["global_step"] == 8 and 0 <= ended["train/action_token_acc"] <= 1 and ended["train/loss"] > 0
     for key, value in straight["state_dict"].items():
         torch.testing.assert_close(resumed["state_dict"][key], value, msg=key)
+
+
+def test_blind_replays_are_shared_only_by_calls_on_the_same_demos_episodes_and_protocol():
+    from benchmarks.bench_layouts import blind_key
+
+    recording = {"suite": "libero_spatial", "init_states": [10, 11], "camera_size": 128}
+    key = blind_key([0, 1], 128, None, [recording])
+    assert key == blind_key([0, 1], 128, None, [dict(reversed(recording.items()))])  # the same demos
+    rerecorded = {**recording, "init_states": [12, 13]}  # the same folder, demos from other init states
+    assert (
+        len(
+            {
+                key,
+                blind_key([0, 1], 128, None, [rerecorded]),
+                blind_key([0, 2], 128, None, [recording]),
+                blind_key([0, 1], 64, None, [recording]),
+                blind_key([0, 1], 128, 30, [recording]),
+            }
+        )
+        == 5
+    )
