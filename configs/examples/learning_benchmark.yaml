@@ -5,7 +5,9 @@
 # the weighted mean of the chunks covering it). On 20 demos it succeeded from 6 / 10 held-out init states
 # (docs/learning.md, "The learning benchmark"). Trained on the query steps only (train_stride 8, whole chunks
 # executed) the best recipe gave 3 / 10; random crops (0.9) 0 / 10; the robot state in the prompt memorised and
-# lost its place off the demos; 40 demos memorised gave 2 and 1 / 10, DART demos 0 / 10.
+# lost its place off the demos; 40 demos memorised gave 2 and 1 / 10, DART demos 0 / 10. On two layouts of a
+# task (benchmarks/bench_layouts.py), twice the steps with random crops (--data.image.crop_scale=0.9) is the try
+# that told the layouts apart on held-out init states (docs/learning.md, "Validation tries").
 # Layered on the quickstart:
 #   python -m clap_lightning fit --config configs/quickstart.yaml --config configs/examples/learning_benchmark.yaml
 model:
