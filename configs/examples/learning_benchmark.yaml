@@ -7,7 +7,7 @@
 # executed) the best recipe gave 3 / 10; random crops (0.9) 0 / 10; the robot state in the prompt memorised and
 # lost its place off the demos; 40 demos memorised gave 2 and 1 / 10, DART demos 0 / 10. On two layouts of a
 # task (benchmarks/bench_layouts.py), twice the steps with random crops (--data.image.crop_scale=0.9) is the try
-# that told the layouts apart on held-out init states (docs/learning.md, "Validation tries").
+# that told the layouts apart on held-out init states (docs/learning.md, "Validation tries: choosing the recipe").
 # Layered on the quickstart:
 #   python -m clap_lightning fit --config configs/quickstart.yaml --config configs/examples/learning_benchmark.yaml
 model:
