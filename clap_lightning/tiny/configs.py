@@ -60,6 +60,31 @@ SIZES: dict[str, TinySize] = {
         min_image_side=128,
         rotary_fraction=1.0,
     ),
+    # `small` with a vision tower 1.5x as wide and twice as deep (192 wide, 4 blocks; 1.36x small's training step
+    # on a CPU). At small's training time it failed every validation episode of the two-layout benchmark where
+    # small solved 8 of 10 (docs/learning.md, "Which tiny size learns most per CPU-minute: `small`").
+    "keen": TinySize(
+        hidden=128,
+        layers=4,
+        vision_hidden=192,
+        vision_depth=4,
+        vision_heads=6,
+        layer_pattern="LFFF",
+        min_image_side=128,
+        rotary_fraction=1.0,
+    ),
+    # `small` with a text tower twice as wide (256, 8 heads; 2.5x small's training step on a CPU): also 0 of 10
+    # at small's training time (the same section).
+    "wide": TinySize(
+        hidden=256,
+        layers=4,
+        vision_hidden=128,
+        vision_depth=2,
+        vision_heads=4,
+        layer_pattern="LFFF",
+        min_image_side=128,
+        rotary_fraction=1.0,
+    ),
 }
 """Named tiny sizes (``TinyBackbone(size=...)``)."""
 

@@ -330,8 +330,30 @@ def test_released_sizes_fail_clearly(tmp_path):
     ):
         make_tiny_model(str(tmp_path / "a"), architecture="qwen3_vl", size="0.8B")
     with pytest.raises(
-        ValueError, match=r"'1B' is not a model size; choose a tiny one \(micro, small\) or a released"
+        ValueError,
+        match=r"'1B' is not a model size; choose a tiny one \(micro, small, keen, wide\) or a released",
     ):
         tiny_model_path(size="1B")
     with pytest.raises(ValueError, match="248320 vocabulary rows, not 4096"):
         make_tiny_model(str(tmp_path / "b"), size="2B", vocab_size=4096)
+
+
+def test_keen_and_wide_grow_one_tower_of_small(processor):
+    """``keen`` is ``small`` with a larger vision tower (192 wide, 4 blocks) and ``wide`` is ``small`` with a text
+    tower twice as wide: each changes one tower's parameters and leaves the other's as ``small`` has them, and
+    all three keep 16 image tokens at 128 px."""
+    from clap_lightning.tiny.configs import image_processor_for, model_config_for
+
+    def towers(size: str) -> tuple[int, int]:
+        with torch.device("meta"):
+            model = AutoModelForImageTextToText.from_config(
+                model_config_for("qwen3_5", processor.tokenizer, size=size)
+            )
+        vision = sum(p.numel() for p in model.model.visual.parameters())
+        return vision, sum(p.numel() for p in model.parameters()) - vision
+
+    small, keen, wide = towers("small"), towers("keen"), towers("wide")
+    assert keen[1] == small[1] and keen[0] > 2 * small[0]
+    assert wide[0] > small[0] and wide[1] > 2 * small[1]  # the merger's output grows with the text width
+    for size in ("small", "keen", "wide"):
+        assert image_processor_for("qwen3_5", size).size["shortest_edge"] == 128 * 128
