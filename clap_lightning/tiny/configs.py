@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 HEAD_DIM = 32
 
@@ -42,6 +42,19 @@ class TinySize:
         return values
 
 
+SMALL = TinySize(
+    hidden=128,
+    layers=4,
+    vision_hidden=128,
+    vision_depth=2,
+    vision_heads=4,
+    layer_pattern="LFFF",
+    min_image_side=128,
+    rotary_fraction=1.0,
+)
+"""The quickstart's and the benchmarks' tiny size."""
+
+
 SIZES: dict[str, TinySize] = {
     # ≈ 1 M parameters: the unit tests' model; fast, but too small a vision tower to tell frames apart.
     "micro": TinySize(hidden=128, layers=4, vision_hidden=32, vision_depth=2, vision_heads=2),
@@ -50,41 +63,12 @@ SIZES: dict[str, TinySize] = {
     # several times a full-attention layer), 16 image tokens at 128 px, and fully rotary heads: with 4 frequencies
     # it memorised its demos' 56-integer chunks slower and lost its place in them when generating
     # (docs/learning.md).
-    "small": TinySize(
-        hidden=128,
-        layers=4,
-        vision_hidden=128,
-        vision_depth=2,
-        vision_heads=4,
-        layer_pattern="LFFF",
-        min_image_side=128,
-        rotary_fraction=1.0,
-    ),
-    # `small` with a vision tower 1.5x as wide and twice as deep (192 wide, 4 blocks; 1.36x small's training step
-    # on a CPU). At small's training time it failed every validation episode of the two-layout benchmark where
-    # small solved 8 of 10 (docs/learning.md, "Which tiny size learns most per CPU-minute: `small`").
-    "keen": TinySize(
-        hidden=128,
-        layers=4,
-        vision_hidden=192,
-        vision_depth=4,
-        vision_heads=6,
-        layer_pattern="LFFF",
-        min_image_side=128,
-        rotary_fraction=1.0,
-    ),
-    # `small` with a text tower twice as wide (256, 8 heads; 2.5x small's training step on a CPU): also 0 of 10
-    # at small's training time (the same section).
-    "wide": TinySize(
-        hidden=256,
-        layers=4,
-        vision_hidden=128,
-        vision_depth=2,
-        vision_heads=4,
-        layer_pattern="LFFF",
-        min_image_side=128,
-        rotary_fraction=1.0,
-    ),
+    "small": SMALL,
+    # `small` with a vision tower 1.5x as wide and twice as deep (docs/learning.md, "Which tiny size learns most per
+    # CPU-minute: `small`": at small's training time it learnt less).
+    "keen": replace(SMALL, vision_hidden=192, vision_depth=4, vision_heads=6),
+    # `small` with a text tower twice as wide (8 heads; the same section).
+    "wide": replace(SMALL, hidden=256),
 }
 """Named tiny sizes (``TinyBackbone(size=...)``)."""
 

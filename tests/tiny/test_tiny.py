@@ -340,7 +340,8 @@ def test_released_sizes_fail_clearly(tmp_path):
 
 def test_keen_and_wide_grow_one_tower_of_small(processor):
     """``keen`` is ``small`` with a larger vision tower (192 wide, 4 blocks) and ``wide`` is ``small`` with a text
-    tower twice as wide: each changes one tower's parameters and leaves the other's as ``small`` has them, and
+    tower twice as wide: each changes one tower's parameters and leaves the other's as ``small`` has them (the merger between
+    them, sized by both, apart), and
     all three keep 16 image tokens at 128 px."""
     from clap_lightning.tiny.configs import image_processor_for, model_config_for
 
@@ -349,11 +350,13 @@ def test_keen_and_wide_grow_one_tower_of_small(processor):
             model = AutoModelForImageTextToText.from_config(
                 model_config_for("qwen3_5", processor.tokenizer, size=size)
             )
-        vision = sum(p.numel() for p in model.model.visual.parameters())
-        return vision, sum(p.numel() for p in model.parameters()) - vision
+        visual = model.model.visual
+        vision = sum(p.numel() for p in visual.parameters())
+        merger = sum(p.numel() for p in visual.merger.parameters())
+        return vision - merger, sum(p.numel() for p in model.parameters()) - vision
 
     small, keen, wide = towers("small"), towers("keen"), towers("wide")
     assert keen[1] == small[1] and keen[0] > 2 * small[0]
-    assert wide[0] > small[0] and wide[1] > 2 * small[1]  # the merger's output grows with the text width
+    assert wide[0] == small[0] and wide[1] > 2 * small[1]
     for size in ("small", "keen", "wide"):
         assert image_processor_for("qwen3_5", size).size["shortest_edge"] == 128 * 128
